@@ -1,0 +1,237 @@
+"""Every HDF5 artifact scanfit writes: the single place that says what is on disk.
+
+Each artifact is one HDF5 file whose root attributes carry
+
+``schema``            the artifact kind (a key of :data:`SCHEMAS`)
+``schema_version``    an int; readers refuse any other version
+``template_hash``     sha256 of the template mesh the artifact refers to
+``scanfit_version``   the version that wrote it
+``parameters``        JSON of the parameters the stage ran with
+``inputs``            JSON mapping each input file to its sha256
+
+and whose datasets are listed in the schema below (nested names use ``/`` as HDF5 groups).
+Writes are atomic: the file is written to a temporary name in the same folder and renamed into
+place only when complete, so an interrupted stage never leaves a half-written artifact.
+Units are metres and radians throughout.
+"""
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Iterator, Mapping
+
+import numpy as np
+
+from . import __version__
+from .errors import ScanfitError
+
+
+@dataclass(frozen=True)
+class Schema:
+    """What one artifact kind holds: its version and required datasets (name -> description)."""
+
+    name: str
+    version: int
+    datasets: Mapping[str, str]
+    description: str = ""
+
+
+SCHEMAS: dict[str, Schema] = {
+    s.name: s
+    for s in (
+        Schema(
+            "template",
+            1,
+            {
+                "mesh/vertices": "(V, 3) float64, metres: dress-pose template vertices",
+                "mesh/faces": "(F, 3) int64: triangles",
+                "mesh/mirror": "(V,) int64: left-right mirror vertex of each vertex",
+                "mesh/source_vertex": "(V,) int64: index of each vertex in MakeHuman's HM08 base mesh",
+                "markers/names": "(M,) str: marker names, the 73 CAESAR landmarks first",
+                "markers/face": "(M,) int64: template triangle holding each marker",
+                "markers/bary": "(M, 3) float64: barycentric coordinates in that triangle",
+                "skeleton/joint_centre_names": "(C,) str: MakeHuman joint-cube names",
+                "skeleton/joint_centres": "(C, 3) float64, metres: dress-pose joint centres",
+                "regions/influence_names": "(R,) str: skinning frames with an influence region",
+                "regions/influence": "(V, R) bool: joint-influence regions (paper Fig. 2a)",
+                "regions/deformation_names": "(D,) str: joints that carry pose correctives",
+                "regions/deformation": "(V, D) bool: pose-deformation regions (paper Fig. 2c)",
+            },
+            "The canonical template mesh M and everything derived from it once: markers, "
+            "the skeleton's dress-pose joint centres, influence and deformation regions.",
+        ),
+    )
+}
+
+
+def file_hash(path: str | os.PathLike) -> str:
+    """sha256 hex digest of a file's bytes."""
+    from .assets import sha256_of
+
+    return sha256_of(Path(path))
+
+
+@contextlib.contextmanager
+def atomic_output(path: str | os.PathLike) -> Iterator[Path]:
+    """Yield a temporary path beside ``path``; rename it onto ``path`` only on success.
+
+    The temporary file lives in the destination folder so the final ``os.replace`` is atomic
+    on the same file system. On any exception it is removed and ``path`` is left untouched.
+    """
+    final = Path(path)
+    final.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp_name = tempfile.mkstemp(prefix=f".{final.name}.", suffix=".tmp", dir=final.parent)
+    os.close(fd)
+    tmp = Path(tmp_name)
+    try:
+        yield tmp
+        os.replace(tmp, final)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
+def _encode(value) -> np.ndarray:
+    array = np.asarray(value)
+    if array.dtype.kind == "U" or (array.dtype == object and array.size and isinstance(array.flat[0], str)):
+        import h5py
+
+        return np.asarray(array, dtype=h5py.string_dtype())
+    return array
+
+
+def write_artifact(
+    path: str | os.PathLike,
+    schema: str,
+    datasets: Mapping[str, object],
+    *,
+    template_hash: str,
+    parameters: Mapping[str, object] | None = None,
+    inputs: Mapping[str, str] | None = None,
+    attributes: Mapping[str, object] | None = None,
+) -> Path:
+    """Write one artifact atomically and return its path.
+
+    datasets: name -> array; must include every dataset the schema requires (extra ones are
+    allowed, e.g. a stage's diagnostics). inputs: input file -> sha256. attributes: extra
+    scalar root attributes (e.g. final energies).
+    """
+    spec = SCHEMAS[schema]
+    missing = sorted(set(spec.datasets) - set(datasets))
+    if missing:
+        raise ValueError(f"{schema} artifact lacks datasets {missing}")
+    import h5py
+
+    with atomic_output(path) as tmp:
+        with h5py.File(tmp, "w") as h5:
+            h5.attrs["schema"] = spec.name
+            h5.attrs["schema_version"] = spec.version
+            h5.attrs["template_hash"] = template_hash
+            h5.attrs["scanfit_version"] = __version__
+            h5.attrs["parameters"] = json.dumps(dict(parameters or {}), sort_keys=True, default=str)
+            h5.attrs["inputs"] = json.dumps(dict(inputs or {}), sort_keys=True)
+            for key, value in (attributes or {}).items():
+                h5.attrs[key] = value
+            for name, value in datasets.items():
+                h5.create_dataset(name, data=_encode(value))
+    return Path(path)
+
+
+@dataclass
+class Artifact:
+    """An artifact read into memory: root attributes and every dataset as a numpy array."""
+
+    path: Path
+    schema: str
+    schema_version: int
+    template_hash: str
+    scanfit_version: str
+    parameters: dict
+    inputs: dict
+    attributes: dict = field(default_factory=dict)
+    datasets: dict[str, np.ndarray] = field(default_factory=dict)
+
+    def __getitem__(self, name: str) -> np.ndarray:
+        try:
+            return self.datasets[name]
+        except KeyError:
+            raise ScanfitError(f"{self.path}: {self.schema} artifact has no dataset {name!r}") from None
+
+
+_ROOT_ATTRS = ("schema", "schema_version", "template_hash", "scanfit_version", "parameters", "inputs")
+
+
+def _decode(value: np.ndarray) -> np.ndarray:
+    if value.dtype.kind in "OS":
+        return np.asarray([v.decode() if isinstance(v, bytes) else v for v in value.ravel()],
+                          dtype=object).reshape(value.shape).astype(str)
+    return value
+
+
+def read_artifact(path: str | os.PathLike, schema: str, template_hash: str | None = None) -> Artifact:
+    """Read and validate an artifact; refuse a missing, foreign, truncated or mismatched file.
+
+    Raises :class:`ScanfitError` with a one-line message naming the file when it does not
+    exist, is not a readable HDF5 file, is not a scanfit artifact, is of another schema or
+    schema version, lacks a required dataset, or (when ``template_hash`` is given) was made
+    for another template.
+    """
+    import h5py
+
+    path = Path(path)
+    spec = SCHEMAS[schema]
+    if not path.is_file():
+        raise ScanfitError(f"{path}: no such {schema} artifact")
+    try:
+        h5 = h5py.File(path, "r")
+    except OSError as exc:
+        raise ScanfitError(f"{path}: not a readable HDF5 file (truncated or corrupt?): {exc}") from None
+    with h5:
+        attrs = dict(h5.attrs)
+        if "schema" not in attrs:
+            raise ScanfitError(f"{path}: not a scanfit artifact (no 'schema' attribute)")
+        if attrs["schema"] != spec.name:
+            raise ScanfitError(f"{path}: is a {attrs['schema']!r} artifact, expected {spec.name!r}")
+        if int(attrs.get("schema_version", -1)) != spec.version:
+            raise ScanfitError(
+                f"{path}: {spec.name} schema version {attrs.get('schema_version')} is not the "
+                f"supported version {spec.version}; re-run the stage that made it"
+            )
+        if template_hash is not None and attrs.get("template_hash") != template_hash:
+            raise ScanfitError(
+                f"{path}: made for template {str(attrs.get('template_hash'))[:12]}, "
+                f"not the current template {template_hash[:12]}"
+            )
+        datasets: dict[str, np.ndarray] = {}
+        try:
+            h5.visititems(lambda name, obj: datasets.__setitem__(name, _decode(obj[()]))
+                          if isinstance(obj, h5py.Dataset) else None)
+        except (OSError, RuntimeError) as exc:
+            raise ScanfitError(f"{path}: damaged HDF5 data: {exc}") from None
+        missing = sorted(set(spec.datasets) - set(datasets))
+        if missing:
+            raise ScanfitError(f"{path}: {spec.name} artifact lacks datasets {', '.join(missing)}")
+    return Artifact(
+        path=path,
+        schema=spec.name,
+        schema_version=spec.version,
+        template_hash=str(attrs.get("template_hash", "")),
+        scanfit_version=str(attrs.get("scanfit_version", "")),
+        parameters=json.loads(attrs.get("parameters", "{}")),
+        inputs=json.loads(attrs.get("inputs", "{}")),
+        attributes={k: v for k, v in attrs.items() if k not in _ROOT_ATTRS},
+        datasets=datasets,
+    )
+
+
+def describe_schemas() -> str:
+    """Human-readable listing of every schema (for ``scanfit schemas`` and the docs)."""
+    lines = []
+    for spec in SCHEMAS.values():
+        lines.append(f"{spec.name} (version {spec.version}): {spec.description}")
+        lines.extend(f"  {name}: {desc}" for name, desc in spec.datasets.items())
+    return "\n".join(lines)

@@ -1,0 +1,1 @@
+"""Command-line stages: thin click glue over the :mod:`scanfit` library, one module per stage."""
