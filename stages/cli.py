@@ -32,9 +32,9 @@ def main() -> None:
 
 def _register() -> None:
     # Each stage module exposes one click command (or group) named ``command``.
-    from stages import assets
+    from stages import assets, check
 
-    for module in (assets,):
+    for module in (assets, check):
         main.add_command(module.command)
 
 
