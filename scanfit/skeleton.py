@@ -87,6 +87,11 @@ class Skeleton:
     rest_bone_values: np.ndarray
 
     @property
+    def skinning_frames(self) -> tuple[str, ...]:
+        """Names of the skinning frames: every joint is one (columns of the weights s)."""
+        return self.joint_names
+
+    @property
     def n_joints(self) -> int:
         return len(self.joint_names)
 
@@ -190,9 +195,7 @@ def _base(name: str) -> str:
 
 def _mirror_name(name: str) -> str:
     side = _side(name)
-    if side is None:
-        return name.replace("-l-", "-r-") if "-l-" in name else name
-    return name[:-1] + ("r" if side == "l" else "l")
+    return name if side is None else name[:-1] + ("r" if side == "l" else "l")
 
 
 def _mirror_cube(cube: str) -> str:
@@ -246,11 +249,19 @@ def _left_axes(c: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         "shoulder_abduction": abduction,
         "shoulder_twist": humerus,
         "elbow_flexion": elbow_flex,
-        "elbow_carrying": _unit(np.cross(elbow_flex, forearm)),
+        "elbow_carrying": _outward_carrying(elbow_flex, forearm),
         "forearm_twist": forearm,
         "knee_flexion": knee_flex,
-        "knee_carrying": _unit(np.cross(knee_flex, shank)),
+        "knee_carrying": _outward_carrying(knee_flex, shank),
     }
+
+
+def _outward_carrying(flexion: np.ndarray, twist: np.ndarray) -> np.ndarray:
+    """Left carrying axis, perpendicular to flexion and twist, signed so that a positive angle
+    swings the distal segment away from the body (valgus, +x on the left)."""
+    axis = _unit(np.cross(flexion, twist))
+    # A rotation about f x t moves the twist axis towards -f.
+    return axis if flexion[0] < 0 else -axis
 
 
 class _DofTable:

@@ -118,6 +118,10 @@ def test_left_right_share_bones_but_not_carrying_angles(skel):
     assert f[skel.index("wrist_l"), 0] > -f[skel.index("wrist_r"), 0] + 0.01
     np.testing.assert_allclose(f[skel.index("elbow_l")], mirror * f[skel.index("elbow_r")], atol=1e-15)
     assert np.isclose(length("elbow_l", "wrist_l"), length("elbow_r", "wrist_r"))
+    # Knee carrying angles, also independent, swing the ankle outward too.
+    b[names.index("knee_r.carrying")] = 0.1
+    f = sk.joint_centres(sk.forward_kinematics(skel, skel.zero_pose()[None], b))[0]
+    assert -f[skel.index("ankle_r"), 0] > f[skel.index("ankle_l"), 0] + 0.01
 
 
 def test_mirrored_pose_mirrors_the_body(skel):
