@@ -235,3 +235,77 @@ def describe_schemas() -> str:
         lines.append(f"{spec.name} (version {spec.version}): {spec.description}")
         lines.extend(f"  {name}: {desc}" for name, desc in spec.datasets.items())
     return "\n".join(lines)
+
+
+# --- the template artifact <-> library objects ------------------------------------------------
+
+@dataclass(frozen=True, eq=False)
+class TemplateBundle:
+    """Everything the template artifact holds, as library objects.
+
+    template: :class:`scanfit.template.Template` with its markers; skeleton: the dress-pose
+    :class:`scanfit.skeleton.Skeleton`; influence (V, R) bool with names (R,);
+    deformation (V, D) bool with names (D,).
+    """
+
+    path: Path | None
+    template: object
+    skeleton: object
+    influence: np.ndarray
+    influence_names: tuple[str, ...]
+    deformation: np.ndarray
+    deformation_names: tuple[str, ...]
+
+    @property
+    def hash(self) -> str:
+        return self.template.hash
+
+
+def template_datasets(bundle: TemplateBundle) -> dict[str, np.ndarray]:
+    """The datasets of a template artifact for ``bundle`` (see ``SCHEMAS['template']``)."""
+    template, skeleton = bundle.template, bundle.skeleton
+    from .skeleton import forward_kinematics, joint_centres
+
+    rest = joint_centres(forward_kinematics(skeleton, skeleton.zero_pose()[None], skeleton.rest_bones()))[0]
+    return {
+        "mesh/vertices": template.vertices,
+        "mesh/faces": template.faces,
+        "mesh/mirror": template.mirror,
+        "mesh/source_vertex": template.source_vertex,
+        "markers/names": list(template.markers.names),
+        "markers/face": template.markers.face,
+        "markers/bary": template.markers.bary,
+        "skeleton/joint_centre_names": list(skeleton.cube_names),
+        "skeleton/joint_centres": rest,
+        "regions/influence_names": list(bundle.influence_names),
+        "regions/influence": bundle.influence,
+        "regions/deformation_names": list(bundle.deformation_names),
+        "regions/deformation": bundle.deformation,
+    }
+
+
+def load_template(path: str | os.PathLike) -> TemplateBundle:
+    """Read a template artifact back into library objects; the hash is checked against the mesh."""
+    from .landmarks import Markers
+    from .skeleton import Skeleton
+    from .template import Template
+
+    art = read_artifact(path, "template")
+    faces = art["mesh/faces"].astype(np.int64)
+    markers = Markers(tuple(art["markers/names"]), art["markers/face"].astype(np.int64),
+                      art["markers/bary"].astype(np.float64), faces)
+    template = Template(art["mesh/vertices"].astype(np.float64), faces,
+                        art["mesh/mirror"].astype(np.int64), art["mesh/source_vertex"].astype(np.int64),
+                        markers)
+    if template.hash != art.template_hash:
+        raise ScanfitError(f"{art.path}: template mesh does not match its recorded hash (file altered?)")
+    centres = dict(zip(art["skeleton/joint_centre_names"], art["skeleton/joint_centres"]))
+    return TemplateBundle(
+        path=art.path,
+        template=template,
+        skeleton=Skeleton.from_joint_centres(centres),
+        influence=art["regions/influence"].astype(bool),
+        influence_names=tuple(art["regions/influence_names"]),
+        deformation=art["regions/deformation"].astype(bool),
+        deformation_names=tuple(art["regions/deformation_names"]),
+    )
