@@ -145,7 +145,8 @@ def macro_target_weights(identity: Identity, macro: dict, available: set[str]) -
 
 
 @lru_cache(maxsize=4)
-def _available_targets(assets: MakeHumanAssets) -> frozenset[str]:
+def available_targets(assets: MakeHumanAssets) -> frozenset[str]:
+    """Relpaths (under ``targets/``, no suffix) of every target file in the assets."""
     files = assets.list_files("targets/")
     return frozenset(f[len("targets/"):-len(".target.gz")] for f in files if f.endswith(".target.gz"))
 
@@ -156,7 +157,7 @@ def morph(assets: MakeHumanAssets, identity: Identity) -> np.ndarray:
     Joint cubes and helpers move with the targets too, so joint-cube centres of the result are
     this subject's rest joint centres.
     """
-    weights = macro_target_weights(identity, assets.macro_definition, set(_available_targets(assets)))
+    weights = macro_target_weights(identity, assets.macro_definition, set(available_targets(assets)))
     out = assets.vertices.copy()
     for path, w in sorted(weights.items()):
         target = cached_target(assets, path)

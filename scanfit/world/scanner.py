@@ -1,0 +1,220 @@
+"""A virtual whole-body range scanner: placement, resampling, occlusion, holes, noise, markers.
+
+The scanner imitates a four-head whole-body laser scanner (as used for CAESAR): heads stand at
+four azimuths around a platform and sweep vertically; each sweep is modelled by pinhole views
+at a few heights. A surface point is *observed* when some view sees it:
+
+* front-facing at less than ``grazing_deg`` between its normal and the line of sight, and
+* not occluded. Occlusion is ray casting through a depth buffer per view: every pixel is a
+  ray from the pinhole, and its first hit is the nearest of a dense random sampling of the
+  true surface that projects into it (a splatted z-buffer, vectorised with numpy, instead of
+  trimesh's slow pure-python ray engine). A point is visible when it is no deeper than its
+  pixel's first hit plus a tolerance for the surface's own slope across the pixel.
+
+The scan mesh is an isotropic remeshing of the true placed surface (so it shares no vertices
+with the template), cut down to the observed part, with a few random holes (dropouts),
+islands removed, per-vertex confidence from the best viewing angle and Gaussian noise along
+the normal. Markers are true surface points with isotropic noise, a few dropped at random.
+"""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.ndimage import minimum_filter
+from scipy.sparse.csgraph import connected_components
+from scipy.spatial.transform import Rotation
+
+
+@dataclass(frozen=True)
+class ScannerConfig:
+    """Scanner and scanning-noise parameters (metres, degrees)."""
+
+    azimuths_deg: tuple[float, ...] = (45.0, 135.0, 225.0, 315.0)
+    head_distance_m: float = 1.4
+    sweep_heights_m: tuple[float, ...] = (0.3, 0.9, 1.5, 2.0)
+    pixel_rad: float = 0.004  # angular size of a depth-buffer pixel (6 mm at 1.4 m)
+    grazing_deg: float = 65.0
+    edge_m: float = 0.010  # target edge length of the scan mesh
+    noise_m: float = 0.001
+    holes_per_scan: tuple[int, int] = (2, 5)
+    hole_radius_m: tuple[float, float] = (0.02, 0.05)
+    min_island_faces: int = 60
+    marker_noise_m: float = 0.002  # per axis
+    marker_missing: float = 0.05
+    placement_shift_m: float = 0.1
+    placement_tilt_deg: float = 2.0
+    surface_samples_per_m2: float = 160_000.0
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+
+@dataclass(frozen=True)
+class Scan:
+    """One simulated scan: vertices (N, 3) metres, faces (F, 3), confidence (N,) in [0, 1].
+
+    observed_fraction: area of the kept scan surface over the area of the whole true surface.
+    """
+
+    vertices: np.ndarray
+    faces: np.ndarray
+    confidence: np.ndarray
+    observed_fraction: float
+
+
+def random_placement(rng: np.random.Generator, config: ScannerConfig) -> np.ndarray:
+    """(4, 4) rigid motion: any turn about the vertical, a small tilt, a horizontal shift."""
+    yaw = Rotation.from_rotvec([0.0, rng.uniform(-np.pi, np.pi), 0.0])
+    tilt_axis = np.array([np.cos(a := rng.uniform(0, 2 * np.pi)), 0.0, np.sin(a)])
+    tilt = Rotation.from_rotvec(tilt_axis * np.radians(rng.normal(0.0, config.placement_tilt_deg)))
+    out = np.eye(4)
+    out[:3, :3] = (tilt * yaw).as_matrix()
+    out[[0, 2], 3] = rng.uniform(-config.placement_shift_m, config.placement_shift_m, 2)
+    return out
+
+
+def stand_on_floor(vertices: np.ndarray) -> np.ndarray:
+    """(3,) translation putting the lowest vertex on the floor y = 0 and the body over the origin."""
+    centre = 0.5 * (vertices.min(axis=0) + vertices.max(axis=0))
+    return np.array([-centre[0], -vertices[:, 1].min(), -centre[2]])
+
+
+def remesh(vertices: np.ndarray, faces: np.ndarray, edge_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """Isotropic remeshing onto the same surface (new vertices), pymeshlab, ~``edge_m`` edges."""
+    import pymeshlab
+
+    ms = pymeshlab.MeshSet()
+    ms.add_mesh(pymeshlab.Mesh(vertices, faces))
+    # featuredeg=180: no crease is "feature", so every vertex is moved off the input's vertices;
+    # checksurfdist off: reprojection already keeps vertices on the surface, and the check
+    # costs most of the time.
+    ms.meshing_isotropic_explicit_remeshing(targetlen=pymeshlab.PureValue(edge_m), iterations=2,
+                                            checksurfdist=False, featuredeg=180.0)
+    mesh = ms.current_mesh()
+    return np.asarray(mesh.vertex_matrix(), dtype=np.float64), np.asarray(mesh.face_matrix(), dtype=np.int64)
+
+
+def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(N, 3) area-weighted unit vertex normals."""
+    fn = np.cross(vertices[faces[:, 1]] - vertices[faces[:, 0]], vertices[faces[:, 2]] - vertices[faces[:, 0]])
+    out = np.zeros_like(vertices)
+    for k in range(3):
+        np.add.at(out, faces[:, k], fn)
+    return out / np.maximum(np.linalg.norm(out, axis=1, keepdims=True), 1e-12)
+
+
+def face_areas(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(F,) triangle areas."""
+    fn = np.cross(vertices[faces[:, 1]] - vertices[faces[:, 0]], vertices[faces[:, 2]] - vertices[faces[:, 0]])
+    return 0.5 * np.linalg.norm(fn, axis=1)
+
+
+def sample_surface(vertices: np.ndarray, faces: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
+    """(n, 3) area-uniform random points on a triangle mesh."""
+    areas = face_areas(vertices, faces)
+    face = rng.choice(len(faces), size=n, p=areas / areas.sum())
+    r1, r2 = np.sqrt(rng.random(n)), rng.random(n)
+    a, b, c = (vertices[faces[face, k]] for k in range(3))
+    return (1 - r1)[:, None] * a + (r1 * (1 - r2))[:, None] * b + (r1 * r2)[:, None] * c
+
+
+def view_centres(config: ScannerConfig) -> np.ndarray:
+    """(K, 3) pinhole positions, one per head and sweep height."""
+    az = np.radians(np.asarray(config.azimuths_deg))
+    ring = np.stack([np.sin(az), np.zeros_like(az), np.cos(az)], axis=1) * config.head_distance_m
+    return np.concatenate([ring + np.array([0.0, h, 0.0]) for h in config.sweep_heights_m])
+
+
+def _project(points: np.ndarray, centre: np.ndarray, pixel_rad: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Pixel (u, v) integer coordinates and depth of points in a level pinhole view looking at the axis."""
+    forward = -centre * np.array([1.0, 0.0, 1.0])
+    forward /= np.linalg.norm(forward)
+    up = np.array([0.0, 1.0, 0.0])
+    right = np.cross(forward, up)
+    d = points - centre
+    depth = d @ forward
+    safe = np.maximum(depth, 1e-6)
+    u = np.floor((d @ right) / safe / pixel_rad).astype(np.int64)
+    v = np.floor((d @ up) / safe / pixel_rad).astype(np.int64)
+    return u, v, depth
+
+
+def visibility(points: np.ndarray, normals: np.ndarray, occluder_samples: np.ndarray,
+               config: ScannerConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Which points (N, 3) with normals (N, 3) some view sees, and the best cosine of the viewing angle.
+
+    occluder_samples (S, 3): dense samples of the whole true surface, splatted into the depth
+    buffers. Returns seen (N,) bool and best_cos (N,) (0 where unseen).
+    """
+    cos_limit = np.cos(np.radians(config.grazing_deg))
+    best = np.zeros(len(points))
+    seen = np.zeros(len(points), dtype=bool)
+    for centre in view_centres(config):
+        su, sv, sdepth = _project(occluder_samples, centre, config.pixel_rad)
+        u0, v0 = su.min() - 1, sv.min() - 1
+        zbuf = np.full((su.max() - u0 + 2, sv.max() - v0 + 2), np.inf)
+        np.minimum.at(zbuf, (su - u0, sv - v0), sdepth)
+        # Random samples can miss a pixel: fill empty pixels from their neighbours' first hits.
+        zbuf = np.where(np.isinf(zbuf), minimum_filter(zbuf, size=3), zbuf)
+        to_eye = centre - points
+        dist = np.linalg.norm(to_eye, axis=1)
+        cos = np.einsum("ij,ij->i", normals, to_eye) / dist
+        pu, pv, pdepth = _project(points, centre, config.pixel_rad)
+        inside = (pu - u0 >= 0) & (pu - u0 < zbuf.shape[0]) & (pv - v0 >= 0) & (pv - v0 < zbuf.shape[1])
+        first = np.full(len(points), np.inf)
+        first[inside] = zbuf[pu[inside] - u0, pv[inside] - v0]
+        # A surface at angle θ spans pixel·depth·tanθ in depth across one pixel.
+        slope = config.pixel_rad * pdepth * np.sqrt(np.maximum(1 - cos**2, 0)) / np.maximum(cos, cos_limit)
+        visible = (cos > cos_limit) & (pdepth <= first + 0.003 + 1.5 * slope)
+        seen |= visible
+        best = np.where(visible, np.maximum(best, cos), best)
+    return seen, best
+
+
+def _drop_islands(faces: np.ndarray, n_vertices: int, min_faces: int) -> np.ndarray:
+    """Bool mask (F,) of faces in connected components with at least ``min_faces`` faces."""
+    if len(faces) == 0:
+        return np.zeros(0, dtype=bool)
+    rows = np.repeat(np.arange(len(faces)), 3)
+    incidence = sp.csr_matrix((np.ones(len(rows)), (rows, faces.ravel())), shape=(len(faces), n_vertices))
+    _, label = connected_components(incidence @ incidence.T, directed=False)
+    counts = np.bincount(label)
+    return counts[label] >= min_faces
+
+
+def scan_surface(vertices: np.ndarray, faces: np.ndarray, config: ScannerConfig,
+                 rng: np.random.Generator) -> Scan:
+    """Scan the true placed surface (vertices (N, 3) metres, triangles (F, 3)) once."""
+    area = face_areas(vertices, faces).sum()
+    occluders = np.concatenate([vertices, sample_surface(
+        vertices, faces, int(config.surface_samples_per_m2 * area), rng)])
+    sv, sf = remesh(vertices, faces, config.edge_m)
+    normals = vertex_normals(sv, sf)
+    seen, best_cos = visibility(sv, normals, occluders, config)
+
+    keep = seen.copy()
+    for _ in range(int(rng.integers(config.holes_per_scan[0], config.holes_per_scan[1] + 1))):
+        centre = sv[rng.choice(np.flatnonzero(keep))] if keep.any() else sv[0]
+        radius = rng.uniform(*config.hole_radius_m)
+        keep &= np.linalg.norm(sv - centre, axis=1) > radius
+
+    kept_faces = sf[keep[sf].all(axis=1)]
+    kept_faces = kept_faces[_drop_islands(kept_faces, len(sv), config.min_island_faces)]
+    used = np.unique(kept_faces)
+    remap = np.full(len(sv), -1, dtype=np.int64)
+    remap[used] = np.arange(len(used))
+    observed = float(face_areas(sv, kept_faces).sum() / face_areas(sv, sf).sum())
+
+    cos_limit = np.cos(np.radians(config.grazing_deg))
+    confidence = np.clip((best_cos[used] - cos_limit) / (1 - cos_limit), 0.0, 1.0)
+    noisy = sv[used] + rng.normal(0.0, config.noise_m, (len(used), 1)) * normals[used]
+    return Scan(noisy, remap[kept_faces], confidence, observed)
+
+
+def noisy_markers(true_positions: np.ndarray, config: ScannerConfig,
+                  rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """Measured markers from true ones (M, 3): (M, 3) noisy positions and a (M,) bool 'present'."""
+    present = rng.random(len(true_positions)) >= config.marker_missing
+    return true_positions + rng.normal(0.0, config.marker_noise_m, true_positions.shape), present
