@@ -1,0 +1,34 @@
+"""``scanfit bench``: run every existing stage on a sample world and score it against the truth."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import click
+
+from scanfit.artifacts import atomic_output
+from scanfit.bench import format_table, run_bench
+from scanfit.world.build import PRESETS
+
+
+def run(preset: str = "small", out: str | Path = "report.json", seed: int = 0,
+        world: str | Path | None = None, progress: bool = True) -> dict:
+    """Write the JSON report to ``out`` and return it."""
+    report = run_bench(preset, seed, Path(world) if world else None, progress)
+    with atomic_output(out) as tmp:
+        tmp.write_text(json.dumps(report, indent=2))
+    return report
+
+
+@click.command("bench")
+@click.option("--preset", default="small", show_default=True, help=f"sample world: {', '.join(PRESETS)}")
+@click.option("--seed", default=0, show_default=True, type=int)
+@click.option("--out", default="report.json", show_default=True, type=click.Path(dir_okay=False),
+              help="JSON report")
+@click.option("--world", type=click.Path(file_okay=False),
+              help="folder of the sample world to reuse or build (default: under the user cache)")
+def command(preset: str, seed: int, out: str, world: str | None) -> None:
+    """Score the pipeline on a simulated world with ground truth; print a table, write JSON."""
+    report = run(preset, out, seed, world)
+    click.echo(format_table(report))
+    click.echo(f"report written to {out}")
