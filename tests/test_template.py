@@ -1,0 +1,106 @@
+"""The template mesh built from HM08: size, symmetry, topology, quality, reproducibility."""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+
+from scanfit import mesh
+from scanfit.assets import default_assets
+from scanfit.template import Template, build_template, quality_report
+
+
+@pytest.fixture(scope="module")
+def assets():
+    return default_assets()
+
+
+@pytest.fixture(scope="module")
+def built(assets):
+    start = time.perf_counter()
+    template = build_template(assets)
+    return template, time.perf_counter() - start
+
+
+@pytest.fixture(scope="module")
+def template(built) -> Template:
+    return built[0]
+
+
+def test_size_and_types(template):
+    assert 6000 <= template.n_vertices <= 8000
+    assert abs(template.n_vertices - 7000) <= 10
+    assert template.vertices.dtype == np.float64 and template.vertices.shape == (template.n_vertices, 3)
+    for arr in (template.faces, template.mirror, template.source_vertex):
+        assert arr.dtype == np.int64
+    assert template.faces.shape[1] == 3 and template.faces.min() == 0
+    assert template.faces.max() == template.n_vertices - 1
+
+
+def test_build_is_fast(built):
+    assert built[1] < 30.0
+
+
+def test_vertices_are_hm08_vertices(template, assets):
+    np.testing.assert_array_equal(template.vertices, assets.vertices[template.source_vertex])
+    assert len(np.unique(template.source_vertex)) == template.n_vertices
+    assert np.isin(template.source_vertex, assets.body_vertices).all()
+
+
+def test_mirror_is_an_involution_matching_positions(template, assets):
+    m = template.mirror
+    np.testing.assert_array_equal(m[m], np.arange(template.n_vertices))
+    assert np.abs(template.vertices[m] * [-1, 1, 1] - template.vertices).max() < 1e-3
+    np.testing.assert_array_equal(template.source_vertex[m], assets.mirror[template.source_vertex])
+    fixed = m == np.arange(template.n_vertices)
+    assert (template.vertices[fixed, 0] == 0).all()
+    assert (template.vertices[~fixed, 0] != 0).all()
+
+
+def test_faces_map_onto_faces(template):
+    fm = template.face_mirror
+    assert (fm >= 0).all()
+    np.testing.assert_array_equal(fm[fm], np.arange(len(template.faces)))
+    mirrored = template.mirror[template.faces][:, ::-1]
+    np.testing.assert_array_equal(np.sort(mirrored, 1), np.sort(template.faces[fm], 1))
+
+
+def test_one_closed_manifold_outward(template):
+    f = template.faces
+    assert mesh.connected_components(f, template.n_vertices)[0] == 1
+    assert mesh.is_manifold(f)
+    assert len(mesh.boundary_edges(f)) == 0  # HM08's body group has no openings
+    tm = template.trimesh
+    assert tm.is_watertight and tm.is_winding_consistent
+    assert tm.euler_number == 2
+    assert 0.05 < tm.volume < 0.06  # m^3, outward normals
+
+
+def test_triangle_quality(template):
+    q = quality_report(template)
+    assert q["min_angle_deg"] > 5.0
+    assert q["p1_min_angle_deg"] > 10.0
+    assert q["max_aspect"] < 15.0
+
+
+def test_hash_is_stable_and_sensitive(template, assets):
+    again = build_template(assets)
+    assert again.hash == template.hash
+    np.testing.assert_array_equal(again.faces, template.faces)
+    assert len(template.hash) == 64
+    moved = template.vertices.copy()
+    moved[0, 0] += 1e-6
+    other = Template(moved, template.faces.copy(), template.mirror.copy(), template.source_vertex.copy())
+    assert other.hash != template.hash
+
+
+def test_derived_properties(template):
+    assert template.adjacency.shape == (template.n_vertices,) * 2
+    np.testing.assert_allclose(template.umbrella @ np.ones(template.n_vertices), 0, atol=1e-12)
+    n = template.vertex_normals
+    np.testing.assert_allclose(np.linalg.norm(n, axis=1), 1.0)
+    # Normals are mirror images too.
+    np.testing.assert_allclose(n[template.mirror] * [-1, 1, 1], n, atol=1e-9)
+    with pytest.raises(ValueError):
+        template.vertices[0, 0] = 1.0
