@@ -162,13 +162,13 @@ def _decimated_half(assets: MakeHumanAssets, target_vertices: int) -> tuple[np.n
     if len(rim) != 1 or not np.all(v[used[rim[0]], 0] == 0):
         raise ScanfitError("HM08 body: its right half is not a disc bounded by the mid-plane")
     n_rim = len(rim[0])
-    # Full mesh V = 2 H - rim; a disc with H vertices and a rim of n_rim has 2 H - n_rim - 1 faces
-    # (Euler characteristic 1).
+    # The full mesh has V = 2 H - n_rim vertices; a triangulated disc with H vertices, n_rim of
+    # them on its rim, has 2 H - n_rim - 2 faces (Euler characteristic 1).
     h = (target_vertices + n_rim + 1) // 2
     ms = pymeshlab.MeshSet()
     ms.add_mesh(pymeshlab.Mesh(v[used], local[half]))
     ms.meshing_decimation_quadric_edge_collapse(
-        targetfacenum=2 * h - n_rim - 1, qualitythr=0.6, preserveboundary=True,
+        targetfacenum=2 * h - n_rim - 2, qualitythr=0.6, preserveboundary=True,
         preservenormal=True, preservetopology=True, optimalplacement=False,
         planarquadric=True, planarweight=0.01, autoclean=True)
     out = ms.current_mesh()
