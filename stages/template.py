@@ -12,15 +12,11 @@ from scanfit.artifacts import TemplateBundle, load_template, template_datasets, 
 
 def build_bundle(assets: mh.MakeHumanAssets, target_vertices: int = 7000) -> TemplateBundle:
     """The template mesh M with its markers, dress skeleton and regions, from HM08."""
-    from dataclasses import replace
-
-    from scanfit.landmarks import place_landmarks
     from scanfit.regions import deformation_regions, influence_regions
     from scanfit.skeleton import Skeleton
     from scanfit.template import build_template
 
     template = build_template(assets, target_vertices=target_vertices)
-    template = replace(template, markers=place_landmarks(template, assets))
     skeleton = Skeleton.from_assets(assets)
     influence, influence_names = influence_regions(template.vertices, template.faces,
                                                    template.source_vertex, skeleton, assets)
