@@ -44,7 +44,7 @@ _DETAIL_BONES = ("thumb", "index", "middle", "ring", "pinky", "ball")
 
 TRUTH_SCAN_DATASETS = {
     "correspondence": "(V, 3) float64 m: true position of every template vertex on this scan's body, world, no noise",
-    "observed": "(V,) bool: a kept scan vertex lies within 1.5 scan edges of the true position",
+    "observed": "(V,) bool: a kept scan vertex lies within 0.75 scan edges of the true position",
     "hm08_body": "(13380, 3) float32 m: the whole true posed HM08 body, world",
     "template_source_vertex": "(V,) int64: HM08 index of each template vertex",
     "joints/names": "(C,) str: MakeHuman joint-cube names at the rig's bone ends (no fingers / toes)",
@@ -209,9 +209,10 @@ def _scan_one(ctx: WorldContext, root: Path, subject_id: str, subject: ident.Ide
     _write_markers(root / markers_rel, names, measured, present)
 
     correspondence = body[ctx.template.source_vertex]
-    # A template vertex is observed when the kept scan has a vertex within ~one scan edge.
+    # A template vertex is observed when a kept scan vertex is closer than one scan edge, i.e. the
+    # scan covers it rather than passing by at a hole's rim.
     gap = cKDTree(scan.vertices).query(correspondence)[0]
-    observed = gap < 1.5 * ctx.scanner.edge_m
+    observed = gap < 0.75 * ctx.scanner.edge_m
     posed_frames = np.einsum("ij,bjk->bik", placement, forward_kinematics(rig, pose.local_matrices(rig)))
     joints = joint_centres(rig, posed_frames)
     rotvec = np.zeros((len(rig.names), 3))

@@ -13,7 +13,7 @@ that fitting the model to the simulated scans is not an inverse crime):
    * biceps / upper-arm bulge: ``arms/{l,r}-upperarm-muscle-incr``, θ = elbow flexion,
      a = smoothstep(θ / 100°), g = 0.2 + BULGE_GAIN · muscle², so a muscular subject's arm
      bulges several times more than a thin one's (the correlation the paper models);
-     with half that gain ``arms/{l,r}-lowerarm-muscle-incr`` (the forearm muscles bunching);
+     with 0.8 of that gain ``arms/{l,r}-lowerarm-muscle-incr`` (the forearm muscles bunching);
    * calf compression at the knee: ``legs/{l,r}-lowerleg-muscle-incr``, θ = knee flexion,
      a = smoothstep(θ / 120°), g = 0.6 + muscle;
    * seated hip correction: ``buttocks/buttocks-volume-decr`` (the buttocks flatten on the
@@ -123,7 +123,7 @@ def pose_dependent_offsets(assets: MakeHumanAssets, identity: Identity,
     for s in ("l", "r"):
         elbow = float(smoothstep(angles[f"elbow_{s}"] / np.radians(100)))
         weights[f"arms/{s}-upperarm-muscle-incr"] = elbow * bulge
-        weights[f"arms/{s}-lowerarm-muscle-incr"] = 0.5 * elbow * bulge
+        weights[f"arms/{s}-lowerarm-muscle-incr"] = 0.8 * elbow * bulge
         weights[f"legs/{s}-lowerleg-muscle-incr"] = float(smoothstep(angles[f"knee_{s}"] / np.radians(120))) * (0.6 + m)
         weights[f"arms/{s}-upperarm-shoulder-muscle-incr"] = (
             float(smoothstep(angles[f"arm_raise_{s}"] / np.radians(100))) * (0.3 + m))

@@ -1,0 +1,53 @@
+"""``scanfit sample build`` and ``scanfit bench``: bad arguments fail early with one clear line."""
+from __future__ import annotations
+
+from click.testing import CliRunner
+
+from stages.cli import main
+
+
+def _run(*args: str):
+    return CliRunner().invoke(main, list(args))
+
+
+def test_existing_non_empty_folder_needs_force(tmp_path):
+    (tmp_path / "keep.txt").write_text("precious")
+    result = _run("sample", "build", str(tmp_path), "--preset", "small")
+    assert result.exit_code == 2
+    assert "not empty" in result.output and "--force" in result.output
+    assert (tmp_path / "keep.txt").read_text() == "precious"
+
+
+def test_folder_that_is_a_file_is_refused(tmp_path):
+    target = tmp_path / "file"
+    target.write_text("x")
+    result = _run("sample", "build", str(target))
+    assert result.exit_code == 2 and "is a file" in result.output
+
+
+def test_unknown_preset_lists_the_known_ones(tmp_path):
+    result = _run("sample", "build", str(tmp_path / "w"), "--preset", "huge")
+    assert result.exit_code == 2
+    assert "unknown preset 'huge'" in result.output and "small" in result.output and "paper" in result.output
+    assert not (tmp_path / "w").exists()
+
+
+def test_negative_seed_is_refused(tmp_path):
+    result = _run("sample", "build", str(tmp_path / "w"), "--seed", "-1")
+    assert result.exit_code == 2 and "--seed" in result.output
+
+
+def test_bench_unknown_preset(tmp_path):
+    result = _run("bench", "--preset", "huge", "--out", str(tmp_path / "r.json"))
+    assert result.exit_code == 2 and "unknown preset" in result.output
+    assert not (tmp_path / "r.json").exists()
+
+
+def test_force_empties_the_folder(tmp_path):
+    from scanfit.world.build import prepare_directory
+
+    (tmp_path / "old").mkdir()
+    (tmp_path / "old" / "a.ply").write_text("x")
+    (tmp_path / "b.txt").write_text("y")
+    prepare_directory(tmp_path, force=True)
+    assert list(tmp_path.iterdir()) == []
