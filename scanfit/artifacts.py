@@ -64,6 +64,18 @@ SCHEMAS: dict[str, Schema] = {
             "The canonical template mesh M and everything derived from it once: markers, "
             "the skeleton's dress-pose joint centres, influence and deformation regions.",
         ),
+        Schema(
+            "weights",
+            1,
+            {
+                "weights/data": "(N,) float64: non-zero enveloping weights s_ij, CSR values",
+                "weights/indices": "(N,) int64: joint (column) of each value",
+                "weights/indptr": "(V + 1,) int64: CSR row pointers, one row per template vertex",
+                "weights/joint_names": "(J,) str: skinning frames (columns), the template's influence_names",
+            },
+            "Enveloping weights s (V, J) of eq. 1, zero outside the influence regions, rows "
+            "summing to one (paper §4.1.2).",
+        ),
     )
 }
 
@@ -282,6 +294,32 @@ def template_datasets(bundle: TemplateBundle) -> dict[str, np.ndarray]:
         "regions/deformation_names": list(bundle.deformation_names),
         "regions/deformation": bundle.deformation,
     }
+
+
+def weights_datasets(weights, joint_names) -> dict[str, np.ndarray]:
+    """The datasets of a weights artifact for a (V, J) sparse matrix and its J joint names."""
+    import scipy.sparse as sp
+
+    w = sp.csr_matrix(weights)
+    return {"weights/data": w.data.astype(np.float64), "weights/indices": w.indices.astype(np.int64),
+            "weights/indptr": w.indptr.astype(np.int64), "weights/joint_names": list(joint_names)}
+
+
+def load_weights(path: str | os.PathLike, bundle: TemplateBundle):
+    """Read a weights artifact made for ``bundle``'s template: (V, J) CSR float64 in the
+    order of ``bundle.influence_names``; refuses another template or joint set."""
+    import scipy.sparse as sp
+
+    art = read_artifact(path, "weights", template_hash=bundle.hash)
+    names = tuple(art["weights/joint_names"])
+    if names != bundle.influence_names:
+        raise ScanfitError(f"{art.path}: weights are for joints {', '.join(names[:3])}..., "
+                           f"not the template's {len(bundle.influence_names)} skinning frames")
+    shape = (bundle.template.n_vertices, len(names))
+    try:
+        return sp.csr_matrix((art["weights/data"], art["weights/indices"], art["weights/indptr"]), shape=shape)
+    except ValueError as exc:
+        raise ScanfitError(f"{art.path}: damaged weights: {exc}") from None
 
 
 def load_template(path: str | os.PathLike) -> TemplateBundle:
