@@ -32,9 +32,9 @@ def main() -> None:
 
 def _register() -> None:
     # Each stage module exposes one click command (or group) named ``command``.
-    from stages import assets, bench, check, sample, template
+    from stages import assets, bench, check, sample, skin_init, template
 
-    for module in (assets, bench, check, sample, template):
+    for module in (assets, bench, check, sample, skin_init, template):
         main.add_command(module.command)
 
 
