@@ -105,3 +105,13 @@ def test_lacking_dataset_on_read(toy_schema, tmp_path: Path):
         del h5["names"]
     with pytest.raises(ScanfitError, match="lacks datasets names"):
         read_artifact(path, "toy")
+
+
+def test_schemas_command_lists_the_template_schema():
+    from click.testing import CliRunner
+
+    from stages.cli import main
+
+    result = CliRunner().invoke(main, ["schemas"])
+    assert result.exit_code == 0
+    assert "template (version 1)" in result.output and "mesh/vertices" in result.output
