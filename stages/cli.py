@@ -31,11 +31,19 @@ def main() -> None:
 
 
 def _register() -> None:
-    # Each stage module exposes one click command (or group) named ``command``.
-    from stages import assets, bench, check, sample, skin_init, template
+    # Every module of the stages package that defines a click ``command`` is a subcommand, so a
+    # new stage needs no edit here.
+    import importlib
+    import pkgutil
 
-    for module in (assets, bench, check, sample, skin_init, template):
-        main.add_command(module.command)
+    import stages
+
+    for info in sorted(pkgutil.iter_modules(stages.__path__), key=lambda m: m.name):
+        if info.name in {"cli"} or info.name.startswith("_"):
+            continue
+        module = importlib.import_module(f"stages.{info.name}")
+        if isinstance(getattr(module, "command", None), click.Command):
+            main.add_command(module.command)
 
 
 _register()
