@@ -111,7 +111,9 @@ def initial_weights(umbrella: sp.csr_matrix, regions: np.ndarray, nonnegative: b
     the entry of its first region joint is eliminated as 1 minus the others, so sum-to-one
     holds to rounding; a vertex in one region only is thus fixed at weight 1. What remains is
     an unconstrained least-squares problem in the other entries, solved through its normal
-    equations (P^T H P) x = -P^T H c with one sparse LU.
+    equations (P^T H P) x = -P^T H c with one sparse LU. Those have a condition number of
+    about 1e10 (U² is fourth order, squared), so the minimiser is good to ~1e-7; the
+    constraints, being built in, are exact whatever the solve's error.
 
     Well-posedness: H P is injective, so the system is positive definite and the minimiser
     unique. A change δ_j of one joint's weights that the energy does not see has U² δ_j = 0 on
