@@ -4,6 +4,7 @@ Layout of a built world (paths relative to its folder)::
 
     project.yaml                         the scanfit project config (read by scanfit.inputs)
     README.md                            what this is and how it was made
+    .gitignore                           keeps the generated data below out of git
     s00/s00_standing.ply                 scan: PLY with a per-vertex float `confidence`
     s00/s00_standing.markers.csv         markers: name,x,y,z in metres; missing ones absent
     truth/world.h5                       preset, seed, scanner parameters, per-scan summary
@@ -327,6 +328,10 @@ def build_world(folder: str | Path, preset: Preset | str = "small", seed: int = 
     with atomic_output(root / "project.yaml") as tmp:
         tmp.write_text(yaml.safe_dump(config, sort_keys=False))
     layout = ", ".join(f"{n} poses" for n in preset.many_pose) + f", {preset.two_pose} × 2 poses"
+    # Generated data stays out of version control wherever a world is built (e.g. sample_project/).
+    with atomic_output(root / ".gitignore") as tmp:
+        tmp.write_text("# written by scanfit sample build: only project.yaml and README.md are sources\n"
+                       + "".join(f"/{s['id']}/\n" for s in subjects) + "/truth/\n")
     with atomic_output(root / "README.md") as tmp:
         tmp.write_text(_README.format(name=name, folder=root.name, preset=preset.name, seed=seed,
                                       version=__version__, n_subjects=len(subjects),
