@@ -277,7 +277,8 @@ def _build_subject(ctx: WorldContext, root: Path, index: int, n_poses: int,
 
 _README = """# {name}: a simulated scanfit project
 
-Built by `scanfit sample build {folder} --preset {preset} --seed {seed}` (scanfit {version}).
+Built by `scanfit sample build {folder} --preset {preset} --seed {seed}` (scanfit {version});
+the same command with `--force` regenerates it identically.
 {n_subjects} subjects, {n_scans} scans: {layout}.
 
 - `project.yaml` is the scanfit project config; each subject folder holds its scans
