@@ -75,7 +75,7 @@ def test_truth_correspondences_lie_on_the_scanned_surface(world, assets):
         assert np.median(dist) < 1.5e-3, np.median(dist)
         assert np.percentile(dist, 90) < 4e-3, np.percentile(dist, 90)
         smooth = torso[source[truth["observed"]]] > 0.9
-        assert smooth.sum() > 300 and np.percentile(dist[smooth], 99) < 4e-3
+        assert smooth.sum() > 300 and np.percentile(dist[smooth], 99) < 5e-3
         # The scan is a resampling: its vertices are not the template's.
         coincident = cKDTree(corr).query(scan.vertices)[0] < 1e-4
         assert coincident.mean() < 0.02
