@@ -115,3 +115,15 @@ def test_schemas_command_lists_the_template_schema():
     result = CliRunner().invoke(main, ["schemas"])
     assert result.exit_code == 0
     assert "template (version 1)" in result.output and "mesh/vertices" in result.output
+
+
+def test_atomic_output_gets_ordinary_permissions(tmp_path: Path):
+    import os
+
+    umask = os.umask(0o022)
+    try:
+        with atomic_output(tmp_path / "a.txt") as tmp:
+            tmp.write_text("x")
+    finally:
+        os.umask(umask)
+    assert (tmp_path / "a.txt").stat().st_mode & 0o777 == 0o644
