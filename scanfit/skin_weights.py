@@ -63,7 +63,8 @@ def skinning_weights(vertices: np.ndarray, umbrella: sp.csr_matrix, regions: np.
     renormalised over the chain (a vertex whose hats all fall outside its chain regions goes to
     the allowed frame of nearest fraction). Sums, zeros outside regions and symmetry carry over.
     """
-    centres = joint_centres(forward_kinematics(skeleton, skeleton.zero_pose()[None], skeleton.rest_bones()))[0]
+    rest = forward_kinematics(skeleton, skeleton.zero_pose()[None], skeleton.rest_bones())
+    centres = joint_centres(rest)[0]
     chain_list = _chains(skeleton, chains)
     # Column map: every chain collapses onto its first frame's column.
     merged_of = np.arange(skeleton.n_joints)
@@ -84,7 +85,8 @@ def skinning_weights(vertices: np.ndarray, umbrella: sp.csr_matrix, regions: np.
         nearest = np.where(allowed, distance, np.inf).argmin(axis=1)
         orphan = share.sum(axis=1) == 0
         share[orphan, nearest[orphan]] = 1.0
-        dense[:, frames] = merged[:, [np.searchsorted(kept, frames[0])]] * share / share.sum(axis=1, keepdims=True)
+        # The chain's merged weight sits in its first frame's column until shared out.
+        dense[:, frames] = dense[:, [frames[0]]] * share / share.sum(axis=1, keepdims=True)
     return sp.csr_matrix(dense * regions)
 
 

@@ -41,6 +41,6 @@ def run(template_path: str | Path, out: str | Path) -> dict[str, float]:
 def command(template_path: str, out: str) -> None:
     """Initial skinning weights: minimise the squared umbrella prior (eq. 10) within the regions."""
     f = run(template_path, out)
-    click.echo(f"weights -> {out} ({f['seconds']:.1f} s): outside regions {f['max_outside_region']:.1e}, "
-               f"sum error {f['max_sum_error']:.1e}, range [{f['min_weight']:.3g}, {f['max_weight']:.3g}], "
+    click.echo(f"weights -> {out} ({f['seconds']:.1f} s): "
+               f"outside regions {f['max_outside_region']:.1e}, sum error {f['max_sum_error']:.1e}, range [{f['min_weight']:.3g}, {f['max_weight']:.3g}], "
                f"asymmetry {f['max_asymmetry']:.1e}, U² energy {f['energy_regions']:.3g} -> {f['energy']:.3g}")

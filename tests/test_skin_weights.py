@@ -1,6 +1,8 @@
 """Initial enveloping weights (§4.1.2): constraints, smoothness, symmetry, twist chains (§2.2)."""
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 import pytest
 
@@ -86,14 +88,15 @@ def test_template_weights_keep_the_constraints(solved):
 def test_template_weights_are_smoother_than_the_normalised_regions(solved):
     bundle, weights = solved
     u = bundle.template.umbrella
-    assert sw.umbrella_energy(u, weights) < 0.1 * sw.umbrella_energy(u, sw.normalised_regions(bundle.influence))
+    before = sw.umbrella_energy(u, sw.normalised_regions(bundle.influence))
+    assert sw.umbrella_energy(u, weights) < 0.1 * before
 
 
 def test_twist_grows_along_the_upper_arm_and_forearm(solved):
     bundle, weights = solved
     s, w = bundle.skeleton, weights.toarray()
     centres = joint_centres(forward_kinematics(s, s.zero_pose()[None], s.rest_bones()))[0]
-    for (frames, start, end, _), side in zip(sw.TWIST_CHAINS.values(), ("_l", "_r")):
+    for (frames, start, end, _), side in itertools.product(sw.TWIST_CHAINS.values(), ("_l", "_r")):
         cols = [s.index(f + side) for f in frames]
         a, b = centres[s.index(start + side)], centres[s.index(end + side)]
         t = (bundle.template.vertices - a) @ (b - a) / ((b - a) @ (b - a))
@@ -105,3 +108,20 @@ def test_twist_grows_along_the_upper_arm_and_forearm(solved):
         assert near < 0.2 < middle < 0.8 < far, (frames, near, middle, far)
         # Every frame of the chain carries real weight somewhere.
         assert w[:, cols].max(axis=0).min() > 0.5
+
+
+def test_bench_pose_fit_recovers_a_pose_lbs_made(solved):
+    from scanfit.bench_skin_init import fit_pose
+    from scanfit.skinning import lbs
+
+    bundle, weights = solved
+    s, dress = bundle.skeleton, bundle.template.vertices
+    rng = np.random.default_rng(3)
+    q = s.zero_pose() + rng.normal(0, 0.15, s.n_pose_dofs)
+    q[:3] = [0.3, -0.1, 0.2]
+    frames = forward_kinematics(s, np.stack([q, s.zero_pose()]), s.rest_bones())
+    target = lbs(dress, weights, frames[:1], frames[1])[0]
+    sub = np.arange(0, len(dress), 7)
+    fitted = fit_pose(s, s.rest_bones(), dress[sub], weights[sub], target[sub])
+    frames = forward_kinematics(s, np.stack([fitted, s.zero_pose()]), s.rest_bones())
+    assert np.abs(lbs(dress, weights, frames[:1], frames[1])[0] - target).max() < 1e-6
