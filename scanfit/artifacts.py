@@ -45,7 +45,7 @@ SCHEMAS: dict[str, Schema] = {
     for s in (
         Schema(
             "template",
-            1,
+            2,
             {
                 "mesh/vertices": "(V, 3) float64, metres: dress-pose template vertices",
                 "mesh/faces": "(F, 3) int64: triangles",
@@ -60,9 +60,42 @@ SCHEMAS: dict[str, Schema] = {
                 "regions/influence": "(V, R) bool: joint-influence regions (paper Fig. 2a)",
                 "regions/deformation_names": "(D,) str: joints that carry pose correctives",
                 "regions/deformation": "(V, D) bool: pose-deformation regions (paper Fig. 2c)",
+                "ik/marker_joint": "(M,) str: skeleton joint each marker rides on in marker IK",
+                "ik/regressor_joints": "(C,) str: MakeHuman joint cubes predicted for the eq. 9 prior",
+                "ik/regressor_weights": "(C, M) float64: joint centre = weights @ marker positions (rows sum to 1)",
+                "ik/regressor_rms": "(C,) float64, metres: cross-validated 3-D error of each prediction",
+                "ik/regressor_noise": "() float64, metres: landmark noise the regressor is regularised for",
+                "ik/train_landmarks": "(N, M, 3) float64, metres: markers of the MakeHuman training bodies",
+                "ik/train_centres": "(N, C, 3) float64, metres: their joint-cube centres",
             },
             "The canonical template mesh M and everything derived from it once: markers, "
-            "the skeleton's dress-pose joint centres, influence and deformation regions.",
+            "the skeleton's dress-pose joint centres, influence and deformation regions, "
+            "the markers' joints and the joint-centre regressor of marker IK.",
+        ),
+        Schema(
+            "skeletons",
+            1,
+            {
+                "joint_names": "(J,) str: skeleton joints", "pose_dof_names": "(Q,) str",
+                "bone_dof_names": "(B,) str", "marker_names": "(M,) str: the template's markers",
+                "marker_joint": "(M,) int64: joint each marker rides on",
+                "subjects/ids": "(S,) str",
+                "subjects/bones": "(S, B) float64, metres / radians: bone DOFs b",
+                "subjects/marker_offsets": "(S, M, 3) float64, metres: markers in their joint's frame",
+                "subjects/prior_joints": "(S, C) bool: regressed joint centres used by eq. 9",
+                "subjects/cost": "(S,) float64: final energy (negative log-posterior)",
+                "subjects/iterations": "(S,) int64: Levenberg-Marquardt iterations",
+                "subjects/converged": "(S,) bool: the last solve met its tolerance",
+                "scans/ids": "(N,) str", "scans/subject": "(N,) int64: row in subjects/",
+                "scans/standard": "(N,) bool: the subject's standard standing scan",
+                "scans/poses": "(N, Q) float64: pose DOFs q",
+                "scans/joint_centres": "(N, J, 3) float64, metres: M_{q,b,j} origins",
+                "scans/marker_residuals": "(N, M, 3) float64, metres: fitted minus measured, NaN if absent",
+                "scans/marker_status": "(N, M) int8: 0 absent, 1 used, 2 rejected as mislabelled",
+                "scans/marker_rms": "(N,) float64, metres: RMS residual of the used markers",
+            },
+            "Marker IK (paper §4.1.1): bones per subject, pose per scan, marker offsets and "
+            "residuals; scans refused for too few markers are listed in the 'skipped' attribute.",
         ),
         Schema(
             "weights",
@@ -261,7 +294,8 @@ class TemplateBundle:
 
     template: :class:`scanfit.template.Template` with its markers; skeleton: the dress-pose
     :class:`scanfit.skeleton.Skeleton`; influence (V, R) bool with names (R,);
-    deformation (V, D) bool with names (D,).
+    deformation (V, D) bool with names (D,); markers: the marker IK attachment and joint-centre
+    regressor (:class:`scanfit.ik.MarkerModel`).
     """
 
     path: Path | None
@@ -271,6 +305,7 @@ class TemplateBundle:
     influence_names: tuple[str, ...]
     deformation: np.ndarray
     deformation_names: tuple[str, ...]
+    markers: object
 
     @property
     def hash(self) -> str:
@@ -297,6 +332,7 @@ def template_datasets(bundle: TemplateBundle) -> dict[str, np.ndarray]:
         "regions/influence": bundle.influence,
         "regions/deformation_names": list(bundle.deformation_names),
         "regions/deformation": bundle.deformation,
+        **bundle.markers.datasets(skeleton),
     }
 
 
@@ -328,6 +364,7 @@ def load_weights(path: str | os.PathLike, bundle: TemplateBundle):
 
 def load_template(path: str | os.PathLike) -> TemplateBundle:
     """Read a template artifact back into library objects; the hash is checked against the mesh."""
+    from .ik import MarkerModel
     from .landmarks import Markers
     from .skeleton import Skeleton
     from .template import Template
@@ -342,12 +379,14 @@ def load_template(path: str | os.PathLike) -> TemplateBundle:
     if template.hash != art.template_hash:
         raise ScanfitError(f"{art.path}: template mesh does not match its recorded hash (file altered?)")
     centres = dict(zip(art["skeleton/joint_centre_names"], art["skeleton/joint_centres"]))
+    skeleton = Skeleton.from_joint_centres(centres)
     return TemplateBundle(
         path=art.path,
         template=template,
-        skeleton=Skeleton.from_joint_centres(centres),
+        skeleton=skeleton,
         influence=art["regions/influence"].astype(bool),
         influence_names=tuple(art["regions/influence_names"]),
         deformation=art["regions/deformation"].astype(bool),
         deformation_names=tuple(art["regions/deformation_names"]),
+        markers=MarkerModel.from_datasets(art.datasets, skeleton),
     )

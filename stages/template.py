@@ -12,6 +12,7 @@ from scanfit.artifacts import TemplateBundle, load_template, template_datasets, 
 
 def build_bundle(assets: mh.MakeHumanAssets, target_vertices: int = 7000) -> TemplateBundle:
     """The template mesh M with its markers, dress skeleton and regions, from HM08."""
+    from scanfit.ik import build_marker_model
     from scanfit.regions import deformation_regions, influence_regions
     from scanfit.skeleton import Skeleton
     from scanfit.template import build_template
@@ -22,7 +23,8 @@ def build_bundle(assets: mh.MakeHumanAssets, target_vertices: int = 7000) -> Tem
                                                    template.source_vertex, skeleton, assets)
     deformation, deformation_names = deformation_regions(influence, skeleton)
     return TemplateBundle(None, template, skeleton, influence, tuple(influence_names),
-                          deformation, tuple(deformation_names))
+                          deformation, tuple(deformation_names),
+                          build_marker_model(assets, template, skeleton))
 
 
 def run(out: str | Path, target_vertices: int = 7000, source: str | None = None) -> TemplateBundle:

@@ -1,0 +1,115 @@
+"""Bench figures of ``scanfit ik``: joint centres, bone lengths and marker fit against the truth.
+
+``ik.joint_rms_mm`` is the RMS 3-D distance, over every scan and every joint centre of the
+skeleton (one per MakeHuman joint cube), between the fitted M_{q,b,j} origin and the
+simulator's true joint centre; ``_many_pose`` and ``_two_pose`` split it by subjects with
+more than two or exactly two scans, and ``_no_prior`` is the two-pose figure of a fit without
+the eq. 9 prior (what the prior buys). ``ik.bone_length_rms_mm`` compares, per subject, the
+distance of each joint centre to its parent's at the fitted bones with the same distance
+between the true rest joint centres. Reads ``truth/`` and is for benchmarking only.
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from .artifacts import load_template, read_artifact
+from .skeleton import Skeleton, forward_kinematics, joint_centres
+
+
+def _truth_joints(path: Path, group: str) -> dict[str, np.ndarray]:
+    import h5py
+
+    with h5py.File(path, "r") as h5:
+        names = [n.decode() if isinstance(n, bytes) else str(n) for n in h5[f"{group}/names"][()]]
+        return dict(zip(names, h5[f"{group}/positions"][()]))
+
+
+def _segments(skeleton: Skeleton) -> list[tuple[int, int]]:
+    """(joint, parent joint) pairs of distinct joint centres: one per bone of the skeleton."""
+    first = {}
+    for j, cube in enumerate(skeleton.cube_names):
+        first.setdefault(cube, j)
+    out = []
+    for j, p in enumerate(skeleton.parents):
+        if p >= 0 and first[skeleton.cube_names[j]] == j:
+            out.append((j, first[skeleton.cube_names[p]]))
+    return out
+
+
+def _joint_errors(skeletons, world_dir: Path, skeleton: Skeleton) -> dict[str, np.ndarray]:
+    """Scan id -> (C,) 3-D joint-centre errors (metres) over the distinct joint centres."""
+    cubes = list(dict.fromkeys(skeleton.cube_names))
+    rows = [skeleton.cube_names.index(c) for c in cubes]
+    out = {}
+    for scan_id, centres in zip(skeletons["scans/ids"], skeletons["scans/joint_centres"]):
+        truth = _truth_joints(world_dir / "truth" / "scans" / f"{scan_id}.h5", "joints")
+        out[str(scan_id)] = np.linalg.norm(centres[rows] - np.array([truth[c] for c in cubes]), axis=1)
+    return out
+
+
+def _rms_mm(errors: list[np.ndarray]) -> float:
+    return float(np.sqrt(np.mean(np.concatenate(errors) ** 2)) * 1000) if errors else float("nan")
+
+
+def bench_figures(template_path: str | Path, skeletons_path: str | Path, world_dir: str | Path,
+                  no_prior_path: str | Path | None = None) -> dict[str, float]:
+    """The ``ik`` figures (see the module) of a skeletons artifact made on the world in
+    ``world_dir``; ``no_prior_path``: a ``--no-prior`` fit of (at least) its two-pose subjects."""
+    world_dir = Path(world_dir)
+    bundle = load_template(template_path)
+    skeleton = bundle.skeleton
+    art = read_artifact(skeletons_path, "skeletons", template_hash=bundle.hash)
+    subject_of = {str(s): str(art["subjects/ids"][k]) for s, k in zip(art["scans/ids"], art["scans/subject"])}
+    n_scans = {sid: list(subject_of.values()).count(sid) for sid in art["subjects/ids"]}
+    errors = _joint_errors(art, world_dir, skeleton)
+
+    def split(errs: dict[str, np.ndarray], two: bool) -> list[np.ndarray]:
+        return [e for s, e in errs.items() if (n_scans[subject_of[s]] == 2) == two]
+
+    figures = {"joint_rms_mm": _rms_mm(list(errors.values())),
+               "joint_rms_mm_many_pose": _rms_mm(split(errors, False)),
+               "joint_rms_mm_two_pose": _rms_mm(split(errors, True))}
+    if no_prior_path is not None:
+        no_prior = read_artifact(no_prior_path, "skeletons", template_hash=bundle.hash)
+        loose = _joint_errors(no_prior, world_dir, skeleton)
+        figures["joint_rms_mm_no_prior"] = _rms_mm([e for s, e in loose.items() if n_scans.get(subject_of.get(s)) == 2])
+
+    segments = _segments(skeleton)
+    lengths = []
+    for sid, bones in zip(art["subjects/ids"], art["subjects/bones"]):
+        rest = joint_centres(forward_kinematics(skeleton, skeleton.zero_pose()[None], bones))[0]
+        truth = _truth_joints(world_dir / "truth" / "subjects" / f"{sid}.h5", "rest_joints")
+        for j, p in segments:
+            true = np.linalg.norm(truth[skeleton.cube_names[j]] - truth[skeleton.cube_names[p]])
+            lengths.append(np.linalg.norm(rest[j] - rest[p]) - true)
+    used = art["scans/marker_status"] == 1
+    residuals = np.linalg.norm(art["scans/marker_residuals"], axis=2)[used]
+    return figures | {"bone_length_rms_mm": _rms_mm([np.asarray(lengths)]),
+                      "marker_rms_mm": _rms_mm([residuals]),
+                      "seconds": float(art.attributes.get("seconds", float("nan"))),
+                      "n_skipped_scans": len(json.loads(art.attributes.get("skipped", "[]")))}
+
+
+def ik_section(world) -> dict[str, float]:
+    """Bench section: fit the world's project with and (two-pose subjects) without the prior
+    under ``world.folder/work/bench``, reusing the template there when it is current."""
+    from stages import ik, template
+
+    from .errors import ScanfitError
+    from .ik import IkSettings
+    from .inputs import read_project
+
+    folder = Path(world.folder) / "work" / "bench"
+    template_path = folder / "template.h5"
+    try:
+        load_template(template_path)
+    except ScanfitError:
+        template.run(template_path)
+    with_prior, without = folder / "skeletons.h5", folder / "skeletons_no_prior.h5"
+    ik.run(world.project, template_path, with_prior, progress=False)
+    two_pose = tuple(s.id for s in read_project(world.project).subjects if len(s.scans) == 2)
+    ik.run(world.project, template_path, without, IkSettings(use_prior=False), two_pose, progress=False)
+    return bench_figures(template_path, with_prior, world.folder, without)

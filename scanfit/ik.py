@@ -1,0 +1,611 @@
+"""Marker IK with bone estimation and the joint-centre prior of Allen et al. 2006 (§4.1.1, eq. 9).
+
+One subject at a time: its bones b are shared by all of its scans, each scan has its own pose q,
+and every marker rides rigidly on one skeleton joint at a local offset that is estimated too.
+The energy (all residuals divided by their sigma, so the cost is a negative log-likelihood)::
+
+    sum_scans sum_markers  rho(|M_{q,b,j(m)} l_m - p_m|^2 / sigma_marker^2)      robust (Cauchy)
+  + sum_j  |M_{q_std,b,j} [0 0 0 1]^T - h_j|^2 / sigma_b,j^2                      eq. 9, standard scan
+  + |l_m - l̄_m|^2 / sigma_offset^2        offsets near the template's (two poses alone cannot
+                                           separate a longer bone from a deeper marker)
+  + |q_angles|^2 / sigma_pose^2 + |b_carrying|^2 / sigma_carrying^2 + quaternion norms = 1
+
+where h_j are the heuristic joint centres: linear combinations of the standard scan's landmarks,
+learned once from MakeHuman bodies whose joint centres are known (:class:`JointRegressor`).
+It is minimised by Levenberg-Marquardt on iteratively reweighted normal equations with analytic
+Jacobians (:func:`scanfit.skinning.rigid_points_jacobian`); markers whose residual stays above
+a threshold are then rejected (mislabelled) and the prior is re-predicted without them.
+
+Shapes: S scans of the subject, M markers (the template's), C regressed joint centres,
+J joints, Q pose DOFs, B bone DOFs, N training bodies. Metres and radians.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+from typing import TYPE_CHECKING
+
+import numpy as np
+import scipy.linalg
+import scipy.sparse as sp
+from scipy.spatial.transform import Rotation
+
+from .errors import ScanfitError
+from .skeleton import Skeleton, forward_kinematics, joint_centres
+from .skinning import kinematics, rigid_points_jacobian
+
+if TYPE_CHECKING:
+    from .assets import MakeHumanAssets
+    from .template import Template
+
+# The frames a marker may ride on: the shoulder and elbow frames without twist are left out,
+# because skin on the upper arm and forearm follows (part of) the twist (§2.2).
+_NO_MARKERS = ("shoulder_l", "shoulder_r", "elbow_l", "elbow_r")
+# Joints whose markers define the subject's rigid placement (the torso).
+_TORSO = ("root", "waist", "back")
+
+
+# --- marker attachment ------------------------------------------------------------------------
+
+def marker_joints(template: Template, skeleton: Skeleton, assets: MakeHumanAssets) -> np.ndarray:
+    """(M,) int64: the joint each template marker rides on.
+
+    The joint with the largest MakeHuman game_engine weight at the marker (barycentric blend of
+    its face's corners), with the upper arm and forearm split into their 50 % / 100 % twist
+    halves as the influence regions are (:mod:`scanfit.regions`).
+    """
+    from .regions import _split_masks, joint_weights
+
+    weights = joint_weights(template.source_vertex, skeleton, assets) * _split_masks(template.vertices, skeleton)
+    weights[:, [skeleton.index(n) for n in _NO_MARKERS]] = 0.0
+    m = template.markers
+    at_marker = np.einsum("mk,mkj->mj", m.bary, weights[template.faces[m.face]])
+    return np.argmax(at_marker, axis=1).astype(np.int64)
+
+
+def rest_offsets(skeleton: Skeleton, marker_joint: np.ndarray, rest_markers: np.ndarray) -> np.ndarray:
+    """(M, 3) local offsets of markers at rest positions (M, 3) on the rest skeleton.
+
+    The dress frames are pure translations, so a local offset is the marker minus its joint.
+    """
+    centres = joint_centres(forward_kinematics(skeleton, skeleton.zero_pose()[None], skeleton.rest_bones()))[0]
+    return rest_markers - centres[marker_joint]
+
+
+def _cube_rows(skeleton: Skeleton) -> dict[str, int]:
+    """Cube name -> the first joint sitting at it (twist frames share their base's cube)."""
+    rows: dict[str, int] = {}
+    for j, cube in enumerate(skeleton.cube_names):
+        rows.setdefault(cube, j)
+    return rows
+
+
+# --- the joint-centre regressor (the heuristic prior of eq. 9) --------------------------------
+
+@dataclass(frozen=True, eq=False)
+class JointRegressor:
+    """Joint centres as fixed affine combinations of landmark positions.
+
+    joints: (C,) MakeHuman joint-cube names; weights: (C, M), each row summing to 1 (so the
+    prediction moves rigidly with the body) and non-zero only on a few nearby landmarks.
+    train_landmarks (N, M, 3) and train_centres (N, C, 3): the training bodies, kept so that a
+    scan missing some landmarks gets the best combination of those it has (:meth:`predict`).
+    noise_m: the landmark noise level (metres) the fit was regularised for. rms_m: (C,)
+    cross-validated RMS error (metres, 3-D) of each joint on held-out training bodies; it sets
+    that joint's sigma in eq. 9.
+    """
+
+    joints: tuple[str, ...]
+    weights: np.ndarray
+    train_landmarks: np.ndarray
+    train_centres: np.ndarray
+    noise_m: float
+    rms_m: np.ndarray
+
+    def predict(self, landmarks: np.ndarray, usable: np.ndarray | None = None
+                ) -> tuple[np.ndarray, np.ndarray]:
+        """Joint centres (C, 3) from landmarks (M, 3), and a (C,) bool of those predictable.
+
+        usable: (M,) bool, landmarks that may be used (absent or rejected ones not); a joint
+        whose support loses landmarks is refitted on the rest of its support, and is not
+        predictable when fewer than two remain.
+        """
+        usable = np.isfinite(landmarks).all(axis=1) if usable is None else np.asarray(usable, bool)
+        support = (self.weights != 0) & usable[None, :]
+        ok = support.sum(axis=1) >= 2
+        weights = self.weights.copy()
+        changed = ok & (support != (self.weights != 0)).any(axis=1)
+        if changed.any():
+            weights[changed] = fit_joint_regressor(self.train_landmarks, self.train_centres[:, changed],
+                                                   support[changed], self.noise_m)
+        safe = np.where(usable[:, None], landmarks, 0.0)
+        return np.where(ok[:, None], weights @ safe, np.nan), ok
+
+
+def fit_joint_regressor(train_landmarks: np.ndarray, train_centres: np.ndarray, support: np.ndarray,
+                        noise_m: float) -> np.ndarray:
+    """Affine landmark weights (C, M) predicting each joint centre, by constrained ridge.
+
+    train_landmarks (N, M, 3), train_centres (N, C, 3) metres; support (C, M) bool: the
+    landmarks each joint may use. Per joint, minimises over w (sum w = 1, zero off support)
+
+        sum_n |sum_k w_k p_nk - c_n|^2 + 3 N noise_m^2 |w|^2,
+
+    the second term being the expected error from independent landmark noise of noise_m per
+    axis: it keeps the combination from extrapolating far beyond its landmarks.
+    """
+    n = len(train_landmarks)
+    out = np.zeros(support.shape)
+    for c, keep in enumerate(support):
+        idx = np.flatnonzero(keep)
+        # sum_k w_k p_nk - c_n = sum_k w_k (p_nk - c_n) when the weights sum to one.
+        d = train_landmarks[:, idx] - train_centres[:, c, None]           # (N, K, 3)
+        a = np.einsum("nka,nla->kl", d, d) + 3 * n * noise_m**2 * np.eye(len(idx))
+        kkt = np.block([[a, np.ones((len(idx), 1))], [np.ones((1, len(idx))), np.zeros((1, 1))]])
+        rhs = np.concatenate([np.zeros(len(idx)), [1.0]])
+        out[c, idx] = np.linalg.solve(kkt, rhs)[:-1]
+    return out
+
+
+def regressor_support(skeleton: Skeleton, marker_joint: np.ndarray, rest_landmarks: np.ndarray,
+                      joints: tuple[str, ...], k: int, reach: int = 2) -> np.ndarray:
+    """(C, M) bool: the k landmarks nearest each joint (template rest pose) among those riding
+    on segments at most ``reach`` joints away from it, so that the combination survives
+    posing (no hand landmark predicts the hip, however close the hand hangs to it)."""
+    rows = _cube_rows(skeleton)
+    cube_of = np.array([rows[c] for c in skeleton.cube_names])
+    # Adjacency of the cube graph: a joint's cube and its parent's.
+    adjacent = np.eye(skeleton.n_joints, dtype=bool)
+    for j, p in enumerate(skeleton.parents):
+        if p >= 0:
+            adjacent[cube_of[j], cube_of[p]] = adjacent[cube_of[p], cube_of[j]] = True
+    within = np.linalg.matrix_power(adjacent.astype(np.int64), reach) > 0
+    centres = joint_centres(forward_kinematics(skeleton, skeleton.zero_pose()[None], skeleton.rest_bones()))[0]
+    out = np.zeros((len(joints), len(marker_joint)), dtype=bool)
+    for c, cube in enumerate(joints):
+        j = rows[cube]
+        allowed = np.flatnonzero(within[j, cube_of[marker_joint]])
+        dist = np.linalg.norm(rest_landmarks[allowed] - centres[j], axis=1)
+        out[c, allowed[np.argsort(dist)[:k]]] = True
+    return out
+
+
+def training_bodies(assets: MakeHumanAssets, template: Template, joints: tuple[str, ...], n_bodies: int,
+                    seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """Landmarks (N, M, 3) and true joint-cube centres (N, C, 3) of sampled MakeHuman bodies.
+
+    Identities come from the sample world's distribution (:func:`scanfit.world.identity.sample_identity`)
+    with their own seed; landmarks are the template markers on each morphed HM08 body.
+    """
+    from .world import identity as ident
+
+    rng = np.random.default_rng(seed)
+    landmarks, centres = [], []
+    for _ in range(n_bodies):
+        hm08 = ident.morph(assets, ident.sample_identity(rng))
+        landmarks.append(template.markers.positions(hm08[template.source_vertex]))
+        cubes = assets.joint_cube_centres(hm08)
+        centres.append([cubes[c] for c in joints])
+    return np.asarray(landmarks), np.asarray(centres)
+
+
+@dataclass(frozen=True, eq=False)
+class MarkerModel:
+    """What marker IK needs from the template: marker -> joint, and the eq. 9 regressor.
+
+    marker_joint: (M,) int64 joint index per template marker; regressor: :class:`JointRegressor`.
+    """
+
+    marker_joint: np.ndarray
+    regressor: JointRegressor
+
+    def datasets(self, skeleton: Skeleton) -> dict[str, np.ndarray]:
+        """The template artifact's ``ik/`` datasets (see ``SCHEMAS['template']``)."""
+        r = self.regressor
+        return {"ik/marker_joint": [skeleton.joint_names[j] for j in self.marker_joint],
+                "ik/regressor_joints": list(r.joints), "ik/regressor_weights": r.weights,
+                "ik/regressor_rms": r.rms_m, "ik/regressor_noise": np.float64(r.noise_m),
+                "ik/train_landmarks": r.train_landmarks, "ik/train_centres": r.train_centres}
+
+    @classmethod
+    def from_datasets(cls, datasets: dict[str, np.ndarray], skeleton: Skeleton) -> "MarkerModel":
+        """Inverse of :meth:`datasets`."""
+        joint = np.array([skeleton.index(n) for n in datasets["ik/marker_joint"]], dtype=np.int64)
+        regressor = JointRegressor(tuple(datasets["ik/regressor_joints"]), datasets["ik/regressor_weights"],
+                                   datasets["ik/train_landmarks"], datasets["ik/train_centres"],
+                                   float(datasets["ik/regressor_noise"]), datasets["ik/regressor_rms"])
+        return cls(joint, regressor)
+
+
+def build_marker_model(assets: MakeHumanAssets, template: Template, skeleton: Skeleton,
+                       n_bodies: int = 40, ks: tuple[int, ...] = (4, 6, 8, 11, 14, 18), noise_m: float = 0.004,
+                       seed: int = 2006) -> MarkerModel:
+    """Attach the markers and learn the joint-centre regressor from ``n_bodies`` MakeHuman bodies.
+
+    ks: candidate numbers of landmarks per joint centre, chosen per joint by cross-validation;
+    noise_m: landmark noise per axis the fit is regularised for (metres).
+    """
+    marker_joint = marker_joints(template, skeleton, assets)
+    joints = tuple(_cube_rows(skeleton))
+    rest = template.markers.positions(template.vertices)
+    landmarks, centres = training_bodies(assets, template, joints, n_bodies, seed)
+    supports = np.stack([regressor_support(skeleton, marker_joint, rest, joints, k) for k in ks])
+    rms = np.stack([cross_validated_rms(landmarks, centres, sup, noise_m) for sup in supports])
+    best = np.argmin(rms, axis=0)
+    support = supports[best, np.arange(len(joints))]
+    weights = fit_joint_regressor(landmarks, centres, support, noise_m)
+    return MarkerModel(marker_joint, JointRegressor(joints, weights, landmarks, centres, noise_m,
+                                                    rms[best, np.arange(len(joints))]))
+
+
+def cross_validated_rms(train_landmarks: np.ndarray, train_centres: np.ndarray, support: np.ndarray,
+                        noise_m: float, folds: int = 5) -> np.ndarray:
+    """(C,) RMS 3-D error (metres) of :func:`fit_joint_regressor` on held-out bodies, k-fold."""
+    fold = np.arange(len(train_landmarks)) % folds
+    sq = np.zeros(support.shape[0])
+    for f in range(folds):
+        w = fit_joint_regressor(train_landmarks[fold != f], train_centres[fold != f], support, noise_m)
+        err = np.einsum("cm,nma->nca", w, train_landmarks[fold == f]) - train_centres[fold == f]
+        sq += (err**2).sum(axis=(0, 2))
+    return np.sqrt(sq / len(train_landmarks))
+
+
+# --- the subject solve ------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class IkSettings:
+    """Noise levels (the sigmas of the energy, metres / radians) and solver controls.
+
+    robust_scale: Cauchy scale of marker residuals, in units of their sigma. prior_sigma_m:
+    added in quadrature to each regressed joint's own cross-validated error (eq. 9's sigma_b).
+    The prior is Gaussian, as in eq. 9: a robust one would give way exactly where the
+    template's bone directions leave the subject's joints far from their regressed centres.
+    reject_m: a marker whose residual stays above this after a solve is rejected as
+    mislabelled. min_markers: scans with fewer markers are refused by :func:`check_scan`.
+    """
+
+    marker_sigma_m: float = 0.005
+    prior_sigma_m: float = 0.003
+    offset_sigma_m: float = 0.030
+    pose_sigma_rad: float = 1.0
+    # The clavicle carries no marker of its own (the acromion rides on the upper arm), so
+    # only a stiffer prior stops it from taking up the arm's rotation; anatomically it moves
+    # a few tens of degrees at most.
+    clavicle_sigma_rad: float = 0.2
+    carrying_sigma_rad: float = 0.2
+    quaternion_sigma: float = 0.01
+    robust_scale: float = 3.0
+    reject_m: float = 0.04
+    use_prior: bool = True
+    min_markers: int = 30
+    max_iterations: int = 200
+    tolerance: float = 1e-8
+    rejection_rounds: int = 3
+
+
+@dataclass
+class SubjectFit:
+    """The IK result of one subject.
+
+    bones (B,); poses (S, Q); offsets (M, 3) local marker offsets; residuals (S, M, 3) fitted
+    minus measured marker, NaN where the marker is absent; status (S, M) int8 (0 absent,
+    1 used, 2 rejected as an outlier); joint_centres (S, J, 3) from the fitted b and q;
+    prior_joints (C,) bool: regressed joint centres used by eq. 9 (all False without prior);
+    cost: final energy; iterations: LM iterations over all rounds; converged: the last solve
+    met the tolerance; rms_m (S,) RMS of the used markers' residuals per scan.
+    """
+
+    bones: np.ndarray
+    poses: np.ndarray
+    offsets: np.ndarray
+    residuals: np.ndarray
+    status: np.ndarray
+    joint_centres: np.ndarray
+    prior_joints: np.ndarray
+    cost: float
+    iterations: int
+    converged: bool
+    rms_m: np.ndarray = field(default_factory=lambda: np.zeros(0))
+
+
+ABSENT, USED, REJECTED = 0, 1, 2
+
+
+def check_scan(markers: np.ndarray, settings: IkSettings) -> str | None:
+    """Why a scan's markers (M, 3), NaN where absent, cannot be fitted; None if they can."""
+    n = int(np.isfinite(markers).all(axis=1).sum())
+    if n < settings.min_markers:
+        return f"only {n} markers (at least {settings.min_markers} needed to fit a pose)"
+    return None
+
+
+def _kabsch(model: np.ndarray, data: np.ndarray, scale: bool) -> tuple[float, np.ndarray, np.ndarray]:
+    """Similarity (s, R, t) minimising |s R model + t - data|^2 over (K, 3) point pairs (Umeyama)."""
+    mu_m, mu_d = model.mean(axis=0), data.mean(axis=0)
+    a, b = model - mu_m, data - mu_d
+    u, sing, vt = np.linalg.svd(b.T @ a)
+    d = np.diag([1.0, 1.0, np.sign(np.linalg.det(u @ vt))])
+    rot = u @ d @ vt
+    s = float(np.trace(np.diag(sing) @ d) / (a**2).sum()) if scale else 1.0
+    return s, rot, mu_d - s * rot @ mu_m
+
+
+def _robust_placement(model: np.ndarray, data: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
+    """:func:`_kabsch` with scale, refitted twice without pairs far off the fit (mislabels)."""
+    keep = np.ones(len(model), dtype=bool)
+    for _ in range(3):
+        s, rot, t = _kabsch(model[keep], data[keep], scale=True)
+        err = np.linalg.norm(s * model @ rot.T + t - data, axis=1)
+        keep = err <= max(3.0 * np.median(err), 0.02)
+    return s, rot, t
+
+
+def _quaternion_dofs(skeleton: Skeleton) -> np.ndarray:
+    """(K, 4) pose DOF indices of every quaternion factor."""
+    return np.array([f.dofs for fs in skeleton.rotations for f in fs if f.axis is None], dtype=np.int64)
+
+
+@dataclass(frozen=True, eq=False)
+class _Problem:
+    """Fixed data of one subject's energy; x = [b (B), q (S*Q), l (M*3)]."""
+
+    skeleton: Skeleton
+    marker_joint: np.ndarray      # (M,)
+    measured: np.ndarray          # (S, M, 3), NaN absent
+    offsets_prior: np.ndarray     # (M, 3)
+    settings: IkSettings
+    standard: int | None          # scan index of the standard pose
+    prior_rows: np.ndarray        # (C',) joint index of each prior centre
+    prior_targets: np.ndarray     # (C', 3)
+    prior_sigmas: np.ndarray      # (C',) metres per axis
+
+    @property
+    def sizes(self) -> tuple[int, int, int]:
+        return self.skeleton.n_bone_dofs, self.measured.shape[0], self.measured.shape[1]
+
+    def split(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        n_b, n_s, n_m = self.sizes
+        n_q = self.skeleton.n_pose_dofs
+        return x[:n_b], x[n_b:n_b + n_s * n_q].reshape(n_s, n_q), x[n_b + n_s * n_q:].reshape(n_m, 3)
+
+    def join(self, b: np.ndarray, q: np.ndarray, l: np.ndarray) -> np.ndarray:
+        return np.concatenate([b, q.ravel(), l.ravel()])
+
+
+@dataclass
+class _Terms:
+    """Residuals and Jacobian of the energy at one x, scaled by their sigmas; the first
+    n_robust 3-row groups are the markers, whose loss is robust."""
+
+    r: np.ndarray
+    jac: sp.csr_matrix
+    n_robust: int
+    markers: np.ndarray           # (S, M, 3) fitted marker positions
+
+
+def _terms(p: _Problem, x: np.ndarray, active: np.ndarray) -> _Terms:
+    """All residuals and their analytic Jacobian; active (S, M) bool: markers in the fit."""
+    sk, st = p.skeleton, p.settings
+    n_b, n_s, n_m = p.sizes
+    n_q = sk.n_pose_dofs
+    b, q, l = p.split(x)
+    kin = kinematics(sk, q, b)
+    pos, d_q, d_b, d_l = rigid_points_jacobian(kin, p.marker_joint, l)
+    col_q, col_l = n_b, n_b + n_s * n_q
+    rows, cols, vals, res = [], [], [], []
+    n_rows = 0
+
+    def block(r: np.ndarray, parts: list[tuple[np.ndarray, np.ndarray]]) -> None:
+        """Append residual groups r (G, 3) with Jacobian parts [(values (G, 3, K), cols (G, K))]."""
+        nonlocal n_rows
+        g = len(r)
+        row = n_rows + np.arange(3 * g).reshape(g, 3)
+        for v, c in parts:
+            rows.append(np.broadcast_to(row[:, :, None], v.shape).ravel())
+            cols.append(np.broadcast_to(c[:, None, :], v.shape).ravel())
+            vals.append(v.ravel())
+        res.append(r.ravel())
+        n_rows += 3 * g
+
+    s_idx, m_idx = np.nonzero(active)
+    inv = 1.0 / st.marker_sigma_m
+    block((pos[s_idx, m_idx] - p.measured[s_idx, m_idx]) * inv,
+          [(d_b[s_idx, m_idx] * inv, np.broadcast_to(np.arange(n_b), (len(s_idx), n_b))),
+           (d_q[s_idx, m_idx] * inv, col_q + s_idx[:, None] * n_q + np.arange(n_q)),
+           (d_l[s_idx, m_idx] * inv, col_l + 3 * m_idx[:, None] + np.arange(3))])
+    n_robust = len(s_idx)
+    if p.standard is not None and len(p.prior_rows):
+        s0, jr, inv = p.standard, p.prior_rows, 1.0 / p.prior_sigmas[:, None]
+        g = len(jr)
+        block((kin.frames[s0, jr, :3, 3] - p.prior_targets) * inv,
+              [(kin.dframes_db[s0, jr, :, :3, 3].transpose(0, 2, 1) * inv[..., None],
+                np.broadcast_to(np.arange(n_b), (g, n_b))),
+               (kin.dframes_dq[s0, jr, :, :3, 3].transpose(0, 2, 1) * inv[..., None],
+                np.broadcast_to(col_q + s0 * n_q + np.arange(n_q), (g, n_q)))])
+    # Offsets near the template's: identity Jacobian blocks.
+    inv = 1.0 / st.offset_sigma_m
+    block((l - p.offsets_prior) * inv,
+          [(np.broadcast_to(np.eye(3) * inv, (n_m, 3, 3)), col_l + 3 * np.arange(n_m)[:, None] + np.arange(3))])
+    # Scalar priors, padded to 3-row groups by stacking them as (G, 3): pose angles and
+    # carrying angles towards zero.
+    scalar_r, scalar_c, scalar_v = [], [], []
+    root_dofs = set(range(3)) | set(sk.rotations[0][0].dofs)
+    angles = np.array([k for k in range(n_q) if k not in root_dofs])
+    inv = 1.0 / np.where([sk.pose_dof_names[k].startswith("clavicle") for k in angles],
+                         st.clavicle_sigma_rad, st.pose_sigma_rad)
+    scalar_r.append((q[:, angles] * inv).ravel())
+    scalar_c.append((col_q + np.arange(n_s)[:, None] * n_q + angles).ravel())
+    scalar_v.append(np.tile(inv, n_s))
+    carrying = np.array([k for k, n in enumerate(sk.bone_dof_names) if n.endswith(".carrying")])
+    scalar_r.append(b[carrying] / st.carrying_sigma_rad)
+    scalar_c.append(carrying)
+    scalar_v.append(np.full(len(carrying), 1.0 / st.carrying_sigma_rad))
+    r_s, c_s, v_s = (np.concatenate(a) for a in (scalar_r, scalar_c, scalar_v))
+    rows.append(n_rows + np.arange(len(r_s)))
+    cols.append(c_s)
+    vals.append(v_s)
+    res.append(r_s)
+    n_rows += len(r_s)
+    # Unit quaternions: the offset parametrisation has a free scale (a gauge) that this fixes.
+    qd = _quaternion_dofs(sk)
+    quat = q[:, qd] + np.array([1.0, 0.0, 0.0, 0.0])                    # (S, K, 4)
+    norm = np.linalg.norm(quat, axis=2)
+    inv = 1.0 / st.quaternion_sigma
+    n_k = qd.shape[0] * n_s
+    rows.append(np.repeat(n_rows + np.arange(n_k), 4))
+    cols.append((col_q + np.arange(n_s)[:, None, None] * n_q + qd[None]).ravel())
+    vals.append((quat / norm[..., None] * inv).ravel())
+    res.append(((norm - 1.0) * inv).ravel())
+    n_rows += n_k
+    jac = sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+                        shape=(n_rows, len(x)))
+    return _Terms(np.concatenate(res), jac, n_robust, pos)
+
+
+def _robust(t: _Terms, kappa: float) -> tuple[float, np.ndarray]:
+    """Energy and IRLS row weights: Cauchy on the squared norm of each robust 3-row group,
+    rho(s) = kappa^2/2 log(1 + s/kappa^2) with weight 2 rho'(s); plain squares elsewhere
+    (and everywhere when kappa is infinite)."""
+    if np.isinf(kappa):
+        return 0.5 * float(t.r @ t.r), np.ones(len(t.r))
+    g = t.r[:3 * t.n_robust].reshape(-1, 3)
+    s = (g**2).sum(axis=1)
+    cost = 0.5 * kappa**2 * np.log1p(s / kappa**2).sum() + 0.5 * (t.r[3 * t.n_robust:]**2).sum()
+    w = np.ones(len(t.r))
+    w[:3 * t.n_robust] = np.repeat(1.0 / (1.0 + s / kappa**2), 3)
+    return float(cost), w
+
+
+def _levenberg_marquardt(p: _Problem, x: np.ndarray, active: np.ndarray, free: np.ndarray,
+                         kappa: float) -> tuple[np.ndarray, float, int, bool]:
+    """Minimise the energy with Cauchy scale ``kappa`` over the columns ``free`` (bool) from x.
+
+    Each iteration reweights (IRLS), solves the damped normal equations (dense: a subject has
+    at most a few thousand unknowns) and keeps the step only if the robust energy drops.
+    Returns x, energy, iterations and whether the relative decrease fell below tolerance.
+    """
+    st = p.settings
+    terms = _terms(p, x, active)
+    cost, w = _robust(terms, kappa)
+    lam = 1e-3
+    for it in range(1, st.max_iterations + 1):
+        jw = sp.diags(np.sqrt(w)) @ terms.jac[:, free]
+        h = (jw.T @ jw).toarray()
+        g = jw.T @ (np.sqrt(w) * terms.r)
+        diag = np.diag(h).copy()
+        while True:
+            try:
+                step = scipy.linalg.cho_solve(scipy.linalg.cho_factor(h + lam * np.diag(diag + 1e-9)), -g)
+            except (np.linalg.LinAlgError, scipy.linalg.LinAlgError):
+                step = None
+            if step is not None:
+                trial = x.copy()
+                trial[free] += step
+                t_new = _terms(p, trial, active)
+                c_new, w_new = _robust(t_new, kappa)
+                if c_new < cost:
+                    break
+            lam *= 4.0
+            if lam > 1e12:
+                return x, cost, it, True  # no step lowers the energy: a minimum to precision
+        decrease = cost - c_new
+        x, terms, cost, w = trial, t_new, c_new, w_new
+        lam = max(lam / 3.0, 1e-9)
+        if decrease <= st.tolerance * max(cost, 1.0):
+            return x, cost, it, True
+    return x, cost, st.max_iterations, False
+
+
+def _place_scans(skeleton: Skeleton, model: MarkerModel, rest_markers: np.ndarray, measured: np.ndarray
+                 ) -> tuple[np.ndarray, list[tuple[float, np.ndarray, np.ndarray]]]:
+    """Initial poses (S, Q), only the root set, and each scan's similarity (s, R, t) placing
+    the template there: a robust alignment of the template's torso markers to the scan's."""
+    torso = np.isin(model.marker_joint, [skeleton.index(n) for n in _TORSO])
+    q = np.zeros((len(measured), skeleton.n_pose_dofs))
+    placements = []
+    root = skeleton.root_position
+    for s, scan in enumerate(measured):
+        use = torso & np.isfinite(scan).all(axis=1)
+        if use.sum() < 4:
+            raise ScanfitError(f"scan {s}: fewer than 4 torso markers, cannot place the body")
+        scale, rot, t = _robust_placement(rest_markers[use], scan[use])
+        wxyz = np.roll(Rotation.from_matrix(rot).as_quat(), 1)
+        wxyz *= np.sign(wxyz[0]) or 1.0
+        q[s, list(skeleton.rotations[0][0].dofs)] = wxyz - np.array([1.0, 0.0, 0.0, 0.0])
+        # The scaled template's root lands at s R root + t = root + q_t.
+        q[s, :3] = scale * rot @ root + t - root
+        placements.append((scale, rot, t))
+    return q, placements
+
+
+def _prior_targets(skeleton: Skeleton, regressor: JointRegressor, landmarks: np.ndarray, usable: np.ndarray,
+                   floor_m: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Eq. 9 from the standard scan: joint rows (C',), centres (C', 3), per-axis sigmas (C',)
+    and a (C,) bool of the joints used. A joint's sigma is its cross-validated regressor error
+    per axis, combined with ``floor_m`` for the landmark noise and posture the training
+    bodies do not have."""
+    centres, ok = regressor.predict(landmarks, usable)
+    rows = _cube_rows(skeleton)
+    sigma = np.hypot(regressor.rms_m[ok] / np.sqrt(3.0), floor_m)
+    return (np.array([rows[c] for c in np.asarray(regressor.joints)[ok]], dtype=np.int64),
+            centres[ok], sigma, ok)
+
+
+def fit_subject(skeleton: Skeleton, model: MarkerModel, rest_markers: np.ndarray, measured: np.ndarray,
+                standard: int | None, settings: IkSettings = IkSettings()) -> SubjectFit:
+    """Marker IK for one subject: shared bones, a pose per scan, estimated marker offsets.
+
+    rest_markers: (M, 3) template markers at rest; measured: (S, M, 3) scan markers, NaN where
+    absent (every scan should pass :func:`check_scan`); standard: index of the standard
+    standing scan, whose regressed joint centres form the eq. 9 prior (None, or
+    ``settings.use_prior`` False: markers alone).
+
+    Stages: root placement per scan; poses alone with the initial bones and offsets;
+    everything together; then rounds that reject markers left further than ``reject_m`` from
+    their fit (a mislabelled marker) and re-predict the prior without them.
+    """
+    measured = np.asarray(measured, dtype=np.float64)
+    present = np.isfinite(measured).all(axis=2)
+    active = present.copy()
+    q, placements = _place_scans(skeleton, model, rest_markers, measured)
+    use_prior = settings.use_prior and standard is not None
+    scale = placements[standard][0] if standard is not None else float(np.median([p[0] for p in placements]))
+    # Lengths scale with the body; the carrying angles (rest value 0) do not.
+    b = skeleton.rest_bones() * scale
+    offsets = scale * rest_offsets(skeleton, model.marker_joint, rest_markers)
+    rows, targets, sigmas = np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros(0)
+    used = np.zeros(len(model.regressor.joints), dtype=bool)
+    if use_prior:
+        rows, targets, sigmas, used = _prior_targets(skeleton, model.regressor, measured[standard],
+                                                     active[standard], settings.prior_sigma_m)
+        _, rot, t = placements[standard]
+        # Bones of the regressed centres seen in the template's orientation ((h - t) R = R^T (h - t)).
+        b = skeleton.bones_from_joint_centres(
+            {skeleton.cube_names[j]: (c - t) @ rot for j, c in zip(rows, targets)})
+    problem = _Problem(skeleton, np.asarray(model.marker_joint), measured, offsets, settings,
+                       standard if use_prior else None, rows, targets, sigmas)
+    x = problem.join(b, q, offsets)
+    n_b = skeleton.n_bone_dofs
+    poses_only = np.zeros(len(x), dtype=bool)
+    poses_only[n_b:n_b + q.size] = True
+    # Plain least squares first: from the standing initial guess a seated leg is far off, and
+    # a robust loss would discount exactly the markers that must pull it into place.
+    x, _, iterations, _ = _levenberg_marquardt(problem, x, active, poses_only, np.inf)
+    everything = np.ones(len(x), dtype=bool)
+    for _ in range(settings.rejection_rounds + 1):
+        x, cost, its, converged = _levenberg_marquardt(problem, x, active, everything, settings.robust_scale)
+        iterations += its
+        residuals = _terms(problem, x, active).markers - measured
+        bad = active & (np.linalg.norm(np.nan_to_num(residuals), axis=2) > settings.reject_m)
+        if not bad.any():
+            break
+        active &= ~bad
+        if use_prior and bad[standard].any():
+            rows, targets, sigmas, used = _prior_targets(skeleton, model.regressor, measured[standard],
+                                                     active[standard], settings.prior_sigma_m)
+            problem = replace(problem, prior_rows=rows, prior_targets=targets)
+    b, q, offsets = problem.split(x)
+    status = np.where(active, USED, np.where(present, REJECTED, ABSENT)).astype(np.int8)
+    sq = np.where(active, (np.nan_to_num(residuals)**2).sum(axis=2), 0.0)
+    rms = np.sqrt(sq.sum(axis=1) / np.maximum(active.sum(axis=1), 1))
+    return SubjectFit(b, q, offsets, residuals, status,
+                      joint_centres(forward_kinematics(skeleton, q, b)), used, cost, iterations, converged, rms)
