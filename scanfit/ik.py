@@ -21,7 +21,7 @@ J joints, Q pose DOFs, B bone DOFs, N training bodies. Metres and radians.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -279,7 +279,7 @@ class IkSettings:
     min_markers: int = 30
     max_iterations: int = 200
     tolerance: float = 1e-8
-    rejection_rounds: int = 3
+    rejection_rounds: int = 2
 
 
 @dataclass
@@ -559,50 +559,51 @@ def fit_subject(skeleton: Skeleton, model: MarkerModel, rest_markers: np.ndarray
     standing scan, whose regressed joint centres form the eq. 9 prior (None, or
     ``settings.use_prior`` False: markers alone).
 
-    Stages: root placement per scan; poses alone with the initial bones and offsets;
-    everything together; then rounds that reject markers left further than ``reject_m`` from
-    their fit (a mislabelled marker) and re-predict the prior without them.
+    Stages: root placement per scan; poses alone with the initial bones and offsets (plain
+    least squares); everything together (robust). Markers left further than ``reject_m`` from
+    their fit are then rejected as mislabelled and the fit starts again without them.
     """
     measured = np.asarray(measured, dtype=np.float64)
     present = np.isfinite(measured).all(axis=2)
     active = present.copy()
-    q, placements = _place_scans(skeleton, model, rest_markers, measured)
+    q0, placements = _place_scans(skeleton, model, rest_markers, measured)
     use_prior = settings.use_prior and standard is not None
     scale = placements[standard][0] if standard is not None else float(np.median([p[0] for p in placements]))
-    # Lengths scale with the body; the carrying angles (rest value 0) do not.
-    b = skeleton.rest_bones() * scale
     offsets = scale * rest_offsets(skeleton, model.marker_joint, rest_markers)
-    rows, targets, sigmas = np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros(0)
-    used = np.zeros(len(model.regressor.joints), dtype=bool)
-    if use_prior:
-        rows, targets, sigmas, used = _prior_targets(skeleton, model.regressor, measured[standard],
-                                                     active[standard], settings.prior_sigma_m)
-        _, rot, t = placements[standard]
-        # Bones of the regressed centres seen in the template's orientation ((h - t) R = R^T (h - t)).
-        b = skeleton.bones_from_joint_centres(
-            {skeleton.cube_names[j]: (c - t) @ rot for j, c in zip(rows, targets)})
-    problem = _Problem(skeleton, np.asarray(model.marker_joint), measured, offsets, settings,
-                       standard if use_prior else None, rows, targets, sigmas)
-    x = problem.join(b, q, offsets)
     n_b = skeleton.n_bone_dofs
-    poses_only = np.zeros(len(x), dtype=bool)
-    poses_only[n_b:n_b + q.size] = True
-    # Plain least squares first: from the standing initial guess a seated leg is far off, and
-    # a robust loss would discount exactly the markers that must pull it into place.
-    x, _, iterations, _ = _levenberg_marquardt(problem, x, active, poses_only, np.inf)
-    everything = np.ones(len(x), dtype=bool)
+    poses_only = np.zeros(n_b + q0.size + offsets.size, dtype=bool)
+    poses_only[n_b:n_b + q0.size] = True
+    iterations = 0
     for _ in range(settings.rejection_rounds + 1):
-        x, cost, its, converged = _levenberg_marquardt(problem, x, active, everything, settings.robust_scale)
-        iterations += its
+        # Lengths scale with the body; the carrying angles (rest value 0) do not.
+        b = skeleton.rest_bones() * scale
+        rows, targets, sigmas = np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros(0)
+        used = np.zeros(len(model.regressor.joints), dtype=bool)
+        if use_prior:
+            rows, targets, sigmas, used = _prior_targets(skeleton, model.regressor, measured[standard],
+                                                         active[standard], settings.prior_sigma_m)
+            _, rot, t = placements[standard]
+            # Bones of the regressed centres seen in the template's orientation ((h - t) R = R^T (h - t)).
+            b = skeleton.bones_from_joint_centres(
+                {skeleton.cube_names[j]: (c - t) @ rot for j, c in zip(rows, targets)})
+        problem = _Problem(skeleton, np.asarray(model.marker_joint), measured, offsets, settings,
+                           standard if use_prior else None, rows, targets, sigmas)
+        # Plain least squares first: from the standing initial guess a seated leg is far off,
+        # and a robust loss would discount exactly the markers that must pull it into place.
+        x, _, its, _ = _levenberg_marquardt(problem, problem.join(b, q0, offsets), active, poses_only, np.inf)
+        x, cost, its_all, converged = _levenberg_marquardt(problem, x, active, np.ones_like(poses_only),
+                                                           settings.robust_scale)
+        iterations += its + its_all
         residuals = _terms(problem, x, active).markers - measured
-        bad = active & (np.linalg.norm(np.nan_to_num(residuals), axis=2) > settings.reject_m)
+        error = np.where(active, np.linalg.norm(np.nan_to_num(residuals), axis=2), 0.0)
+        # Only the worst offenders: a mislabelled marker drags its neighbours (and, in the
+        # standard scan, the prior) along, and those must not be rejected with it.
+        bad = (error > settings.reject_m) & (error >= 0.5 * error.max())
         if not bad.any():
             break
+        # Start again without them: a mislabelled marker may have led the first fit astray,
+        # and the prior is re-predicted from the standard scan's remaining landmarks.
         active &= ~bad
-        if use_prior and bad[standard].any():
-            rows, targets, sigmas, used = _prior_targets(skeleton, model.regressor, measured[standard],
-                                                     active[standard], settings.prior_sigma_m)
-            problem = replace(problem, prior_rows=rows, prior_targets=targets)
     b, q, offsets = problem.split(x)
     status = np.where(active, USED, np.where(present, REJECTED, ABSENT)).astype(np.int8)
     sq = np.where(active, (np.nan_to_num(residuals)**2).sum(axis=2), 0.0)

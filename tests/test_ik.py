@@ -1,0 +1,138 @@
+"""Marker IK on synthetic subjects made with our own FK: exact recovery, robustness, Jacobians."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from scanfit import ik
+from scanfit.assets import MakeHumanAssets
+from scanfit.skeleton import Skeleton, forward_kinematics, joint_centres
+from scanfit.skinning import rigid_points
+
+# Priors too weak to bias an exact fit; the quaternion gauge is kept.
+LOOSE = ik.IkSettings(use_prior=False, offset_sigma_m=1e3, pose_sigma_rad=1e3, clavicle_sigma_rad=1e3,
+                      carrying_sigma_rad=1e3, tolerance=1e-12, max_iterations=60, min_markers=10)
+
+
+@pytest.fixture(scope="module")
+def skel() -> Skeleton:
+    return Skeleton.from_assets(MakeHumanAssets())
+
+
+def rest_centres(skel: Skeleton, b: np.ndarray) -> np.ndarray:
+    return joint_centres(forward_kinematics(skel, skel.zero_pose()[None], b))[0]
+
+
+@pytest.fixture(scope="module")
+def world(skel):
+    """Two markers on every joint that may carry markers, a regressor of the joints from
+    synthetic bodies, and a subject in five poses with bones 5 % longer than the template's."""
+    rng = np.random.default_rng(0)
+    carriers = [j for j, n in enumerate(skel.joint_names) if n not in ik._NO_MARKERS]
+    joint = np.repeat(carriers, 2)
+    offsets = rng.normal(0.0, 0.06, (len(joint), 3))
+    rest = rest_centres(skel, skel.rest_bones())[joint] + offsets
+    # Regressor training: each body's markers and joints at the zero pose, random bones.
+    joints = tuple(dict.fromkeys(skel.cube_names))
+    rows = [skel.cube_names.index(c) for c in joints]
+    bodies = [skel.rest_bones() * rng.uniform(0.9, 1.1) for _ in range(30)]
+    landmarks = np.stack([rest_centres(skel, b)[joint] + offsets * b[0] / skel.rest_bones()[0] for b in bodies])
+    centres = np.stack([rest_centres(skel, b)[rows] for b in bodies])
+    support = ik.regressor_support(skel, joint, rest, joints, 6)
+    weights = ik.fit_joint_regressor(landmarks, centres, support, 1e-3)
+    rms = ik.cross_validated_rms(landmarks, centres, support, 1e-3)
+    model = ik.MarkerModel(joint, ik.JointRegressor(joints, weights, landmarks, centres, 1e-3, rms))
+
+    b = skel.rest_bones() * 1.05
+    b[[k for k, n in enumerate(skel.bone_dof_names) if n.endswith("carrying")]] = [0.05, -0.03, 0.02, -0.04]
+    q = rng.normal(0.0, 0.25, (5, skel.n_pose_dofs))
+    q[0, 7:] = 0.0  # the standard scan stands in the dress pose
+    q[:, :3] = rng.normal(0.0, 0.1, (5, 3))
+    q[:, 3:7] = rng.normal(0.0, 0.2, (5, 4))
+    l_true = offsets * 1.05
+    measured = rigid_points(forward_kinematics(skel, q, b), joint, l_true)
+    return {"model": model, "rest": rest, "b": b, "q": q, "measured": measured}
+
+
+def fit(skel, w, measured, settings=LOOSE, standard=None):
+    return ik.fit_subject(skel, w["model"], w["rest"], measured, standard, settings)
+
+
+def test_recovers_bones_and_poses_without_noise(skel, world):
+    """Markers fit exactly; bones and joints come back to within 0.5 mm (the pelvis's tilt is
+    pinned only by the waist's bone direction and the hips' symmetry, so convergence along
+    it is slow)."""
+    result = fit(skel, world, world["measured"])
+    assert result.rms_m.max() < 1e-5 and (result.status == ik.USED).all()
+    np.testing.assert_allclose(result.bones, world["b"], atol=5e-4)
+    truth = joint_centres(forward_kinematics(skel, world["q"], world["b"]))
+    np.testing.assert_allclose(result.joint_centres, truth, atol=5e-4)
+
+
+def test_missing_markers_are_allowed(skel, world):
+    measured = world["measured"].copy()
+    measured[1, 20:25] = np.nan
+    result = fit(skel, world, measured)
+    assert (result.status[1, 20:25] == ik.ABSENT).all() and np.isnan(result.residuals[1, 20:25]).all()
+    np.testing.assert_allclose(result.bones, world["b"], atol=5e-4)
+
+
+def test_swapped_marker_pair_is_rejected(skel, world):
+    """Two far-apart markers with their names swapped in a (non-standard) scan move no joint
+    centre by more than 10 mm, and both are flagged as rejected. (The same swap in the
+    standard scan, which also corrupts the eq. 9 prior, is not yet handled: see the report.)"""
+    scan = 2
+    settings = ik.IkSettings(min_markers=10)
+    clean = fit(skel, world, world["measured"], settings, standard=0)
+    left, right = (skel.index(n) for n in ("wrist_l", "ankle_r"))
+    a = int(np.flatnonzero(world["model"].marker_joint == left)[0])
+    c = int(np.flatnonzero(world["model"].marker_joint == right)[0])
+    swapped = world["measured"].copy()
+    swapped[scan, [a, c]] = swapped[scan, [c, a]]
+    result = fit(skel, world, swapped, settings, standard=0)
+    assert (result.status[scan, [a, c]] == ik.REJECTED).all()
+    assert np.linalg.norm(result.joint_centres - clean.joint_centres, axis=2).max() < 0.010
+
+
+def test_check_scan_refuses_too_few_markers():
+    markers = np.full((73, 3), np.nan)
+    markers[:12] = 0.0
+    assert "only 12 markers" in ik.check_scan(markers, ik.IkSettings(min_markers=30))
+    assert ik.check_scan(np.zeros((73, 3)), ik.IkSettings()) is None
+
+
+def test_regressor_refits_without_missing_landmarks(world):
+    r = world["model"].regressor
+    body = r.train_landmarks[3]
+    usable = np.ones(len(body), dtype=bool)
+    usable[np.flatnonzero(r.weights[0])[0]] = False
+    partial, ok = r.predict(body, usable)
+    assert ok.all()
+    refit = ik.fit_joint_regressor(r.train_landmarks, r.train_centres, (r.weights != 0) & usable, r.noise_m)
+    np.testing.assert_allclose(partial, refit @ body, atol=1e-9)
+    assert (refit[:, ~usable] == 0).all()
+    np.testing.assert_allclose(r.weights.sum(axis=1), 1.0)
+
+
+def test_jacobian_matches_finite_differences(skel, world):
+    rng = np.random.default_rng(1)
+    model = world["model"]
+    measured = world["measured"][:2] + rng.normal(0, 0.01, world["measured"][:2].shape)
+    rows, targets, sigmas, _ = ik._prior_targets(skel, model.regressor, measured[0],
+                                                 np.ones(len(measured[0]), bool), 0.003)
+    assert len(rows) == len(model.regressor.joints)
+    problem = ik._Problem(skel, model.marker_joint, measured, world["rest"] * 0.1, ik.IkSettings(), 0,
+                          rows, targets, sigmas)
+    x = problem.join(world["b"], world["q"][:2] + rng.normal(0, 0.05, (2, skel.n_pose_dofs)),
+                     rng.normal(0, 0.05, (len(model.marker_joint), 3)))
+    active = np.ones(measured.shape[:2], dtype=bool)
+    terms = ik._terms(problem, x, active)
+    h = 1e-6
+    # Every bone DOF, every pose DOF of the standard scan, a sample of the offsets.
+    n_b, n_q = skel.n_bone_dofs, skel.n_pose_dofs
+    cols = np.concatenate([np.arange(n_b + n_q), rng.choice(np.arange(n_b + 2 * n_q, len(x)), 12, replace=False)])
+    eye = np.eye(len(x))
+    numeric = np.stack([(ik._terms(problem, x + h * eye[k], active).r - ik._terms(problem, x - h * eye[k], active).r)
+                        / (2 * h) for k in cols], axis=1)
+    analytic = terms.jac.toarray()[:, cols]
+    assert np.abs(analytic - numeric).max() < 1e-5 * max(1.0, np.abs(numeric).max())
