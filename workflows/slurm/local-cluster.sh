@@ -1,0 +1,96 @@
+#!/usr/bin/env bash
+# A throw-away single-node Slurm cluster on localhost, for testing the workflow's batch path.
+#   local-cluster.sh start STATE_DIR   configure munge + slurmctld + slurmd under STATE_DIR, start them
+#   local-cluster.sh stop STATE_DIR    stop every daemon started there, by its pid
+#   local-cluster.sh env STATE_DIR     print the environment clients need (eval it)
+# Needs Debian's slurmctld, slurmd, slurm-client and munge (installed by scripts/install-slurm.sh),
+# and root (slurmd runs jobs as their user). No systemd or cgroups: proctrack/linuxproc, task/none.
+set -euo pipefail
+action="${1:?usage: local-cluster.sh start|stop|env STATE_DIR}"
+state="$(realpath -m "${2:?state dir required}")"
+SYSTEM_CONF=/etc/slurm/slurm.conf
+
+env_lines() {
+    echo "export SLURM_CONF=$state/slurm.conf"
+}
+
+case "$action" in
+start)
+    mkdir -p "$state"/{ctld,spool,munge}
+    chmod 700 "$state/munge"
+    [ -f "$state/munge/munge.key" ] || { dd if=/dev/urandom of="$state/munge/munge.key" bs=1024 count=1 status=none; chmod 400 "$state/munge/munge.key"; }
+    munged --force --key-file="$state/munge/munge.key" --socket="$state/munge/munge.socket" \
+        --pid-file="$state/munge/munged.pid" --log-file="$state/munge/munged.log" --seed-file="$state/munge/munged.seed"
+    cpus=$(nproc)
+    mem=$(( $(awk '/MemTotal/ {print $2}' /proc/meminfo) / 1024 * 9 / 10 ))
+    cat > "$state/slurm.conf" <<CONF
+ClusterName=scanfit-local
+SlurmctldHost=localhost
+SlurmUser=root
+SlurmdUser=root
+AuthType=auth/munge
+AuthInfo=socket=$state/munge/munge.socket
+CredType=cred/munge
+ProctrackType=proctrack/linuxproc
+TaskPlugin=task/none
+SelectType=select/cons_tres
+SelectTypeParameters=CR_Core_Memory
+SchedulerType=sched/backfill
+AccountingStorageType=accounting_storage/none
+JobAcctGatherType=jobacct_gather/none
+JobCompType=jobcomp/none
+MpiDefault=none
+ReturnToService=2
+StateSaveLocation=$state/ctld
+SlurmdSpoolDir=$state/spool
+SlurmctldPidFile=$state/slurmctld.pid
+SlurmdPidFile=$state/slurmd.pid
+SlurmctldLogFile=$state/slurmctld.log
+SlurmdLogFile=$state/slurmd.log
+SlurmctldPort=16817
+SlurmdPort=16818
+NodeName=localhost CPUs=$cpus RealMemory=$mem State=UNKNOWN
+PartitionName=local Nodes=localhost Default=YES MaxTime=INFINITE State=UP
+CONF
+    export SLURM_CONF="$state/slurm.conf"
+    # Snakemake's jobstep executor strips SLURM_* (SLURM_CONF too) before its nested srun, so
+    # jobs find the config only at the default path: link it there, never over someone else's.
+    if [ -e "$SYSTEM_CONF" ] && [ "$(readlink "$SYSTEM_CONF")" != "$state/slurm.conf" ]; then
+        echo "local-cluster: $SYSTEM_CONF exists and is not ours; refusing to replace it" >&2
+        exit 1
+    fi
+    mkdir -p "$(dirname "$SYSTEM_CONF")"
+    ln -sfn "$state/slurm.conf" "$SYSTEM_CONF"
+    slurmctld
+    slurmd -N localhost
+    for _ in $(seq 60); do
+        if sinfo -h -o '%T' 2>/dev/null | grep -q -E '^(idle|mixed|allocated)'; then
+            echo "slurm up: $(sinfo -h -o '%P %D %T %c CPUs')"
+            exit 0
+        fi
+        sleep 1
+    done
+    echo "local-cluster: slurm did not come up; see $state/*.log" >&2
+    tail -5 "$state"/slurmctld.log "$state"/slurmd.log >&2 || true
+    exit 1
+    ;;
+stop)
+    for pidfile in "$state/slurmd.pid" "$state/slurmctld.pid" "$state/munge/munged.pid"; do
+        if [ -f "$pidfile" ]; then
+            pid=$(cat "$pidfile")
+            kill "$pid" 2>/dev/null || true
+            for _ in $(seq 20); do kill -0 "$pid" 2>/dev/null || break; sleep 0.25; done
+            kill -9 "$pid" 2>/dev/null || true
+            rm -f "$pidfile"
+        fi
+    done
+    if [ "$(readlink "$SYSTEM_CONF" 2>/dev/null)" = "$state/slurm.conf" ]; then rm -f "$SYSTEM_CONF"; fi
+    ;;
+env)
+    env_lines
+    ;;
+*)
+    echo "usage: local-cluster.sh start|stop|env STATE_DIR" >&2
+    exit 2
+    ;;
+esac
