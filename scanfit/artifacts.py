@@ -109,6 +109,19 @@ SCHEMAS: dict[str, Schema] = {
             "Enveloping weights s (V, J) of eq. 1, zero outside the influence regions, rows "
             "summing to one (paper §4.1.2).",
         ),
+        Schema(
+            "matched",
+            1,
+            {
+                "vertices": "(V, 3) float64, metres: e_i, the template matched to the scan, in the scan's frame",
+                "confidence": "(V,) float64 in [0, 1]: scan confidence at the vertex's final compatible "
+                              "closest point, 0 where none (holes, rims, disagreeing normals)",
+                "initial_vertices": "(V, 3) float64, metres: the template the match started from "
+                                    "(skinned or standard initialisation)",
+            },
+            "One scan matched by Allen 2003 template fitting (paper §3, Fig. 4); root attributes "
+            "scan_id, init, energy_* (final terms), iterations, seconds.",
+        ),
     )
 }
 

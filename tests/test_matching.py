@@ -1,0 +1,126 @@
+"""Template matching (Allen 2003): closest points, the affine solve, holes, refused markers."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import trimesh
+from scipy.spatial.transform import Rotation
+
+from scanfit import matching as mt
+from scanfit import mesh
+from scanfit.errors import ScanfitError
+
+NM = 40
+SHAPE = np.array([0.25, 0.85, 0.15])  # a person-sized ellipsoid, metres
+
+
+def ellipsoid(subdivisions: int) -> trimesh.Trimesh:
+    sphere = trimesh.creation.icosphere(subdivisions=subdivisions)
+    return trimesh.Trimesh(sphere.vertices * SHAPE + [0.0, 0.85, 0.0], sphere.faces, process=False)
+
+
+def warp(points: np.ndarray, bend: float) -> np.ndarray:
+    """A bend of ``bend`` metres and a taper, then a rigid motion: what the match must recover."""
+    p = points.copy()
+    p[:, 0] += bend * np.sin(2.5 * p[:, 1])
+    p[:, 2] *= 1.0 + 3 * bend * (p[:, 1] - 0.85)
+    return p @ Rotation.from_rotvec([0.05, 0.8, -0.03]).as_matrix().T + [0.1, 0.02, -0.05]
+
+
+@pytest.fixture(scope="module", params=[0.0, 0.03], ids=["rigid", "bent"])
+def case(request):
+    """Template (642 vertices), its moved (and bent) finer copy with a hole as the scan, NM markers."""
+    bend = request.param
+    template = ellipsoid(3)
+    fine = ellipsoid(4)
+    centre = np.array([0.0, 0.85, 0.15])  # front of the belly
+    near_hole = np.linalg.norm(fine.vertices - centre, axis=1) < 0.12
+    keep = ~near_hole[fine.faces].any(axis=1)
+    scan = trimesh.Trimesh(warp(fine.vertices, bend), fine.faces[keep], process=False)
+    scan.remove_unreferenced_vertices()
+    rng = np.random.default_rng(1)
+    marker_face = rng.choice(len(template.faces), NM, replace=False)
+    marker_bary = rng.dirichlet(np.ones(3), NM)
+    truth = warp(template.vertices, bend)
+    markers = mesh.points_from_barycentric(truth, template.faces, marker_face, marker_bary)
+    hole = np.linalg.norm(template.vertices - centre, axis=1) < 0.10
+    surface = mt.ScanSurface(scan.vertices, scan.faces, np.full(len(scan.vertices), 0.8))
+    initial = mt.standard_initialisation(
+        template.vertices, mesh.points_from_barycentric(template.vertices, template.faces, marker_face, marker_bary),
+        markers)
+    result = mt.match(initial, template.faces, marker_face, marker_bary, surface, markers)
+    return dict(bend=bend, template=template, scan=scan, surface=surface, truth=truth, hole=hole, markers=markers,
+                marker_face=marker_face, marker_bary=marker_bary, result=result)
+
+
+def test_closest_points_agree_with_trimesh(case):
+    scan = case["scan"]
+    rng = np.random.default_rng(0)
+    queries = scan.vertices[rng.choice(len(scan.vertices), 300)] + rng.normal(0, 0.01, (300, 3))
+    corr = case["surface"].closest(queries)
+    _, distance, _ = trimesh.proximity.closest_point(scan, queries)
+    np.testing.assert_allclose(np.linalg.norm(corr.points - queries, axis=1), distance, atol=1e-4)
+    np.testing.assert_allclose(corr.confidence, 0.8)
+
+
+def test_closest_on_triangles_regions():
+    a, b, c = np.zeros(3), np.array([1.0, 0, 0]), np.array([0, 1.0, 0])
+    points = np.array([[0.2, 0.2, 0.5], [-1, -1, 0], [2, -0.1, 0], [0.5, -1, 0], [1, 1, 0], [-1, 0.5, 0]])
+    tri = [np.broadcast_to(x, points.shape) for x in (a, b, c)]
+    bary = mt.closest_on_triangles(points, *tri)
+    expected = [[0.6, 0.2, 0.2], [1, 0, 0], [0, 1, 0], [0.5, 0.5, 0], [0, 0.5, 0.5], [0.5, 0, 0.5]]
+    np.testing.assert_allclose(bary, expected, atol=1e-12)
+
+
+def test_points_over_the_hole_meet_the_rim(case):
+    corr = case["surface"].closest(case["truth"])
+    assert corr.on_rim[case["hole"]].all()
+    assert corr.on_rim[~case["hole"]].mean() < 0.05
+
+
+def test_match_recovers_the_correspondences(case):
+    result, truth = case["result"], case["truth"]
+    error = np.linalg.norm(result.vertices - truth, axis=1)
+    # A rigid motion is recovered exactly up to the markers; a bend leaves some sliding along
+    # the surface between the markers (the data term only pulls across it).
+    assert np.sqrt(np.mean(error[~case["hole"]] ** 2)) < (0.001 if case["bend"] == 0 else 0.006)
+    assert result.energies["data_rms_m"] < 0.001
+    assert result.energies["markers_rms_m"] < 0.003
+
+
+def test_hole_vertices_are_carried_smoothly_with_zero_confidence(case):
+    result, truth, hole = case["result"], case["truth"], case["hole"]
+    assert hole.sum() > 5
+    assert np.all(result.confidence[hole] == 0)
+    assert np.mean(result.confidence[~hole] > 0) > 0.95
+    np.testing.assert_allclose(result.confidence[result.confidence > 0], 0.8)
+    # No data there: the smoothness term carries the surface across the hole, close to the
+    # true (unscanned) surface and as smooth as it.
+    fine = ellipsoid(4)
+    whole = mt.ScanSurface(warp(fine.vertices, case["bend"]), fine.faces, np.ones(len(fine.vertices)))
+    gap = np.linalg.norm(whole.closest(result.vertices[hole]).points - result.vertices[hole], axis=1)
+    assert gap.max() < 0.002
+    assert np.linalg.norm(result.vertices[hole] - truth[hole], axis=1).max() < 0.01
+    umbrella = mesh.umbrella(case["template"].faces)
+    curvature = lambda v: np.linalg.norm(umbrella @ v, axis=1)[hole]  # noqa: E731
+    assert curvature(result.vertices).max() < 1.5 * curvature(truth).max()
+
+
+def test_markers_off_the_scan_or_too_few_are_refused(case):
+    template = case["template"]
+    args = (template.vertices, template.faces, case["marker_face"], case["marker_bary"], case["surface"])
+    with pytest.raises(ScanfitError, match="do not overlap"):
+        mt.match(*args, case["markers"] + [1.0, 0.0, 0.0])
+    few = case["markers"].copy()
+    few[3:] = np.nan
+    with pytest.raises(ScanfitError, match="only 3 markers"):
+        mt.match(*args, few)
+
+
+def test_rigid_similarity_is_recovered():
+    rng = np.random.default_rng(2)
+    source = rng.normal(size=(20, 3))
+    rot = Rotation.from_rotvec([0.3, -1.2, 0.4]).as_matrix()
+    t = mt.similarity(source, 1.1 * source @ rot.T + [1, 2, 3])
+    np.testing.assert_allclose(t[:3, :3], 1.1 * rot, atol=1e-12)
+    np.testing.assert_allclose(t[:3, 3], [1, 2, 3], atol=1e-12)
