@@ -46,3 +46,24 @@ def tiny_project(tmp_path: Path) -> Path:
     path = tmp_path / "project.yaml"
     path.write_text(yaml.safe_dump(config, sort_keys=False))
     return path
+
+
+@pytest.fixture(scope="session")
+def template_artifact(tmp_path_factory) -> Path:
+    """A template artifact built once per test session by ``scanfit template build``."""
+    from click.testing import CliRunner
+
+    from stages.cli import main
+
+    out = tmp_path_factory.mktemp("template") / "template.h5"
+    result = CliRunner().invoke(main, ["template", "build", "--out", str(out)])
+    assert result.exit_code == 0, result.output
+    return out
+
+
+@pytest.fixture(scope="session")
+def template_bundle(template_artifact: Path):
+    """The session's template artifact loaded back (:class:`scanfit.artifacts.TemplateBundle`)."""
+    from scanfit.artifacts import load_template
+
+    return load_template(template_artifact)

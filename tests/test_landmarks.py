@@ -7,7 +7,6 @@ import pytest
 from scanfit import landmarks as lm
 from scanfit import mesh
 from scanfit.assets import default_assets
-from scanfit.template import build_template
 
 
 @pytest.fixture(scope="module")
@@ -16,8 +15,8 @@ def assets():
 
 
 @pytest.fixture(scope="module")
-def template(assets):
-    return build_template(assets)
+def template(template_bundle):
+    return template_bundle.template
 
 
 @pytest.fixture(scope="module")

@@ -65,11 +65,8 @@ def test_a_region_covering_everything_is_refused():
 
 
 @pytest.fixture(scope="module")
-def solved():
-    from scanfit.assets import default_assets
-    from stages.template import build_bundle
-
-    bundle = build_bundle(default_assets())
+def solved(template_bundle):
+    bundle = template_bundle
     t = bundle.template
     return bundle, sw.skinning_weights(t.vertices, t.umbrella, bundle.influence, bundle.skeleton)
 

@@ -14,12 +14,9 @@ from stages.cli import main
 
 
 @pytest.fixture(scope="module")
-def built(tmp_path_factory) -> tuple[Path, Path]:
-    folder = tmp_path_factory.mktemp("skin")
-    template, weights = folder / "template.h5", folder / "weights.h5"
+def built(tmp_path_factory, template_artifact: Path) -> tuple[Path, Path]:
+    template, weights = template_artifact, tmp_path_factory.mktemp("skin") / "weights.h5"
     runner = CliRunner()
-    result = runner.invoke(main, ["template", "build", "--out", str(template)])
-    assert result.exit_code == 0, result.output
     result = runner.invoke(main, ["skin-init", "--template", str(template), "--out", str(weights)])
     assert result.exit_code == 0, result.output
     assert "outside regions 0.0e+00" in result.output

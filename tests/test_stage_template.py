@@ -14,11 +14,8 @@ from stages.cli import main
 
 
 @pytest.fixture(scope="module")
-def template_path(tmp_path_factory) -> Path:
-    out = tmp_path_factory.mktemp("tpl") / "template.h5"
-    result = CliRunner().invoke(main, ["template", "build", "--out", str(out)])
-    assert result.exit_code == 0, result.output
-    return out
+def template_path(template_artifact: Path) -> Path:
+    return template_artifact
 
 
 def test_round_trip(template_path: Path):
