@@ -522,3 +522,18 @@ def angles(skeleton: Skeleton, qa: np.ndarray, qb: np.ndarray) -> np.ndarray:
     # 2 asin(|Ra - Rb|_F / sqrt 8) is the rotation angle, and accurate near 0 unlike acos.
     chord = np.linalg.norm(ra - rb, axis=(-2, -1)) / np.sqrt(8.0)
     return 2.0 * np.arcsin(np.clip(chord, 0.0, 1.0))
+
+
+def local_rotation_jacobian(skeleton: Skeleton, q: np.ndarray, joint: int) -> tuple[np.ndarray, np.ndarray]:
+    """One joint's rotation relative to its parent and its derivative wrt the pose.
+
+    q: (P, Q) poses; joint: joint index. Returns R (P, 3, 3), as in :func:`local_rotations`
+    (carrying angles at zero), and dR/dq (P, Q, 3, 3), zero outside the joint's pose DOFs.
+    """
+    q = np.asarray(q, dtype=np.float64)
+    rot, parts = _local_rotation(skeleton.rotations[joint], q, np.zeros(skeleton.n_bone_dofs), True)
+    d_rot = np.zeros((len(q), skeleton.n_pose_dofs, 3, 3))
+    for bone, k, dr in parts:
+        if not bone:
+            d_rot[:, k] += dr
+    return rot, d_rot

@@ -1,0 +1,228 @@
+"""Corrective enveloping of Allen et al. 2006 (§2.3, eq. 2): pose-dependent dress-shape offsets.
+
+Each corrective joint j has key rotations r_{j,k} (k = 0 is the identity) chosen greedily from
+observed poses, and per-vertex offsets k_{j,k} inside its pose-deformation region (Fig. 2c).
+For a pose q the dress shape is corrected before skinning (eq. 2)::
+
+    v̄_i(q) = v̄'_i + sum_j sum_k omega_{j,k}(q) k_{j,k,i}
+
+where omega_{j,.}(q) interpolate the keys with Gaussian radial basis functions of the joint's
+rotation relative to its parent: omega_{j,k}(r_{j,l}) = delta_kl. Overlapping regions are
+treated as independent joints, as in the paper.
+
+Choices beyond the paper:
+- the kernel is exp(-|R - R_k|_F^2 / (2 w^2)), a Gaussian in the Frobenius (chordal) distance,
+  which equals exp(-d^2 / w^2) to second order in the rotation angle d and, being a Gaussian of
+  a Euclidean distance, gives an interpolation matrix that is always positive definite;
+- the offsets of the zero key are fixed at zero: at the dress pose the corrected shape is v̄'
+  itself, otherwise v̄' and k_{j,0} could trade off freely;
+- key sets are mirror-symmetric: a joint's pool of rotations includes its mirror joint's
+  rotations seen through the sagittal mirror (S R S, S = diag(-1, 1, 1)), and a left joint's
+  keys are the mirror images of its right partner's, so that offsets can be mirrored (§4.1.5).
+
+Shapes: P poses, Q pose DOFs, V vertices, D corrective joints, C keys over all joints,
+N offset rows (one per (joint, non-zero key, vertex in the region)). Metres and radians.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+
+from . import mesh
+from .skeleton import Skeleton, local_rotation_jacobian, local_rotations
+
+RADIUS = 0.2           # rad: every observed pose within this of a key (§2.3)
+SHOULDER_RADIUS = 0.3  # rad: the shoulder's looser spacing (§2.3)
+_MIRROR = np.diag([-1.0, 1.0, 1.0])
+
+
+@dataclass(frozen=True, eq=False)
+class Correctives:
+    """Keys, RBF interpolation and the offset layout (the offsets themselves are parameters).
+
+    joints: (D,) corrective joint names; joint_index (D,) their skeleton indices;
+    width (D,) RBF widths w (rad); key_joint (C,) the corrective joint (0..D-1) of each key,
+    keys of a joint contiguous, its zero key first; key_rotations (C, 3, 3);
+    interpolation (C, C) block-diagonal inverse of each joint's kernel matrix;
+    offset_vertex (N,) and offset_key (N,) the vertex and key of each offset row (never a zero
+    key); offset_mirror (N,) the row holding the mirror image of each row (itself for joints on
+    the mid-plane, whose key sets are not paired).
+    """
+
+    joints: tuple[str, ...]
+    joint_index: np.ndarray
+    width: np.ndarray
+    key_joint: np.ndarray
+    key_rotations: np.ndarray
+    interpolation: np.ndarray
+    offset_vertex: np.ndarray
+    offset_key: np.ndarray
+    offset_mirror: np.ndarray
+
+    @property
+    def n_keys(self) -> int:
+        return len(self.key_joint)
+
+    @property
+    def n_offsets(self) -> int:
+        return len(self.offset_vertex)
+
+    def keys_per_joint(self) -> np.ndarray:
+        """(D,) number of keys of each corrective joint, zero key included."""
+        return np.bincount(self.key_joint, minlength=len(self.joints))
+
+
+def chordal_angles(ra: np.ndarray, rb: np.ndarray) -> np.ndarray:
+    """Rotation angle of ra^T rb, radians in [0, pi], for (..., 3, 3) broadcasting rotations
+    (the formula of :func:`scanfit.skeleton.angles`)."""
+    chord = np.linalg.norm(ra - rb, axis=(-2, -1)) / np.sqrt(8.0)
+    return 2.0 * np.arcsin(np.clip(chord, 0.0, 1.0))
+
+
+def choose_keys(pool: np.ndarray, radius: float) -> np.ndarray:
+    """Greedy farthest-point key rotations: the identity first, then the pooled rotation
+    farthest from every key so far, until all are within ``radius``.
+
+    pool: (P, 3, 3) observed rotations. Returns (K, 3, 3), K >= 1.
+    """
+    keys = [np.eye(3)]
+    nearest = chordal_angles(pool, keys[0])
+    while len(pool) and nearest.max() > radius:
+        far = int(np.argmax(nearest))
+        keys.append(pool[far])
+        nearest = np.minimum(nearest, chordal_angles(pool, pool[far]))
+    return np.stack(keys)
+
+
+def _kernel(rotations: np.ndarray, keys: np.ndarray, width: float) -> np.ndarray:
+    """Gaussian RBF values (..., K) of rotations (..., 3, 3) at keys (K, 3, 3)."""
+    sq = ((rotations[..., None, :, :] - keys) ** 2).sum(axis=(-2, -1))
+    return np.exp(-sq / (2.0 * width ** 2))
+
+
+def build_correctives(skeleton: Skeleton, poses: np.ndarray, deformation: np.ndarray,
+                      deformation_names: tuple[str, ...], mirror: np.ndarray,
+                      width_factor: float = 1.0) -> Correctives:
+    """Keys from observed poses and the offset layout over the deformation regions.
+
+    poses: (P, Q) observed poses; deformation: (V, D) bool regions (the template's) named
+    ``deformation_names`` (skeleton joints); mirror: (V,) mirror vertex of each vertex.
+    width_factor: RBF width as a multiple of the joint's key radius.
+    """
+    names = tuple(deformation_names)
+    joint_index = np.array([skeleton.index(n) for n in names], dtype=np.int64)
+    rel = local_rotations(skeleton, np.asarray(poses, dtype=np.float64))      # (P, J, 3, 3)
+    radius = np.array([SHOULDER_RADIUS if "shoulder" in n else RADIUS for n in names])
+    partner = [names.index(skeleton.joint_names[skeleton.joint_mirror[j]]) for j in joint_index]
+    keys: list[np.ndarray | None] = [None] * len(names)
+    for d, j in enumerate(joint_index):
+        if keys[d] is not None:
+            continue
+        jm = joint_index[partner[d]]
+        pool = np.concatenate([rel[:, j], _MIRROR @ rel[:, jm] @ _MIRROR])
+        keys[d] = choose_keys(pool, radius[d])
+        if partner[d] != d:
+            keys[partner[d]] = _MIRROR @ keys[d] @ _MIRROR
+    width = radius * width_factor
+    key_joint = np.concatenate([np.full(len(k), d) for d, k in enumerate(keys)])
+    interpolation = sp.block_diag([np.linalg.inv(_kernel(k, k, w)) for k, w in zip(keys, width)]).toarray()
+    first_key = np.concatenate([[0], np.cumsum([len(k) for k in keys])])
+    blocks_vertex, blocks_key, block_start = [], [], {}
+    n_rows = 0
+    for d, k in enumerate(keys):
+        region = np.flatnonzero(deformation[:, d])
+        for key in range(first_key[d] + 1, first_key[d + 1]):
+            block_start[key] = (n_rows, region)
+            blocks_vertex.append(region)
+            blocks_key.append(np.full(len(region), key))
+            n_rows += len(region)
+    offset_vertex = np.concatenate(blocks_vertex) if blocks_vertex else np.zeros(0, np.int64)
+    offset_key = np.concatenate(blocks_key) if blocks_key else np.zeros(0, np.int64)
+    offset_mirror = np.arange(n_rows)
+    for d in range(len(names)):
+        if partner[d] == d:
+            continue
+        for i in range(1, len(keys[d])):
+            start, region = block_start[first_key[d] + i]
+            m_start, m_region = block_start[first_key[partner[d]] + i]
+            row_of = np.full(len(mirror), -1)
+            row_of[m_region] = m_start + np.arange(len(m_region))
+            offset_mirror[start:start + len(region)] = row_of[mirror[region]]
+    if np.any(offset_mirror < 0):
+        raise ValueError("build_correctives: deformation regions are not mirror-symmetric")
+    return Correctives(names, joint_index, width, key_joint, np.concatenate(keys), interpolation,
+                       offset_vertex.astype(np.int64), offset_key.astype(np.int64), offset_mirror)
+
+
+def rbf_weights(corr: Correctives, skeleton: Skeleton, q: np.ndarray, derivatives: bool = True
+                ) -> tuple[np.ndarray, np.ndarray | None]:
+    """RBF weights omega (P, C) of poses q (P, Q) and, if asked, d omega / dq (P, C, Q)."""
+    q = np.atleast_2d(np.asarray(q, dtype=np.float64))
+    n_p, n_q = q.shape
+    phi = np.zeros((n_p, corr.n_keys))
+    d_phi = np.zeros((n_p, corr.n_keys, n_q)) if derivatives else None
+    for d, j in enumerate(corr.joint_index):
+        cols = np.flatnonzero(corr.key_joint == d)
+        keys, w = corr.key_rotations[cols], corr.width[d]
+        if derivatives:
+            rot, d_rot = local_rotation_jacobian(skeleton, q, int(j))
+        else:
+            rot = local_rotations(skeleton, q)[:, j]
+        phi[:, cols] = _kernel(rot, keys, w)
+        if derivatives:
+            diff = rot[:, None] - keys                                   # (P, K, 3, 3)
+            # d phi / dq = -phi / w^2 * <R - R_k, dR/dq>_F.
+            d_phi[:, cols] = -(phi[:, cols, None] / w ** 2) * np.einsum("pkab,pqab->pkq", diff, d_rot)
+    omega = phi @ corr.interpolation
+    d_omega = np.einsum("pkq,kc->pcq", d_phi, corr.interpolation) if derivatives else None
+    return omega, d_omega
+
+
+def corrected_dress(corr: Correctives, dress: np.ndarray, offsets: np.ndarray, omega: np.ndarray
+                    ) -> np.ndarray:
+    """Eq. 2: corrected dress shapes (P, V, 3) from dress (V, 3), offsets (N, 3), omega (P, C)."""
+    out = np.repeat(dress[None], len(omega), axis=0)
+    n_v = len(dress)
+    for p, w in enumerate(omega):
+        moved = w[corr.offset_key, None] * offsets
+        for a in range(3):
+            out[p, :, a] += np.bincount(corr.offset_vertex, moved[:, a], minlength=n_v)
+    return out
+
+
+def corrected_dress_vjp(corr: Correctives, offsets: np.ndarray, omega: np.ndarray,
+                        grad_dress: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Vector-Jacobian product of :func:`corrected_dress`.
+
+    grad_dress: (P, V, 3) dLoss / d(corrected dress). Returns dLoss/ddress (V, 3),
+    dLoss/doffsets (N, 3) and dLoss/domega (P, C).
+    """
+    gathered = grad_dress[:, corr.offset_vertex]                         # (P, N, 3)
+    g_offsets = np.einsum("pn,pna->na", omega[:, corr.offset_key], gathered)
+    per_row = np.einsum("na,pna->pn", offsets, gathered)
+    g_omega = np.stack([np.bincount(corr.offset_key, r, minlength=corr.n_keys) for r in per_row])
+    return grad_dress.sum(axis=0), g_offsets, g_omega
+
+
+def smoothness_operator(corr: Correctives, faces: np.ndarray, n_vertices: int) -> sp.csr_matrix:
+    """Eq. 11's differences over mesh edges, (E', N) CSR: one row per (key, edge touching the
+    key's region), +1 / -1 on the offsets at the edge's ends (offsets outside are zero)."""
+    e = mesh.edges(faces)
+    rows, cols, vals, n_rows = [], [], [], 0
+    for key in np.unique(corr.offset_key):
+        members = np.flatnonzero(corr.offset_key == key)
+        row_of = np.full(n_vertices, -1)
+        row_of[corr.offset_vertex[members]] = members
+        touching = e[(row_of[e] >= 0).any(axis=1)]
+        for end, sign in ((0, 1.0), (1, -1.0)):
+            inside = row_of[touching[:, end]] >= 0
+            rows.append(n_rows + np.flatnonzero(inside))
+            cols.append(row_of[touching[inside, end]])
+            vals.append(np.full(inside.sum(), sign))
+        n_rows += len(touching)
+    if not rows:
+        return sp.csr_matrix((0, corr.n_offsets))
+    return sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+                         shape=(n_rows, corr.n_offsets))
