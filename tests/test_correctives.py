@@ -1,0 +1,142 @@
+"""Corrective enveloping (§2.3, eq. 2): greedy keys, RBF interpolation, offsets and derivatives."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from scanfit import correctives as cv
+from scanfit.skeleton import local_rotations
+
+from fit_synthetic import template_bundle
+
+
+@pytest.fixture(scope="module")
+def setup():
+    bundle = template_bundle()
+    skel = bundle.skeleton
+    rng = np.random.default_rng(1)
+    poses = rng.normal(scale=0.3, size=(8, skel.n_pose_dofs))
+    poses[:, :3] = 0.0
+    corr = cv.build_correctives(skel, poses, bundle.deformation, bundle.deformation_names,
+                                bundle.template.mirror)
+    return bundle, poses, corr
+
+
+def test_choose_keys_covers_the_pool_greedily():
+    rng = np.random.default_rng(0)
+    from scipy.spatial.transform import Rotation
+
+    pool = Rotation.from_rotvec(rng.normal(scale=0.4, size=(50, 3))).as_matrix()
+    keys = cv.choose_keys(pool, 0.2)
+    np.testing.assert_array_equal(keys[0], np.eye(3))
+    nearest = cv.chordal_angles(pool[:, None], keys[None]).min(axis=1)
+    assert nearest.max() <= 0.2
+    # Farthest-point order: every added key is more than the radius from all earlier ones.
+    for k in range(1, len(keys)):
+        assert cv.chordal_angles(keys[k], keys[:k]).min() > 0.2
+    assert len(cv.choose_keys(pool, 0.3)) < len(keys)
+
+
+def test_every_observed_pose_is_near_a_key_and_the_shoulder_is_looser(setup):
+    bundle, poses, corr = setup
+    rel = local_rotations(bundle.skeleton, poses)
+    for d, (name, j) in enumerate(zip(corr.joints, corr.joint_index)):
+        keys = corr.key_rotations[corr.key_joint == d]
+        np.testing.assert_allclose(keys[0], np.eye(3))
+        radius = 0.3 if "shoulder" in name else 0.2
+        assert cv.chordal_angles(rel[:, j, None], keys[None]).min(axis=1).max() <= radius + 1e-12
+        assert corr.width[d] == radius
+
+
+def test_left_keys_mirror_the_right_ones_and_offsets_pair_mirror_vertices(setup):
+    bundle, _, corr = setup
+    flip = np.diag([-1.0, 1.0, 1.0])
+    left, right = corr.joints.index("elbow_l"), corr.joints.index("elbow_r")
+    np.testing.assert_allclose(corr.key_rotations[corr.key_joint == left],
+                               flip @ corr.key_rotations[corr.key_joint == right] @ flip, atol=1e-12)
+    m = corr.offset_mirror
+    np.testing.assert_array_equal(m[m], np.arange(corr.n_offsets))
+    paired = m != np.arange(corr.n_offsets)
+    np.testing.assert_array_equal(corr.offset_vertex[m[paired]], bundle.template.mirror[corr.offset_vertex[paired]])
+    assert np.all(corr.key_joint[corr.offset_key] >= 0)
+    # No offsets for zero keys, and every offset inside its joint's deformation region.
+    first = np.concatenate([[0], np.cumsum(corr.keys_per_joint())[:-1]])
+    assert not np.isin(corr.offset_key, first).any()
+    d = corr.key_joint[corr.offset_key]
+    assert bundle.deformation[corr.offset_vertex, d].all()
+
+
+def test_rbf_interpolates_the_keys(setup):
+    bundle, poses, corr = setup
+    skel = bundle.skeleton
+    omega, _ = cv.rbf_weights(corr, skel, np.zeros((1, skel.n_pose_dofs)), derivatives=False)
+    first = np.concatenate([[0], np.cumsum(corr.keys_per_joint())[:-1]])
+    expected = np.zeros(corr.n_keys)
+    expected[first] = 1.0
+    np.testing.assert_allclose(omega[0], expected, atol=1e-9)
+    # A key taken from an observed pose gets weight 1 at that pose, 0 on the joint's other keys.
+    rel = local_rotations(skel, poses)
+    omega, _ = cv.rbf_weights(corr, skel, poses, derivatives=False)
+    hits = 0
+    for c in range(corr.n_keys):
+        j = corr.joint_index[corr.key_joint[c]]
+        match = np.flatnonzero(np.abs(rel[:, j] - corr.key_rotations[c]).max(axis=(1, 2)) < 1e-12)
+        for p in match:
+            same = corr.key_joint == corr.key_joint[c]
+            np.testing.assert_allclose(omega[p, same], (np.arange(corr.n_keys) == c)[same], atol=1e-8)
+            hits += 1
+    assert hits > 5
+
+
+def test_rbf_derivatives_match_finite_differences(setup):
+    bundle, poses, corr = setup
+    skel = bundle.skeleton
+    q = poses[:2] * 0.7
+    _, d_omega = cv.rbf_weights(corr, skel, q)
+    direction = np.random.default_rng(2).normal(size=q.shape)
+    h = 1e-6
+    plus, _ = cv.rbf_weights(corr, skel, q + h * direction, derivatives=False)
+    minus, _ = cv.rbf_weights(corr, skel, q - h * direction, derivatives=False)
+    np.testing.assert_allclose((plus - minus) / (2 * h), np.einsum("pcq,pq->pc", d_omega, direction),
+                               atol=1e-6 * np.abs(d_omega).max())
+
+
+def test_corrected_dress_and_its_vjp(setup):
+    bundle, poses, corr = setup
+    rng = np.random.default_rng(3)
+    dress = bundle.template.vertices
+    offsets = rng.normal(size=(corr.n_offsets, 3)) * 1e-3
+    omega = rng.random(size=(2, corr.n_keys))
+    out = cv.corrected_dress(corr, dress, offsets, omega)
+    expected = np.repeat(dress[None], 2, axis=0)
+    for p in range(2):
+        np.add.at(expected[p], corr.offset_vertex, omega[p, corr.offset_key, None] * offsets)
+    np.testing.assert_allclose(out, expected, atol=1e-15)
+    grad = rng.normal(size=out.shape)
+    g_dress, g_off, g_omega = cv.corrected_dress_vjp(corr, offsets, omega, grad)
+    np.testing.assert_allclose(g_dress, grad.sum(axis=0))
+    # The map is linear in (dress, offsets) and in omega: check <grad, J v> = <J^T grad, v>.
+    d_off, d_omega = rng.normal(size=offsets.shape), rng.normal(size=omega.shape)
+    lhs = (grad * (cv.corrected_dress(corr, dress, d_off, omega) - dress)).sum()
+    np.testing.assert_allclose(lhs, (g_off * d_off).sum(), rtol=1e-10)
+    lhs = (grad * (cv.corrected_dress(corr, dress, offsets, d_omega) - dress)).sum()
+    np.testing.assert_allclose(lhs, (g_omega * d_omega).sum(), rtol=1e-10)
+
+
+def test_smoothness_operator_is_eq_11(setup):
+    bundle, _, corr = setup
+    t = bundle.template
+    op = cv.smoothness_operator(corr, t.faces, t.n_vertices)
+    offsets = np.random.default_rng(4).normal(size=(corr.n_offsets, 3))
+    from scanfit import mesh
+
+    edges = mesh.edges(t.faces)
+    expected = 0.0
+    for key in np.unique(corr.offset_key)[:5]:
+        full = np.zeros((t.n_vertices, 3))
+        rows = corr.offset_key == key
+        full[corr.offset_vertex[rows]] = offsets[rows]
+        expected += ((full[edges[:, 0]] - full[edges[:, 1]]) ** 2).sum()
+    keep = np.isin(corr.offset_key, np.unique(corr.offset_key)[:5])
+    got = ((op @ np.where(keep[:, None], offsets, 0.0)) ** 2).sum()
+    np.testing.assert_allclose(got, expected, rtol=1e-12)

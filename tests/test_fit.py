@@ -1,0 +1,79 @@
+"""The single-character fit (§4.1, eq. 8): analytic gradients against central differences,
+block solvers, symmetry, and recovery of a synthetic character."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from scanfit import fit
+
+import fit_synthetic as fs
+
+
+@pytest.fixture(scope="module")
+def syn():
+    return fs.make(fs.template_bundle(), n_scans=3, bone_scale=1.01)
+
+
+def _symmetric_direction(model, char, name, rng):
+    d = rng.normal(size=char.block(name).shape)
+    if name in model.mirrors:
+        m = model.mirrors[name]
+        d = m.expand(m.project(d.ravel())).reshape(d.shape)
+    return d
+
+
+@pytest.mark.parametrize("name", fit.BLOCKS)
+def test_gradient_matches_central_differences(syn, name):
+    rng = np.random.default_rng(hash(name) % 2**32)
+    data = fit.FitData(syn.data.targets, syn.data.confidence, 0, np.array([3, 8]),
+                       syn.data.targets[0, [10, 20]] + 0.01)
+    char = fit.replace(syn.start, offsets=syn.truth.offsets * 0.5)
+    var = fit.Variances()
+    _, grads = fit.energy(syn.model, data, char, var)
+    d = _symmetric_direction(syn.model, char, name, rng)
+    h = 1e-6 if name != "weights" else 1e-7
+    plus = fit.energy(syn.model, data, fit.replace(char, **{name: char.block(name) + h * d}), var)[0]["total"]
+    minus = fit.energy(syn.model, data, fit.replace(char, **{name: char.block(name) - h * d}), var)[0]["total"]
+    numeric, analytic = (plus - minus) / (2 * h), float((grads[name] * d).sum())
+    assert abs(numeric - analytic) <= 1e-5 * abs(analytic) + 1e-3, (numeric, analytic)
+
+
+def test_mirror_map_round_trips_and_is_its_own_adjoint():
+    partner = np.array([1, 0, 2, 4, 3])
+    m = fit.MirrorMap.from_partners(partner, 3, flip_x=True)
+    rng = np.random.default_rng(0)
+    p, g = rng.normal(size=m.n_params), rng.normal(size=15)
+    full = m.expand(p).reshape(5, 3)
+    np.testing.assert_allclose(full[1], full[0] * [-1, 1, 1])
+    assert full[2, 0] == 0.0
+    np.testing.assert_allclose((m.expand(p) * g).sum(), (p * m.reduce(g)).sum())
+    np.testing.assert_allclose(m.expand(m.project(m.expand(p))), m.expand(p))
+
+
+def test_block_solvers_lower_the_energy_and_the_dress_solve_is_exact(syn):
+    var = fit.Variances()
+    start = syn.start
+    e0 = fit.energy(syn.model, syn.data, start, var)[0]["data"]
+    posed = fit.solve_poses(syn.model, syn.data, start, var, iterations=2)
+    e1 = fit.energy(syn.model, syn.data, posed, var)[0]["data"]
+    dressed = fit.solve_dress(syn.model, syn.data, posed)
+    e2, grads = fit.energy(syn.model, syn.data, dressed, var)
+    assert e2["data"] < e1 < e0
+    # At the exact minimiser the (symmetric) dress gradient of the data term vanishes.
+    g = syn.model.mirrors["dress"].reduce(grads["dress"].ravel())
+    first = fit.energy(syn.model, syn.data, posed, var)[1]["dress"]
+    assert np.abs(g).max() < 1e-6 * np.abs(syn.model.mirrors["dress"].reduce(first.ravel())).max()
+
+
+def test_fit_recovers_a_synthetic_character(syn):
+    settings = fit.FitSettings(iterations=(5, 10, 25, 0), segment=15)
+    fitter = fit.Fitter(syn.model, syn.data, fit.FitState(0, 0, syn.start, fit.Variances()), settings)
+    while not fitter.state.done:
+        fitter.step()
+    clean = fit.posed(syn.model, syn.truth)
+    rms = lambda c: 1e3 * np.sqrt(((fit.posed(syn.model, c) - clean) ** 2).sum(-1).mean())
+    start, end = rms(syn.start), rms(fitter.state.char)
+    energies = [row[2] for row in fitter.state.log]
+    assert np.all(np.diff(energies) <= 1e-9 * abs(energies[0]))
+    assert end < 3.0 and end < 0.1 * start, (start, end)
