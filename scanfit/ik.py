@@ -275,6 +275,14 @@ class IkSettings:
     quaternion_sigma: float = 0.01
     robust_scale: float = 3.0
     reject_m: float = 0.04
+    # Landmarks of the standard scan further than this from where their template neighbours
+    # put them are mislabelled (clean ones stay within ~65 mm: the standing pose is not the
+    # template's rest pose); see :func:`inconsistent_landmarks`.
+    landmark_reject_m: float = 0.10
+    # A weak prior on bones towards the template's, scaled by the subject's size: relative
+    # sigma per bone. Two poses alone leave some bone lengths free; eq. 9 pins them, and this
+    # only keeps a fit without it from running away (kept with eq. 9 too, for a fair comparison).
+    bone_sigma_rel: float = 0.15
     use_prior: bool = True
     min_markers: int = 30
     max_iterations: int = 200
@@ -339,6 +347,50 @@ def _robust_placement(model: np.ndarray, data: np.ndarray) -> tuple[float, np.nd
     return s, rot, t
 
 
+def bone_prior(skeleton: Skeleton, scale: float, sigma_rel: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The weak bone prior: length DOF indices (B',), targets (B',) and sigmas (B',), metres.
+
+    Targets are the template's rest bones times the subject's size ``scale``; a bone given by
+    a 3-vector (the clavicle's and hip's offsets) has one sigma, relative to its length, on
+    each component, so a component that is zero at rest is not pinned harder than the others.
+    """
+    rest = skeleton.rest_bones()
+    rows = np.array([k for k, n in enumerate(skeleton.bone_dof_names) if not n.endswith(".carrying")])
+    group = np.array([skeleton.bone_dof_names[k].split(".")[0] for k in rows])
+    length = np.array([np.linalg.norm(rest[rows[group == g]]) for g in group])
+    return rows, scale * rest[rows], sigma_rel * scale * length
+
+
+def inconsistent_landmarks(rest_markers: np.ndarray, scan: np.ndarray, reject_m: float, k: int = 7
+                           ) -> np.ndarray:
+    """(M,) bool: markers of a standing scan (M, 3), NaN absent, that disagree with their
+    neighbours: mislabelled (e.g. two names swapped).
+
+    Each present marker is predicted from its ``k`` nearest template neighbours (rest markers
+    (M, 3)), placed on the scan by a robust similarity; the worst marker further than
+    ``reject_m`` (metres) from its prediction is flagged, and the test repeated without it,
+    one at a time, because a mislabelled marker also spoils its neighbours' predictions.
+    Meant for the standard scan, whose pose is close enough to the template's rest pose for
+    a local similarity to hold.
+    """
+    bad = ~np.isfinite(scan).all(axis=1)
+    dist = np.linalg.norm(rest_markers[:, None] - rest_markers[None], axis=2)
+    np.fill_diagonal(dist, np.inf)
+    while True:
+        good = np.flatnonzero(~bad)
+        if len(good) <= k:
+            return bad & np.isfinite(scan).all(axis=1)
+        near = good[np.argsort(dist[np.ix_(good, good)], axis=1)[:, :k]]       # (G, k)
+        err = np.empty(len(good))
+        for g, (m, nb) in enumerate(zip(good, near)):
+            s, rot, t = _robust_placement(rest_markers[nb], scan[nb])
+            err[g] = np.linalg.norm(s * rot @ rest_markers[m] + t - scan[m])
+        worst = int(np.argmax(err))
+        if err[worst] <= reject_m:
+            return bad & np.isfinite(scan).all(axis=1)
+        bad[good[worst]] = True
+
+
 def _quaternion_dofs(skeleton: Skeleton) -> np.ndarray:
     """(K, 4) pose DOF indices of every quaternion factor."""
     return np.array([f.dofs for fs in skeleton.rotations for f in fs if f.axis is None], dtype=np.int64)
@@ -357,6 +409,9 @@ class _Problem:
     prior_rows: np.ndarray        # (C',) joint index of each prior centre
     prior_targets: np.ndarray     # (C', 3)
     prior_sigmas: np.ndarray      # (C',) metres per axis
+    bone_rows: np.ndarray         # (B',) bone DOFs with a prior (the lengths, not carrying angles)
+    bone_targets: np.ndarray      # (B',) metres
+    bone_sigmas: np.ndarray       # (B',) metres
 
     @property
     def sizes(self) -> tuple[int, int, int]:
@@ -439,6 +494,9 @@ def _terms(p: _Problem, x: np.ndarray, active: np.ndarray) -> _Terms:
     scalar_r.append(b[carrying] / st.carrying_sigma_rad)
     scalar_c.append(carrying)
     scalar_v.append(np.full(len(carrying), 1.0 / st.carrying_sigma_rad))
+    scalar_r.append((b[p.bone_rows] - p.bone_targets) / p.bone_sigmas)
+    scalar_c.append(p.bone_rows)
+    scalar_v.append(1.0 / p.bone_sigmas)
     r_s, c_s, v_s = (np.concatenate(a) for a in (scalar_r, scalar_c, scalar_v))
     rows.append(n_rows + np.arange(len(r_s)))
     cols.append(c_s)
@@ -566,6 +624,10 @@ def fit_subject(skeleton: Skeleton, model: MarkerModel, rest_markers: np.ndarray
     measured = np.asarray(measured, dtype=np.float64)
     present = np.isfinite(measured).all(axis=2)
     active = present.copy()
+    if standard is not None:
+        # A mislabelled landmark of the standard scan would corrupt the eq. 9 prior before the
+        # fit can reject it: drop those inconsistent with their neighbours first.
+        active[standard] &= ~inconsistent_landmarks(rest_markers, measured[standard], settings.landmark_reject_m)
     q0, placements = _place_scans(skeleton, model, rest_markers, measured)
     use_prior = settings.use_prior and standard is not None
     scale = placements[standard][0] if standard is not None else float(np.median([p[0] for p in placements]))
@@ -587,7 +649,8 @@ def fit_subject(skeleton: Skeleton, model: MarkerModel, rest_markers: np.ndarray
             b = skeleton.bones_from_joint_centres(
                 {skeleton.cube_names[j]: (c - t) @ rot for j, c in zip(rows, targets)})
         problem = _Problem(skeleton, np.asarray(model.marker_joint), measured, offsets, settings,
-                           standard if use_prior else None, rows, targets, sigmas)
+                           standard if use_prior else None, rows, targets, sigmas,
+                           *bone_prior(skeleton, scale, settings.bone_sigma_rel))
         # Plain least squares first: from the standing initial guess a seated leg is far off,
         # and a robust loss would discount exactly the markers that must pull it into place.
         x, _, its, _ = _levenberg_marquardt(problem, problem.join(b, q0, offsets), active, poses_only, np.inf)

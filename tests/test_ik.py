@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 
 from scanfit import ik
 from scanfit.assets import MakeHumanAssets
@@ -11,7 +12,7 @@ from scanfit.skinning import rigid_points
 
 # Priors too weak to bias an exact fit; the quaternion gauge is kept.
 LOOSE = ik.IkSettings(use_prior=False, offset_sigma_m=1e3, pose_sigma_rad=1e3, clavicle_sigma_rad=1e3,
-                      carrying_sigma_rad=1e3, tolerance=1e-12, max_iterations=60, min_markers=10)
+                      carrying_sigma_rad=1e3, bone_sigma_rel=1e3, tolerance=1e-12, max_iterations=60, min_markers=10)
 
 
 @pytest.fixture(scope="module")
@@ -77,11 +78,11 @@ def test_missing_markers_are_allowed(skel, world):
     np.testing.assert_allclose(result.bones, world["b"], atol=5e-4)
 
 
-def test_swapped_marker_pair_is_rejected(skel, world):
-    """Two far-apart markers with their names swapped in a (non-standard) scan move no joint
-    centre by more than 10 mm, and both are flagged as rejected. (The same swap in the
-    standard scan, which also corrupts the eq. 9 prior, is not yet handled: see the report.)"""
-    scan = 2
+@pytest.mark.parametrize("scan", [0, 2], ids=["standard", "other"])
+def test_swapped_marker_pair_is_rejected(skel, world, scan):
+    """Two far-apart markers with their names swapped in one scan, the standard one (whose
+    landmarks also make the eq. 9 prior) or another, move no joint centre by more than 10 mm,
+    and both are flagged as rejected."""
     settings = ik.IkSettings(min_markers=10)
     clean = fit(skel, world, world["measured"], settings, standard=0)
     left, right = (skel.index(n) for n in ("wrist_l", "ankle_r"))
@@ -92,6 +93,17 @@ def test_swapped_marker_pair_is_rejected(skel, world):
     result = fit(skel, world, swapped, settings, standard=0)
     assert (result.status[scan, [a, c]] == ik.REJECTED).all()
     assert np.linalg.norm(result.joint_centres - clean.joint_centres, axis=2).max() < 0.010
+
+
+def test_inconsistent_landmarks_flags_a_swapped_pair_only(skel, world):
+    """On a moved and scaled copy of the rest markers nothing is flagged; swapping a wrist and
+    an ankle marker flags exactly that pair."""
+    rot = Rotation.from_rotvec([0.1, 0.5, -0.2]).as_matrix()
+    scan = 1.05 * world["rest"] @ rot.T + [0.3, 0.9, -0.1]
+    assert not ik.inconsistent_landmarks(world["rest"], scan, 0.1).any()
+    pair = [int(np.flatnonzero(world["model"].marker_joint == skel.index(n))[0]) for n in ("wrist_l", "ankle_r")]
+    scan[pair] = scan[pair[::-1]]
+    assert np.flatnonzero(ik.inconsistent_landmarks(world["rest"], scan, 0.1)).tolist() == sorted(pair)
 
 
 def test_check_scan_refuses_too_few_markers():
@@ -122,7 +134,7 @@ def test_jacobian_matches_finite_differences(skel, world):
                                                  np.ones(len(measured[0]), bool), 0.003)
     assert len(rows) == len(model.regressor.joints)
     problem = ik._Problem(skel, model.marker_joint, measured, world["rest"] * 0.1, ik.IkSettings(), 0,
-                          rows, targets, sigmas)
+                          rows, targets, sigmas, *ik.bone_prior(skel, 1.02, 0.15))
     x = problem.join(world["b"], world["q"][:2] + rng.normal(0, 0.05, (2, skel.n_pose_dofs)),
                      rng.normal(0, 0.05, (len(model.marker_joint), 3)))
     active = np.ones(measured.shape[:2], dtype=bool)
