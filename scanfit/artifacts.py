@@ -122,6 +122,35 @@ SCHEMAS: dict[str, Schema] = {
             "One scan matched by Allen 2003 template fitting (paper §3, Fig. 4); root attributes "
             "scan_id, init, energy_* (final terms), iterations, seconds.",
         ),
+        Schema(
+            "character",
+            1,
+            {
+                "dress": "(V, 3) float64, metres: dress shape v̄ (without correctives)",
+                "bones": "(B,) float64, metres / radians: bone DOFs b",
+                "scans/ids": "(S,) str: the matched scans fitted", "scans/poses": "(S, Q) float64: q per scan",
+                "weights/data": "(Z,) float64: enveloping weights s on the influence pattern (zeros kept)",
+                "weights/indices": "(Z,) int64", "weights/indptr": "(V + 1,) int64",
+                "weights/joint_names": "(J,) str: skinning frames, the template's influence_names",
+                "correctives/joints": "(D,) str: corrective joints (the template's deformation_names)",
+                "correctives/width": "(D,) float64, rad: RBF widths",
+                "correctives/key_joint": "(C,) int64: corrective joint of each key, zero key first",
+                "correctives/key_rotations": "(C, 3, 3) float64: key rotations relative to the parent",
+                "correctives/interpolation": "(C, C) float64: inverse RBF kernel matrices (block diagonal)",
+                "correctives/offset_vertex": "(N,) int64: vertex of each offset row",
+                "correctives/offset_key": "(N,) int64: key of each offset row (never a zero key)",
+                "correctives/offset_mirror": "(N,) int64: row holding each row's mirror image",
+                "correctives/offsets": "(N, 3) float64, metres: corrective offsets k",
+                "variances": "(4,) float64: sigma_v^2 (m^2), sigma_b^2 (m^2), sigma_s^2, sigma_k^2 (m^2)",
+                "fit/stage": "() int64: schedule stages completed (4 when complete)",
+                "fit/spent": "() int64: L-BFGS-B iterations spent in the current stage",
+                "fit/log": "(L, 4) float64: per round stage, iterations, energy, RMS mm",
+            },
+            "One character fitted to its matched scans (paper §4.1, eq. 8): c = (v̄, b, k), s and "
+            "q per scan. Root attribute 'status' is 'complete', or 'checkpoint' for a fit in "
+            "progress (the same datasets hold the optimiser state between rounds; rerunning "
+            "'scanfit fit' continues it).",
+        ),
     )
 }
 
@@ -403,3 +432,56 @@ def load_template(path: str | os.PathLike) -> TemplateBundle:
         deformation_names=tuple(art["regions/deformation_names"]),
         markers=MarkerModel.from_datasets(art.datasets, skeleton),
     )
+
+
+# --- the character artifact <-> library objects -----------------------------------------------
+
+_CORRECTIVE_FIELDS = ("width", "key_joint", "key_rotations", "interpolation", "offset_vertex",
+                      "offset_key", "offset_mirror")
+
+
+def character_datasets(correctives, state, scan_ids, pattern, joint_names) -> dict[str, np.ndarray]:
+    """Datasets of a character artifact: ``correctives`` (:class:`scanfit.correctives.Correctives`),
+    ``state`` (:class:`scanfit.fit.FitState`), scan ids (S,), the weight ``pattern`` (V, J) CSR
+    and its J joint names."""
+    char = state.char
+    out = {"dress": char.dress, "bones": char.bones, "scans/ids": list(scan_ids), "scans/poses": char.poses,
+           "weights/data": char.weights, "weights/indices": pattern.indices.astype(np.int64),
+           "weights/indptr": pattern.indptr.astype(np.int64), "weights/joint_names": list(joint_names),
+           "correctives/joints": list(correctives.joints), "correctives/offsets": char.offsets,
+           "variances": state.var.as_array(), "fit/stage": np.int64(state.stage),
+           "fit/spent": np.int64(state.spent), "fit/log": np.asarray(state.log, dtype=np.float64).reshape(-1, 4)}
+    out.update({f"correctives/{name}": getattr(correctives, name) for name in _CORRECTIVE_FIELDS})
+    return out
+
+
+def load_character(path: str | os.PathLike, bundle: TemplateBundle):
+    """Read a character artifact made for ``bundle``'s template.
+
+    Returns (correctives, state, scan ids, status) with status 'complete' or 'checkpoint';
+    raises :class:`ScanfitError` for another template, joint set or inconsistent arrays.
+    """
+    from .correctives import Correctives
+    from .fit import Character, FitState, Variances
+
+    art = read_artifact(path, "character", template_hash=bundle.hash)
+    if tuple(art["weights/joint_names"]) != bundle.influence_names:
+        raise ScanfitError(f"{art.path}: character weights are not on the template's skinning frames")
+    joints = tuple(art["correctives/joints"])
+    try:
+        skeleton = bundle.skeleton
+        correctives = Correctives(joints, np.array([skeleton.index(j) for j in joints], dtype=np.int64),
+                                  **{name: art[f"correctives/{name}"] for name in _CORRECTIVE_FIELDS})
+        char = Character(art["dress"].astype(np.float64), art["bones"].astype(np.float64),
+                         art["scans/poses"].astype(np.float64), art["weights/data"].astype(np.float64),
+                         art["correctives/offsets"].astype(np.float64))
+        n_v = bundle.template.n_vertices
+        if (char.dress.shape != (n_v, 3) or char.offsets.shape != (len(correctives.offset_vertex), 3)
+                or len(art["weights/indptr"]) != n_v + 1 or len(char.poses) != len(art["scans/ids"])):
+            raise ValueError("array shapes disagree")
+    except (ValueError, IndexError) as exc:
+        raise ScanfitError(f"{art.path}: damaged character artifact: {exc}") from None
+    log = [tuple(row) for row in art["fit/log"].tolist()]
+    state = FitState(int(art["fit/stage"]), int(art["fit/spent"]), char, Variances(*art["variances"].tolist()),
+                     [(int(a), int(b), c, d) for a, b, c, d in log])
+    return correctives, state, tuple(art["scans/ids"]), str(art.attributes.get("status", "complete"))

@@ -1,0 +1,232 @@
+"""``scanfit fit PROJECT --subject ID``: the single-character MAP fit (paper §4.1, eq. 8).
+
+Reads the subject's matched scans, its IK bones and poses and the initial weights; writes the
+``character`` artifact. Resumable: between optimiser rounds the whole state is written into
+the output file (status 'checkpoint') at most every ``--checkpoint-every`` seconds, always
+atomically; SIGTERM or SIGINT writes a checkpoint and exits with status 75 (EX_TEMPFAIL).
+Rerunning the same command continues from the checkpoint and gives the same iterates as an
+uninterrupted run; ``--restart`` ignores it. Progress goes to the terminal and to
+``<out>.log``.
+"""
+from __future__ import annotations
+
+import json
+import signal
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Callable
+
+import click
+import numpy as np
+
+from scanfit import correctives as cv
+from scanfit import fit
+from scanfit.artifacts import (TemplateBundle, character_datasets, file_hash, load_character, load_template,
+                               load_weights, read_artifact, write_artifact)
+from scanfit.errors import ScanfitError
+
+INTERRUPTED = 75  # EX_TEMPFAIL: stopped by a signal, checkpoint written, rerun to continue
+
+
+@dataclass(frozen=True, eq=False)
+class FitJob:
+    """Everything a fit needs, in memory: structure, data, the start, settings and provenance."""
+
+    bundle: TemplateBundle
+    model: fit.Model
+    data: fit.FitData
+    start: fit.Character
+    scan_ids: tuple[str, ...]
+    settings: fit.FitSettings
+    inputs: dict
+    parameters: dict
+
+
+def make_job(bundle: TemplateBundle, targets: np.ndarray, confidence: np.ndarray, scan_ids: tuple[str, ...],
+             standard: int | None, poses: np.ndarray, bones: np.ndarray, weights, settings: fit.FitSettings,
+             prior_joints: np.ndarray | None = None, prior_centres: np.ndarray | None = None,
+             inputs: dict | None = None) -> FitJob:
+    """The fit of one character: keys from its (IK) poses, dress from its standard scan.
+
+    targets (S, V, 3) and confidence (S, V) of the matched scans; poses (S, Q), bones (B,);
+    weights (V, J) sparse initial weights (zero outside the influence regions).
+    """
+    t, skel = bundle.template, bundle.skeleton
+    corr = cv.build_correctives(skel, poses, bundle.deformation, bundle.deformation_names, t.mirror)
+    model = fit.build_model(skel, t.faces, t.mirror, bundle.influence, t.umbrella, corr)
+    rows = np.repeat(np.arange(t.n_vertices), np.diff(model.pattern.indptr))
+    w = np.asarray(weights[rows, model.pattern.indices]).ravel()
+    data = fit.FitData(np.asarray(targets, float), np.asarray(confidence, float), standard,
+                       np.zeros(0, np.int64) if prior_joints is None else np.asarray(prior_joints, np.int64),
+                       np.zeros((0, 3)) if prior_centres is None else np.asarray(prior_centres, float))
+    start = fit.Character(np.zeros_like(t.vertices), np.asarray(bones, float), np.asarray(poses, float), w,
+                          np.zeros((corr.n_offsets, 3)))
+    start = fit.symmetrised(model, fit.replace(start, dress=fit.initial_dress(model, data, start.bones,
+                                                                                start.poses, w)))
+    parameters = {"settings": asdict(settings), "scans": list(scan_ids), "standard": standard}
+    return FitJob(bundle, model, data, start, tuple(scan_ids), settings, dict(inputs or {}), parameters)
+
+
+def _write(job: FitJob, out: Path, state: fit.FitState, status: str) -> None:
+    attributes = {"status": status}
+    if state.log:
+        attributes.update({"energy": state.log[-1][2], "rms_mm": state.log[-1][3]})
+    write_artifact(out, "character",
+                   character_datasets(job.model.correctives, state, job.scan_ids, job.model.pattern,
+                                      job.bundle.influence_names),
+                   template_hash=job.bundle.hash, parameters=job.parameters, inputs=job.inputs,
+                   attributes=attributes)
+
+
+def _resume_state(job: FitJob, out: Path) -> tuple[fit.FitState, str] | None:
+    """The saved state and status of a previous run of the same job, None if there is none."""
+    if not out.exists():
+        return None
+    try:
+        _, state, scan_ids, status = load_character(out, job.bundle)
+        art = read_artifact(out, "character", template_hash=job.bundle.hash)
+    except ScanfitError as exc:
+        raise ScanfitError(f"{out}: cannot resume from it ({exc}); rerun with --restart to start over") from None
+    same = (art.parameters == json.loads(json.dumps(job.parameters, default=str))
+            and art.inputs == job.inputs and scan_ids == job.scan_ids)
+    if not same:
+        raise ScanfitError(f"{out}: was made from other inputs or settings; rerun with --restart "
+                           "to replace it")
+    return state, status
+
+
+def run_job(job: FitJob, out: str | Path, checkpoint_every: float = 60.0, restart: bool = False,
+            echo: Callable[[str], None] = print) -> int:
+    """Fit ``job`` into ``out``; returns 0 when complete, :data:`INTERRUPTED` after a signal.
+
+    Checkpoints are written between rounds when ``checkpoint_every`` seconds have passed since
+    the last one (0: after every round).
+    """
+    out = Path(out)
+    resumed = None if restart else _resume_state(job, out)
+    if resumed is not None and resumed[1] == "complete":
+        echo(f"fit: {out} is complete (rerun with --restart to fit again)")
+        return 0
+    state = resumed[0] if resumed else fit.FitState(0, 0, job.start, fit.Variances())
+    fitter = fit.Fitter(job.model, job.data, state, job.settings)
+    stop = {"signal": None}
+
+    def handler(signum, _frame):
+        stop["signal"] = signum
+
+    previous = {s: signal.signal(s, handler) for s in (signal.SIGTERM, signal.SIGINT)}
+    log = open(out.with_name(out.name + ".log"), "a")
+
+    def say(message: str) -> None:
+        echo(message)
+        log.write(message + "\n")
+        log.flush()
+
+    say(f"fit: {len(job.scan_ids)} scans, {job.model.correctives.n_keys} keys, "
+        f"{job.model.correctives.n_offsets} offset rows"
+        + (f", resuming at stage {state.stage} iteration {state.spent}" if resumed else ""))
+    last = time.monotonic()
+    try:
+        while not fitter.state.done:
+            try:
+                fitter.step(interrupt=lambda: stop["signal"] is not None)
+            except fit.Interrupted:
+                pass
+            if stop["signal"] is not None:
+                _write(job, out, fitter.state, "checkpoint")
+                say(f"fit: stopped by signal {stop['signal']}; checkpoint at stage {fitter.state.stage} "
+                    f"iteration {fitter.state.spent} in {out}; rerun to continue")
+                return INTERRUPTED
+            stage, spent, energy, rms = fitter.state.log[-1]
+            say(f"stage {stage} ({'+'.join(fit.SCHEDULE[stage])}) iteration {spent}: energy {energy:.6g}, "
+                f"rms {rms:.3f} mm")
+            if not fitter.state.done and time.monotonic() - last >= checkpoint_every:
+                _write(job, out, fitter.state, "checkpoint")
+                last = time.monotonic()
+        _write(job, out, fitter.state, "complete")
+        v = fitter.state.var
+        say(f"fit: complete -> {out}; sigma_v {1e3 * np.sqrt(v.v):.3f} mm, sigma_b {1e3 * np.sqrt(v.b):.3f} mm, "
+            f"sigma_s {np.sqrt(v.s):.4g}, sigma_k {1e3 * np.sqrt(v.k):.3f} mm")
+        return 0
+    finally:
+        log.close()
+        for s, h in previous.items():
+            signal.signal(s, h)
+
+
+# --- reading a project's artifacts --------------------------------------------------------------
+
+def load_job(project: str | Path, subject: str, template_path: str | Path, weights_path: str | Path,
+             skeletons_path: str | Path, matched_dir: str | Path, settings: fit.FitSettings,
+             holdout: tuple[str, ...] = ()) -> FitJob:
+    """The fit job of one subject of a project from the stage artifacts (scans in ``holdout``
+    left out). The eq. 9 prior comes from the standard scan's markers through the template's
+    joint-centre regressor (the one marker IK uses)."""
+    from scanfit.inputs import read_project
+
+    from stages.match import read_poses, scan_markers
+
+    bundle = load_template(template_path)
+    weights = load_weights(weights_path, bundle)
+    poses = read_poses(skeletons_path, bundle)
+    proj = read_project(project)
+    try:
+        subj = next(s for s in proj.subjects if s.id == subject)
+    except StopIteration:
+        raise ScanfitError(f"{project}: no subject {subject!r}") from None
+    entries = [e for e in subj.scans if e.id not in holdout]
+    missing = [e.id for e in entries if e.id not in poses]
+    if missing:
+        raise ScanfitError(f"{skeletons_path}: no IK pose for {', '.join(missing)}")
+    targets, confidence, inputs = [], [], {}
+    for e in entries:
+        path = Path(matched_dir) / f"{e.id}.h5"
+        art = read_artifact(path, "matched", template_hash=bundle.hash)
+        targets.append(art["vertices"])
+        confidence.append(art["confidence"])
+        inputs[str(path)] = file_hash(path)
+    for p in (template_path, weights_path, skeletons_path):
+        inputs[str(p)] = file_hash(p)
+    ids = tuple(e.id for e in entries)
+    standard = ids.index(subj.standard_scan) if subj.standard_scan in ids else None
+    prior_joints = prior_centres = None
+    if standard is not None:
+        landmarks = scan_markers(entries[standard], proj.marker_names, bundle.template.markers.names)
+        centres, ok = bundle.markers.regressor.predict(landmarks)
+        cubes = list(bundle.skeleton.cube_names)
+        joints = [cubes.index(c) for c in np.asarray(bundle.markers.regressor.joints)[ok]]
+        prior_joints, prior_centres = np.array(joints, dtype=np.int64), centres[ok]
+    return make_job(bundle, np.stack(targets), np.stack(confidence), ids, standard,
+                    np.stack([poses[i].q for i in ids]), poses[ids[0]].b, weights, settings,
+                    prior_joints, prior_centres, inputs)
+
+
+@click.command("fit")
+@click.argument("project", type=click.Path(dir_okay=False, exists=True))
+@click.option("--subject", required=True, help="Subject id in the project.")
+@click.option("--template", "template_path", type=click.Path(dir_okay=False), required=True)
+@click.option("--weights", "weights_path", type=click.Path(dir_okay=False), required=True,
+              help="Initial weights (scanfit skin-init).")
+@click.option("--skeletons", "skeletons_path", type=click.Path(dir_okay=False), required=True,
+              help="Bones and poses (scanfit ik).")
+@click.option("--matched", "matched_dir", type=click.Path(file_okay=False), required=True,
+              help="Folder of matched/<scan>.h5 (scanfit match).")
+@click.option("--out", type=click.Path(dir_okay=False), required=True, help="Character artifact to write.")
+@click.option("--holdout", multiple=True, help="Leave this scan out of the fit (repeatable).")
+@click.option("--iterations", default="40,60,100,100", show_default=True,
+              help="L-BFGS-B iterations of the four schedule stages (q+v̄; +s+b; +k; after the variances).")
+@click.option("--checkpoint-every", type=float, default=60.0, show_default=True, help="Seconds between checkpoints.")
+@click.option("--restart", is_flag=True, help="Ignore an existing checkpoint and start over.")
+def command(project, subject, template_path, weights_path, skeletons_path, matched_dir, out, holdout,
+            iterations, checkpoint_every, restart) -> None:
+    """Fit one character (v̄, b, s, k and q per scan) to its matched scans (paper §4.1)."""
+    try:
+        its = tuple(int(x) for x in iterations.split(","))
+    except ValueError:
+        raise click.BadParameter("want four comma-separated integers", param_hint="--iterations") from None
+    if len(its) != len(fit.SCHEDULE):
+        raise click.BadParameter(f"want {len(fit.SCHEDULE)} integers", param_hint="--iterations")
+    job = load_job(project, subject, template_path, weights_path, skeletons_path, matched_dir,
+                   fit.FitSettings(iterations=its), tuple(holdout))
+    raise SystemExit(run_job(job, out, checkpoint_every, restart, click.echo))

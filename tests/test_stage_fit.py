@@ -1,0 +1,98 @@
+"""``scanfit fit`` resumability: kill mid-way with SIGTERM, rerun, same result; corrupted
+checkpoints; --restart. Runs the stage's run_job on a synthetic character in a subprocess."""
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from scanfit.artifacts import load_character, read_artifact, template_datasets, write_artifact
+from scanfit.errors import ScanfitError
+
+import fit_synthetic as fs
+
+SCRIPT = """
+import sys
+sys.path.insert(0, {tests!r})
+import fit_synthetic as fs
+from scanfit import fit
+from scanfit.artifacts import load_template
+from stages.fit import make_job, run_job
+
+bundle = load_template({template!r})
+syn = fs.make(bundle, n_scans=3)
+settings = fit.FitSettings(iterations=(2, 4, 6, 2), segment=2, pose_iterations=2)
+job = make_job(bundle, syn.data.targets, syn.data.confidence, ("a", "b", "c"), 0, syn.start.poses,
+               syn.start.bones, fit.weight_matrix(syn.model, syn.start.weights), settings)
+sys.exit(run_job(job, sys.argv[1], checkpoint_every=0.0, restart="--restart" in sys.argv))
+"""
+
+
+@pytest.fixture(scope="module")
+def script(tmp_path_factory) -> Path:
+    folder = tmp_path_factory.mktemp("fit")
+    bundle = fs.template_bundle()
+    template = folder / "template.h5"
+    write_artifact(template, "template", template_datasets(bundle), template_hash=bundle.hash)
+    path = folder / "run_fit.py"
+    path.write_text(SCRIPT.format(tests=str(Path(__file__).parent), template=str(template)))
+    return path
+
+
+def _run(script: Path, out: Path, *args: str, **kwargs) -> subprocess.Popen:
+    env = dict(os.environ, OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1", MKL_NUM_THREADS="1")
+    return subprocess.Popen([sys.executable, str(script), str(out), *args], env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **kwargs)
+
+
+def _arrays(path: Path) -> dict[str, np.ndarray]:
+    art = read_artifact(path, "character")
+    assert art.attributes["status"] == "complete"
+    return {k: art[k] for k in ("dress", "bones", "scans/poses", "weights/data", "correctives/offsets", "variances")}
+
+
+def test_sigterm_checkpoints_and_the_rerun_gives_the_uninterrupted_result(script, tmp_path):
+    whole = tmp_path / "whole.h5"
+    done = _run(script, whole)
+    assert done.wait(timeout=300) == 0, done.stderr.read()
+    cut = tmp_path / "cut.h5"
+    proc = _run(script, cut)
+    deadline = time.monotonic() + 240
+    # Wait for the first checkpoint (after the first round), then stop the job mid-way.
+    while not cut.exists() and time.monotonic() < deadline and proc.poll() is None:
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGTERM)
+    out, err = proc.communicate(timeout=120)
+    assert proc.returncode == 75, (out, err)
+    assert "checkpoint" in out
+    assert read_artifact(cut, "character").attributes["status"] == "checkpoint"
+    again = _run(script, cut)
+    out, err = again.communicate(timeout=300)
+    assert again.returncode == 0, err
+    assert "resuming" in out
+    a, b = _arrays(whole), _arrays(cut)
+    for key in a:
+        np.testing.assert_allclose(b[key], a[key], rtol=0, atol=1e-10, err_msg=key)
+    # A complete fit is not redone.
+    rerun = _run(script, cut)
+    out, _ = rerun.communicate(timeout=120)
+    assert rerun.returncode == 0 and "complete" in out
+
+
+def test_corrupted_checkpoint_is_refused_and_restart_recovers(script, tmp_path):
+    out = tmp_path / "bad.h5"
+    out.write_bytes(b"\x89HDF\r\n\x1a\n" + b"\0" * 100)
+    proc = _run(script, out)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode != 0
+    assert "--restart" in err and "bad.h5" in err
+    proc = _run(script, out, "--restart")
+    _, err = proc.communicate(timeout=300)
+    assert proc.returncode == 0, err
+    assert read_artifact(out, "character").attributes["status"] == "complete"
