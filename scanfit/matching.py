@@ -59,15 +59,17 @@ class Stage:
     iterations: int
 
 
-# Marker-dominated to data-dominated (Allen 2003 §4.2): first the markers and the smoothness
-# alone pull the template onto the scan's landmarks, then the data come in with a shrinking
-# distance cut-off while the markers and the smoothness relax.
+# Marker-dominated to data-dominated (Allen 2003 §4.2): first the markers alone (with a loose
+# smoothness) pull the template onto the scan's landmarks, then the data come in, weakly at
+# first, with a shrinking distance cut-off while the markers and the smoothness relax. Tuned on
+# the small sample world: a looser smoothness early gives better correspondences, because the
+# data term only pulls across the surface and so freezes whatever sliding is left along it.
 DEFAULT_SCHEDULE: tuple[Stage, ...] = (
-    Stage(data=0.0, smooth=1.0, markers=10.0, max_distance_m=0.0, iterations=1),
-    Stage(data=1.0, smooth=1.0, markers=10.0, max_distance_m=0.10, iterations=4),
-    Stage(data=1.0, smooth=0.1, markers=1.0, max_distance_m=0.05, iterations=4),
-    Stage(data=1.0, smooth=0.01, markers=0.1, max_distance_m=0.03, iterations=4),
-    Stage(data=1.0, smooth=0.001, markers=0.01, max_distance_m=0.02, iterations=6),
+    Stage(data=0.0, smooth=0.1, markers=10.0, max_distance_m=0.0, iterations=1),
+    Stage(data=0.1, smooth=0.1, markers=10.0, max_distance_m=0.10, iterations=4),
+    Stage(data=1.0, smooth=0.03, markers=3.0, max_distance_m=0.05, iterations=4),
+    Stage(data=1.0, smooth=0.01, markers=1.0, max_distance_m=0.03, iterations=4),
+    Stage(data=1.0, smooth=0.001, markers=0.1, max_distance_m=0.02, iterations=6),
 )
 
 
@@ -182,7 +184,8 @@ class ScanSurface:
         points = np.asarray(points, dtype=np.float64)
         k = min(self.neighbours, len(self.vertices))
         _, near = self.tree.query(points, k=k)
-        candidates = self.vertex_faces[np.asarray(near).reshape(len(points), -1)].reshape(len(points), -1)
+        near = np.asarray(near).reshape(len(points), k)
+        candidates = self.vertex_faces[near].reshape(len(points), k * self.vertex_faces.shape[1])
         valid = candidates >= 0
         faces = np.where(valid, candidates, 0)
         corners = self.vertices[self.faces[faces]]                # (K, C, 3, 3)

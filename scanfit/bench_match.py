@@ -1,0 +1,180 @@
+"""Bench figures of ``scanfit match``: matched surfaces and correspondences against the truth.
+
+For each method (ours with skinned initialisation, ``standard`` initialisation, and the peer
+baseline ``nricp``: :func:`trimesh.registration.nricp_amberg` from the standard initialisation
+with the same markers):
+
+``surface_rms_mm``     RMS distance from every matched vertex with confidence > 0 (a compatible
+                       scan point: not over a hole) to the scan's true body surface;
+``corr_rms_mm``        RMS distance from every matched vertex to its true correspondence;
+``corr_rms_mm_posed``  the same over the scans with an elbow or knee bent past 60 degrees;
+``seconds_per_scan``   mean matching time per scan on one core (processor time, single-threaded
+                       numerical libraries), and ``wall_seconds_per_scan`` its wall-clock time.
+
+Reads ``truth/`` and is for benchmarking only; no stage does.
+"""
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+
+from . import matching, mesh
+from .artifacts import file_hash, load_template, read_artifact
+
+POSED_DEG = 60.0
+# nricp_amberg's data cut-off in metres (converted to its normalised units where it is called);
+# its default schedule of smoothness, landmark and normal weights is kept.
+NRICP_DISTANCE_M = 0.05
+
+
+def _truth(world_dir: Path, scan_id: str) -> dict:
+    import h5py
+
+    with h5py.File(world_dir / "truth" / "scans" / f"{scan_id}.h5", "r") as h5:
+        names = [n.decode() if isinstance(n, bytes) else str(n) for n in h5["pose/angle_names"][()]]
+        angles = dict(zip(names, np.degrees(h5["pose/angles"][()])))
+        return {"correspondence": h5["correspondence"][()].astype(np.float64),
+                "body": h5["hm08_body"][()].astype(np.float64),
+                "posed": max(v for k, v in angles.items() if k.startswith(("elbow", "knee"))) > POSED_DEG}
+
+
+def nricp_match(bundle, entry, known: tuple[str, ...]) -> tuple[np.ndarray, float, float]:
+    """trimesh's nricp_amberg from the standard initialisation with our markers as its landmarks.
+
+    Returns the matched vertices (V, 3) and the wall and processor seconds it took.
+    """
+    import trimesh
+
+    from stages.match import scan_markers
+    from .inputs import read_scan
+
+    template = bundle.template
+    scan = read_scan(entry.mesh, entry.confidence)
+    markers = scan_markers(entry, known, template.markers.names)
+    present = np.isfinite(markers).all(axis=1)
+    start, cpu_start = time.perf_counter(), time.process_time()
+    initial = matching.standard_initialisation(template.vertices, template.markers.positions(template.vertices), markers)
+    source = trimesh.Trimesh(initial, template.faces, process=False)
+    target = trimesh.Trimesh(scan.vertices, scan.faces, process=False)
+    # Its threshold is in the units of the source normalised by its bounding-box diagonal.
+    vertices = trimesh.registration.nricp_amberg(
+        source, target, source_landmarks=(template.markers.face[present], template.markers.bary[present]),
+        target_positions=markers[present], distance_threshold=NRICP_DISTANCE_M / source.scale)
+    return np.asarray(vertices), time.perf_counter() - start, time.process_time() - cpu_start
+
+
+def _nricp_cached(folder: Path, bundle, entry, known) -> tuple[np.ndarray, float, float]:
+    """:func:`nricp_match`, cached in ``folder`` by the contents of its inputs."""
+    key = file_hash(entry.mesh)[:16] + file_hash(entry.markers)[:16] + bundle.hash[:16]
+    path = folder / f"{entry.id}.npz"
+    if path.is_file():
+        cached = np.load(path)
+        if str(cached["key"]) == key:
+            return cached["vertices"], float(cached["seconds"]), float(cached["cpu_seconds"])
+    vertices, seconds, cpu_seconds = nricp_match(bundle, entry, known)
+    folder.mkdir(parents=True, exist_ok=True)
+    np.savez(path, vertices=vertices, seconds=seconds, cpu_seconds=cpu_seconds, key=key)
+    return vertices, seconds, cpu_seconds
+
+
+def _rms_mm(values: list[np.ndarray]) -> float:
+    v = np.concatenate(values) if values else np.zeros(0)
+    return float(np.sqrt(np.mean(v ** 2)) * 1000) if len(v) else float("nan")
+
+
+def _figures(results: dict[str, tuple[np.ndarray, np.ndarray, float, float]], world_dir: Path,
+             triangles: np.ndarray) -> dict[str, float]:
+    """Figures of one method from scan id -> (vertices (V, 3), confidence (V,), wall seconds,
+    processor seconds)."""
+    surface, corr, posed, seconds, cpu = [], [], [], [], []
+    for scan_id, (vertices, confidence, secs, cpu_secs) in results.items():
+        truth = _truth(world_dir, scan_id)
+        body = matching.ScanSurface(truth["body"], triangles, np.ones(len(truth["body"])))
+        kept = vertices[confidence > 0]
+        surface.append(np.linalg.norm(body.closest(kept).points - kept, axis=1))
+        error = np.linalg.norm(vertices - truth["correspondence"], axis=1)
+        corr.append(error)
+        if truth["posed"]:
+            posed.append(error)
+        seconds.append(secs)
+        cpu.append(cpu_secs)
+    return {"surface_rms_mm": _rms_mm(surface), "corr_rms_mm": _rms_mm(corr), "corr_rms_mm_posed": _rms_mm(posed),
+            "seconds_per_scan": float(np.mean(cpu)) if cpu else float("nan"),
+            "wall_seconds_per_scan": float(np.mean(seconds)) if seconds else float("nan"),
+            "n_scans": len(results), "n_posed": len(posed)}
+
+
+def _compatible_confidence(vertices: np.ndarray, faces: np.ndarray, entry, settings: matching.MatchSettings
+                           ) -> np.ndarray:
+    """Our confidence rule (final stage) applied to another method's matched vertices (V, 3)."""
+    from .inputs import read_scan
+
+    scan = read_scan(entry.mesh, entry.confidence)
+    surface = matching.ScanSurface(scan.vertices, scan.faces, scan.confidence)
+    corr = surface.closest(vertices)
+    usable = matching.compatible(corr, vertices, mesh.vertex_normals(vertices, faces),
+                                 settings.schedule[-1].max_distance_m, settings.max_normal_angle_deg)
+    return np.where(usable, corr.confidence, 0.0)
+
+
+def bench_figures(template_path: str | Path, weights_path: str | Path, skeletons_path: str | Path,
+                  world_dir: str | Path, work: str | Path, scan_ids: tuple[str, ...] = (),
+                  nricp: bool = True, progress: bool = False) -> dict:
+    """Run ``scanfit match`` (skinned and standard) and nricp on the world's scans (or the named
+    ones) into ``work`` and return the nested ``match`` figures (see the module)."""
+    from stages import match as stage
+
+    from .assets import default_assets
+    from .world.build import _triangles
+
+    world_dir, work = Path(world_dir), Path(work)
+    bundle = load_template(template_path)
+    settings = matching.MatchSettings()
+    entries, known = stage.scan_entries(world_dir / "project.yaml", None)
+    entries = [e for e in entries if not scan_ids or e.id in scan_ids]
+    ids = tuple(e.id for e in entries)
+    triangles = _triangles(default_assets())
+    out: dict = {}
+    for init, key in (("skinned", None), ("standard", "standard")):
+        folder = work / ("matched" if init == "skinned" else "matched-standard")
+        summary = stage.run(world_dir / "project.yaml", template_path, folder, init, weights_path, skeletons_path,
+                            ids, settings=settings, progress=progress)
+        results = {}
+        for scan_id in ids:
+            if scan_id in summary["failed"]:
+                continue
+            art = read_artifact(folder / f"{scan_id}.h5", "matched", template_hash=bundle.hash)
+            results[scan_id] = (art["vertices"], art["confidence"], float(art.attributes["seconds"]),
+                                float(art.attributes["cpu_seconds"]))
+        figures = _figures(results, world_dir, triangles) | {"n_failed": len(summary["failed"])}
+        if key is None:
+            out |= figures
+        else:
+            out[key] = figures
+    if nricp:
+        results = {}
+        for entry in entries:
+            vertices, seconds, cpu_seconds = _nricp_cached(work / "matched-nricp", bundle, entry, known)
+            results[entry.id] = (vertices, _compatible_confidence(vertices, bundle.template.faces, entry, settings),
+                                 seconds, cpu_seconds)
+        out["nricp"] = _figures(results, world_dir, triangles)
+    return out
+
+
+def match_section(world) -> dict:
+    """Bench section: the template, weights and IK poses under ``world.folder/work/bench`` (made
+    by the earlier sections, or here when missing), then :func:`bench_figures` on every scan."""
+    from stages import ik, skin_init, template
+
+    folder = Path(world.folder) / "work" / "bench"
+    template_path, weights_path = folder / "template.h5", folder / "weights.h5"
+    skeletons_path = folder / "skeletons.h5"
+    if not template_path.is_file():
+        template.run(template_path)
+    if not weights_path.is_file():
+        skin_init.run(template_path, weights_path)
+    if not skeletons_path.is_file():
+        ik.run(world.project, template_path, skeletons_path, progress=False)
+    return bench_figures(template_path, weights_path, skeletons_path, world.folder, folder)
