@@ -68,7 +68,8 @@ def make_job(bundle: TemplateBundle, targets: np.ndarray, confidence: np.ndarray
     return FitJob(bundle, model, data, start, tuple(scan_ids), settings, dict(inputs or {}), parameters)
 
 
-def _write(job: FitJob, out: Path, state: fit.FitState, status: str) -> None:
+def write_character(job: FitJob, out: Path, state: fit.FitState, status: str) -> None:
+    """Write ``state`` as the character artifact ``out`` (atomically) with ``status``."""
     attributes = {"status": status}
     if state.log:
         attributes.update({"energy": state.log[-1][2], "rms_mm": state.log[-1][3]})
@@ -134,7 +135,7 @@ def run_job(job: FitJob, out: str | Path, checkpoint_every: float = 60.0, restar
             except fit.Interrupted:
                 pass
             if stop["signal"] is not None:
-                _write(job, out, fitter.state, "checkpoint")
+                write_character(job, out, fitter.state, "checkpoint")
                 say(f"fit: stopped by signal {stop['signal']}; checkpoint at stage {fitter.state.stage} "
                     f"iteration {fitter.state.spent} in {out}; rerun to continue")
                 return INTERRUPTED
@@ -142,9 +143,9 @@ def run_job(job: FitJob, out: str | Path, checkpoint_every: float = 60.0, restar
             say(f"stage {stage} ({'+'.join(fit.SCHEDULE[stage])}) iteration {spent}: energy {energy:.6g}, "
                 f"rms {rms:.3f} mm")
             if not fitter.state.done and time.monotonic() - last >= checkpoint_every:
-                _write(job, out, fitter.state, "checkpoint")
+                write_character(job, out, fitter.state, "checkpoint")
                 last = time.monotonic()
-        _write(job, out, fitter.state, "complete")
+        write_character(job, out, fitter.state, "complete")
         v = fitter.state.var
         say(f"fit: complete -> {out}; sigma_v {1e3 * np.sqrt(v.v):.3f} mm, sigma_b {1e3 * np.sqrt(v.b):.3f} mm, "
             f"sigma_s {np.sqrt(v.s):.4g}, sigma_k {1e3 * np.sqrt(v.k):.3f} mm")

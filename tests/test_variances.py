@@ -20,3 +20,21 @@ def test_eq_12_recovers_the_noise_and_minimises_eq_8():
     assert nll(var.k) < min(nll(var.k * 1.01), nll(var.k / 1.01))
     np.testing.assert_allclose(var.s, (res.weights ** 2).sum() / res.weights.size)
     assert var.b == fit.Variances().b  # no prior joints: the previous value is kept
+
+
+def test_variances_stage_rewrites_the_character(tmp_path):
+    from scanfit.artifacts import load_character
+    from stages.fit import make_job, write_character
+    from stages.variances import run
+
+    syn = fs.make(fs.template_bundle(), n_scans=2, noise_m=2e-3, hole_fraction=0.0)
+    job = make_job(syn.bundle, syn.data.targets, syn.data.confidence, ("a", "b"), 0, syn.truth.poses,
+                   syn.truth.bones, fit.weight_matrix(syn.model, syn.truth.weights), fit.FitSettings())
+    path = tmp_path / "character.h5"
+    truth = fit.replace(syn.truth, offsets=np.zeros((job.model.correctives.n_offsets, 3)))
+    write_character(job, path, fit.FitState(len(fit.SCHEDULE), 0, truth, fit.Variances()), "complete")
+    var = run(job, path)
+    _, state, _, status = load_character(path, syn.bundle)
+    assert status == "complete" and state.var == var
+    expected = variances.estimate(fit.residuals(job.model, job.data, truth), job.model)
+    np.testing.assert_allclose(state.var.as_array(), expected.as_array())
