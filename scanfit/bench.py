@@ -16,6 +16,7 @@ from typing import Callable
 
 import numpy as np
 
+from .bench_fit import fit_section
 from .bench_ik import ik_section
 from .bench_match import match_section
 from .bench_skin_init import skin_init_section
@@ -104,7 +105,7 @@ def check_section(world: World) -> dict:
 
 SECTIONS: list[tuple[str, Callable[[World], dict]]] = [("world", world_section), ("check", check_section),
                                                      ("skin_init", skin_init_section), ("ik", ik_section),
-                                                     ("match", match_section)]
+                                                     ("match", match_section), ("fit", fit_section)]
 
 
 def run_bench(preset: str = "small", seed: int = 0, world_folder: Path | None = None,

@@ -54,3 +54,55 @@ def train_figures(model: fit.Model, data: fit.FitData, char: fit.Character,
     if truth is not None:
         out["truth_rms_mm"] = _rms_mm(posed - truth, np.ones(truth.shape[:2], bool))
     return out
+
+
+HELDOUT = ("pose05-bent-elbows", "pose09-any")  # pose names of the many-pose subject kept out
+
+
+def fit_section(world, iterations: tuple[int, ...] = (10, 20, 40, 20)) -> dict:
+    """Bench section: fit the world's first many-pose subject from the artifacts the earlier
+    sections left under ``world.folder/work/bench`` (template, weights, skeletons, matched/),
+    holding out the scans named in :data:`HELDOUT`; skipped when an input is missing."""
+    import resource
+    import time
+    from pathlib import Path
+
+    import h5py
+
+    from stages.fit import load_job, run_job
+    from stages.match import read_poses
+
+    from .artifacts import load_character
+    from .inputs import read_project
+
+    folder = Path(world.folder) / "work" / "bench"
+    needed = [folder / n for n in ("template.h5", "weights.h5", "skeletons.h5")]
+    subject = max(read_project(world.project).subjects, key=lambda s: len(s.scans))
+    heldout = tuple(e.id for e in subject.scans if e.id.endswith(HELDOUT))
+    needed += [folder / "matched" / f"{e.id}.h5" for e in subject.scans]
+    missing = [str(p) for p in needed if not p.is_file()]
+    if missing:
+        return {"skipped": f"missing inputs: {', '.join(missing[:3])}{' ...' if len(missing) > 3 else ''}"}
+    start = time.perf_counter()
+    settings = fit.FitSettings(iterations=iterations)
+    args = (world.project, subject.id, needed[0], needed[1], needed[2], folder / "matched", settings)
+    job = load_job(*args, holdout=heldout)
+    out = folder / f"character_{subject.id}.h5"
+    run_job(job, out, restart=True, echo=lambda _m: None)
+    seconds = time.perf_counter() - start
+    _, state, _, _ = load_character(out, job.bundle)
+    truth = []
+    for scan_id in job.scan_ids:
+        with h5py.File(Path(world.truth) / "scans" / f"{scan_id}.h5", "r") as h5:
+            truth.append(h5["correspondence"][()])
+    figures = train_figures(job.model, job.data, state.char, np.stack(truth))
+    held = load_job(*args, holdout=tuple(i for i in job.scan_ids))
+    poses = read_poses(needed[2], job.bundle)
+    figures |= heldout_figures(job.model, state.char, held.data.targets, held.data.confidence,
+                               np.stack([poses[i].q for i in held.scan_ids]), arm_mask(job.bundle))
+    v = state.var
+    figures |= {"seconds": seconds, "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+                "variances": {"sigma_v_mm": 1e3 * float(np.sqrt(v.v)), "sigma_b_mm": 1e3 * float(np.sqrt(v.b)),
+                              "sigma_s": float(np.sqrt(v.s)), "sigma_k_mm": 1e3 * float(np.sqrt(v.k))},
+                "subject": subject.id, "n_train": len(job.scan_ids), "n_heldout": len(held.scan_ids)}
+    return figures
