@@ -87,7 +87,8 @@ class JointRegressor:
 
     joints: (C,) MakeHuman joint-cube names; weights: (C, M), each row summing to 1 (so the
     prediction moves rigidly with the body) and non-zero only on a few nearby landmarks.
-    train_landmarks (N, M, 3) and train_centres (N, C, 3): the training bodies, kept so that a
+    train_landmarks (N, M, 3) and train_centres (N, C, 3): the training samples (bodies in
+    several postures, :func:`posed_copies`), kept so that a
     scan missing some landmarks gets the best combination of those it has (:meth:`predict`).
     noise_m: the landmark noise level (metres) the fit was regularised for. rms_m: (C,)
     cross-validated RMS error (metres, 3-D) of each joint on held-out training bodies; it sets
@@ -174,18 +175,73 @@ def training_bodies(assets: MakeHumanAssets, template: Template, joints: tuple[s
     """Landmarks (N, M, 3) and true joint-cube centres (N, C, 3) of sampled MakeHuman bodies.
 
     Identities come from the sample world's distribution (:func:`scanfit.world.identity.sample_identity`)
-    with their own seed; landmarks are the template markers on each morphed HM08 body.
+    with their own seed; landmarks are the template markers on each morphed HM08 body. As in
+    :func:`scanfit.world.identity.morph`, a body is the base mesh plus its weighted targets, but
+    only on the HM08 vertices the markers and joint cubes use, and all bodies at once: one
+    (N, T) x (T, K*3) product instead of N full-mesh morphs.
     """
     from .world import identity as ident
 
     rng = np.random.default_rng(seed)
-    landmarks, centres = [], []
-    for _ in range(n_bodies):
-        hm08 = ident.morph(assets, ident.sample_identity(rng))
-        landmarks.append(template.markers.positions(hm08[template.source_vertex]))
-        cubes = assets.joint_cube_centres(hm08)
-        centres.append([cubes[c] for c in joints])
-    return np.asarray(landmarks), np.asarray(centres)
+    m = template.markers
+    corners = template.source_vertex[m.mesh_faces[m.face]]                 # (M, 3) HM08 vertices
+    groups = [assets.vertex_groups[c] for c in joints]
+    needed = np.unique(np.concatenate([corners.ravel()] + [np.asarray(g) for g in groups]))
+    column = np.full(len(assets.vertices), -1)
+    column[needed] = np.arange(len(needed))
+    available = set(ident.available_targets(assets))
+    weights = [ident.macro_target_weights(ident.sample_identity(rng), assets.macro_definition, available)
+               for _ in range(n_bodies)]
+    paths = sorted(set().union(*weights))
+    offsets = np.zeros((len(paths), len(needed), 3))
+    for t, path in enumerate(paths):
+        target = ident.cached_target(assets, path)
+        keep = column[target.indices] >= 0
+        np.add.at(offsets[t], column[target.indices[keep]], target.offsets[keep])
+    w = np.array([[body.get(path, 0.0) for path in paths] for body in weights])    # (N, T)
+    bodies = assets.vertices[needed] + np.einsum("nt,tka->nka", w, offsets)        # (N, K, 3)
+    landmarks = np.einsum("mk,nmka->nma", m.bary, bodies[:, column[corners]])
+    centres = np.stack([bodies[:, column[g]].mean(axis=1) for g in groups], axis=1)
+    return landmarks, centres
+
+
+def posed_copies(skeleton: Skeleton, marker_joint: np.ndarray, joints: tuple[str, ...], landmarks: np.ndarray,
+                 centres: np.ndarray, copies: int, sigma_rad: float, rng: np.random.Generator
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """Training bodies (N, M, 3) / (N, C, 3) in ``copies`` postures each near their rest pose.
+
+    The standard scan is a standing A-pose, not the template's rest pose (arms lower, elbows
+    straighter, legs apart), so a regressor trained at rest alone favours landmarks far down
+    the limbs and underestimates its own error (eq. 9's sigma). Every joint cube turns by a
+    random rotation (rotation vector ~ N(0, sigma_rad^2 I)) about its true centre, carrying
+    its descendants and the landmarks riding on it (``marker_joint`` (M,)); the root stays.
+    Returns landmarks (N * copies, M, 3) and centres (N * copies, C, 3), body-major.
+    """
+    cube = np.array([joints.index(c) for c in skeleton.cube_names])      # (J,) cube of each joint
+    n = len(landmarks)
+    rotations = Rotation.from_rotvec(rng.normal(0.0, sigma_rad, (copies * n * len(joints), 3))
+                                     ).as_matrix().reshape(copies, n, len(joints), 3, 3)
+    rotations[:, :, cube[0]] = np.eye(3)
+    c = np.broadcast_to(centres, (copies,) + centres.shape)               # (K, N, C, 3)
+    # Frame j maps rest x to R_j x + t_j; a joint turns about its cube centre within its parent.
+    rot = np.empty((copies, n, skeleton.n_joints, 3, 3))
+    trans = np.empty((copies, n, skeleton.n_joints, 3))
+    for j, parent in enumerate(skeleton.parents):
+        local_r = rotations[:, :, cube[j]]
+        centre = c[:, :, cube[j]]
+        local_t = centre - np.einsum("knab,knb->kna", local_r, centre)
+        if parent < 0:
+            rot[:, :, j], trans[:, :, j] = local_r, local_t
+        else:
+            rot[:, :, j] = rot[:, :, parent] @ local_r
+            trans[:, :, j] = np.einsum("knab,knb->kna", rot[:, :, parent], local_t) + trans[:, :, parent]
+    posed = np.einsum("knmab,nmb->knma", rot[:, :, marker_joint], landmarks) + trans[:, :, marker_joint]
+    # A cube's centre is fixed in its parent's frame (the root's in its own).
+    first = np.array([skeleton.cube_names.index(name) for name in joints])
+    carrier = np.array([max(skeleton.parents[j], 0) for j in first])
+    posed_c = np.einsum("kncab,kncb->knca", rot[:, :, carrier], c) + trans[:, :, carrier]
+    return (posed.transpose(1, 0, 2, 3).reshape(-1, *landmarks.shape[1:]),
+            posed_c.transpose(1, 0, 2, 3).reshape(-1, *centres.shape[1:]))
 
 
 @dataclass(frozen=True, eq=False)
@@ -218,18 +274,23 @@ class MarkerModel:
 
 def build_marker_model(assets: MakeHumanAssets, template: Template, skeleton: Skeleton,
                        n_bodies: int = 40, ks: tuple[int, ...] = (4, 6, 8, 11, 14, 18), noise_m: float = 0.004,
-                       seed: int = 2006) -> MarkerModel:
+                       seed: int = 2006, copies: int = 4, posture_sigma_rad: float = 0.15) -> MarkerModel:
     """Attach the markers and learn the joint-centre regressor from ``n_bodies`` MakeHuman bodies.
 
     ks: candidate numbers of landmarks per joint centre, chosen per joint by cross-validation;
-    noise_m: landmark noise per axis the fit is regularised for (metres).
+    noise_m: landmark noise per axis the fit is regularised for (metres); copies and
+    posture_sigma_rad: postures per body near rest (:func:`posed_copies`).
     """
     marker_joint = marker_joints(template, skeleton, assets)
     joints = tuple(_cube_rows(skeleton))
     rest = template.markers.positions(template.vertices)
     landmarks, centres = training_bodies(assets, template, joints, n_bodies, seed)
+    landmarks, centres = posed_copies(skeleton, marker_joint, joints, landmarks, centres, copies,
+                                      posture_sigma_rad, np.random.default_rng(seed + 1))
     supports = np.stack([regressor_support(skeleton, marker_joint, rest, joints, k) for k in ks])
-    rms = np.stack([cross_validated_rms(landmarks, centres, sup, noise_m) for sup in supports])
+    # Folds by body: a body's postures are not independent of each other.
+    body = np.repeat(np.arange(n_bodies), copies)
+    rms = np.stack([cross_validated_rms(landmarks, centres, sup, noise_m, body=body) for sup in supports])
     best = np.argmin(rms, axis=0)
     support = supports[best, np.arange(len(joints))]
     weights = fit_joint_regressor(landmarks, centres, support, noise_m)
@@ -238,9 +299,10 @@ def build_marker_model(assets: MakeHumanAssets, template: Template, skeleton: Sk
 
 
 def cross_validated_rms(train_landmarks: np.ndarray, train_centres: np.ndarray, support: np.ndarray,
-                        noise_m: float, folds: int = 5) -> np.ndarray:
-    """(C,) RMS 3-D error (metres) of :func:`fit_joint_regressor` on held-out bodies, k-fold."""
-    fold = np.arange(len(train_landmarks)) % folds
+                        noise_m: float, folds: int = 5, body: np.ndarray | None = None) -> np.ndarray:
+    """(C,) RMS 3-D error (metres) of :func:`fit_joint_regressor` on held-out bodies, k-fold;
+    body: (N,) body index of each sample (default: all distinct), kept within one fold."""
+    fold = (np.arange(len(train_landmarks)) if body is None else np.asarray(body)) % folds
     sq = np.zeros(support.shape[0])
     for f in range(folds):
         w = fit_joint_regressor(train_landmarks[fold != f], train_centres[fold != f], support, noise_m)

@@ -4,7 +4,6 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-import pytest
 import yaml
 from click.testing import CliRunner
 
@@ -14,14 +13,6 @@ from scanfit.ik import rest_offsets
 from scanfit.skeleton import forward_kinematics
 from scanfit.skinning import rigid_points
 from stages.cli import main
-
-
-@pytest.fixture(scope="module")
-def template_path(tmp_path_factory) -> Path:
-    out = tmp_path_factory.mktemp("tpl") / "template.h5"
-    result = CliRunner().invoke(main, ["template", "build", "--out", str(out)])
-    assert result.exit_code == 0, result.output
-    return out
 
 
 def make_project(folder: Path, template_path: Path) -> Path:
@@ -48,10 +39,10 @@ def make_project(folder: Path, template_path: Path) -> Path:
     return path
 
 
-def test_ik_writes_skeletons_and_skips_sparse_scan(tmp_path: Path, template_path: Path):
-    project = make_project(tmp_path, template_path)
+def test_ik_writes_skeletons_and_skips_sparse_scan(tmp_path: Path, template_artifact: Path):
+    project = make_project(tmp_path, template_artifact)
     out = tmp_path / "skeletons.h5"
-    result = CliRunner().invoke(main, ["ik", str(project), "--template", str(template_path), "--out", str(out)])
+    result = CliRunner().invoke(main, ["ik", str(project), "--template", str(template_artifact), "--out", str(out)])
     assert result.exit_code == 0, result.output
     assert "s00_sparse.markers.csv: only 10 markers" in result.output and "skipped" in result.output
     art = read_artifact(out, "skeletons")
@@ -61,9 +52,9 @@ def test_ik_writes_skeletons_and_skips_sparse_scan(tmp_path: Path, template_path
     assert np.nanmax(np.linalg.norm(art["scans/marker_residuals"], axis=2)) < 0.02
 
 
-def test_ik_refuses_unknown_subject(tmp_path: Path, template_path: Path):
-    project = make_project(tmp_path, template_path)
-    result = CliRunner().invoke(main, ["ik", str(project), "--template", str(template_path),
+def test_ik_refuses_unknown_subject(tmp_path: Path, template_artifact: Path):
+    project = make_project(tmp_path, template_artifact)
+    result = CliRunner().invoke(main, ["ik", str(project), "--template", str(template_artifact),
                                        "--out", str(tmp_path / "x.h5"), "--subject", "nobody"])
     assert result.exit_code == 2 and "no subject nobody" in result.output
     assert not (tmp_path / "x.h5").exists()
