@@ -526,6 +526,63 @@ def solve_dress(model: Model, data: FitData, char: Character, trust_standard: bo
     return replace(char, dress=sol)
 
 
+def solve_offsets(model: Model, data: FitData, char: Character, var: Variances, trust_standard: bool = True,
+                  chunk: int = 256) -> Character:
+    """One block-Jacobi sweep over the corrective offsets, the rest fixed.
+
+    Each vertex's offsets (all its keys at once) minimise the data term exactly with the
+    eq. 11 edge prior linearised around the neighbours' current offsets; the result is
+    mirror-averaged. The offsets are linear in the data (f = A (v̄ + sum_c omega_c k_c) + t),
+    so this is what L-BFGS-B converges to slowly: a vertex's keys are strongly coupled through
+    the overlapping RBF weights. Kept only if it lowers the energy.
+    """
+    corr = model.correctives
+    n_v = len(char.dress)
+    weights = data.data_weights(trust_standard) / var.v
+    kin = kinematics(model.skeleton, char.poses, char.bones)
+    omega, _ = cv.rbf_weights(corr, model.skeleton, char.poses, derivatives=False)
+    w = weight_matrix(model, char.weights)
+    blends = np.stack([_blended(w, _kin_of(kin, p)) for p in range(len(char.poses))])   # (S, V, 3, 4)
+    a = blends[..., :3]
+    rhs = np.nan_to_num(data.targets) - blends[..., 3] - np.einsum("pvab,vb->pva", a, char.dress)
+    # Slots: each vertex's offset rows, padded to the largest count.
+    order = np.argsort(corr.offset_vertex, kind="stable")
+    counts = np.bincount(corr.offset_vertex, minlength=n_v)
+    n_max = int(counts.max()) if len(counts) else 0
+    rank = np.arange(len(order)) - np.repeat(np.cumsum(counts) - counts, counts)
+    slots = np.full((n_v, n_max), -1)
+    slots[corr.offset_vertex[order], rank] = order
+    gram = model.smoothness.T @ model.smoothness
+    diag = gram.diagonal()
+    neighbours = gram @ char.offsets - diag[:, None] * char.offsets      # -(sum of neighbours' k)
+    new = char.offsets.copy()
+    for start in range(0, n_v, chunk):
+        vs = np.arange(start, min(start + chunk, n_v))
+        rows = slots[vs]
+        present = rows >= 0
+        if not present.any():
+            continue
+        safe = np.where(present, rows, 0)
+        om = np.where(present[None], omega[:, corr.offset_key[safe]], 0.0)           # (S, v, n)
+        c = weights[:, vs]
+        n = rows.shape[1]
+        # A^T A of a blend of rotations is close to a multiple of I: keeping that multiple makes
+        # the vertex's system (n, n) with three right-hand sides instead of (3n, 3n).
+        ata = (a[:, vs] ** 2).sum(axis=(2, 3)) / 3.0                                 # (S, v)
+        atr = (np.swapaxes(a[:, vs], -1, -2) @ rhs[:, vs, :, None])[..., 0]       # (S, v, 3)
+        cw = (c[..., None] * om).transpose(1, 2, 0)                                 # (v, n, S)
+        h = (cw * ata.T[:, None, :]) @ om.transpose(1, 0, 2)                        # (v, n, n)
+        g = cw @ atr.transpose(1, 0, 2)                                             # (v, n, 3)
+        h = h + np.eye(n)[None] * (np.where(present, diag[safe], 1.0) / var.k)[:, :, None]
+        g = g - np.where(present[..., None], neighbours[safe], 0.0) / var.k
+        sol = np.linalg.solve(h, g)
+        new[rows[present]] = sol[present]
+    m = model.mirrors["offsets"]
+    trial = replace(char, offsets=m.expand(m.project(new.ravel())).reshape(new.shape))
+    before = energy(model, data, char, var, trust_standard)[0]["total"]
+    return trial if energy(model, data, trial, var, trust_standard)[0]["total"] < before else char
+
+
 # --- initialisation, the schedule, resumable state --------------------------------------------
 
 def initial_dress(model: Model, data: FitData, bones: np.ndarray, poses: np.ndarray,
@@ -603,6 +660,9 @@ class Fitter:
         if "poses" in blocks:
             char = solve_poses(self.model, self.data, char, var, cfg.pose_iterations, cfg.trust_standard)
         if "dress" in blocks:
+            char = solve_dress(self.model, self.data, char, cfg.trust_standard)
+        if "offsets" in blocks:
+            char = solve_offsets(self.model, self.data, char, var, cfg.trust_standard)
             char = solve_dress(self.model, self.data, char, cfg.trust_standard)
         rest = tuple(b for b in blocks if b not in ("poses", "dress")) or blocks
         char, used, converged = minimise(self.model, self.data, char, var, rest, budget,

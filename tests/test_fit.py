@@ -64,6 +64,8 @@ def test_block_solvers_lower_the_energy_and_the_dress_solve_is_exact(syn):
     g = syn.model.mirrors["dress"].reduce(grads["dress"].ravel())
     first = fit.energy(syn.model, syn.data, posed, var)[1]["dress"]
     assert np.abs(g).max() < 1e-6 * np.abs(syn.model.mirrors["dress"].reduce(first.ravel())).max()
+    corrected = fit.solve_offsets(syn.model, syn.data, dressed, var)
+    assert fit.energy(syn.model, syn.data, corrected, var)[0]["total"] < 0.8 * e2["total"]
 
 
 def test_fit_recovers_a_synthetic_character(syn):

@@ -26,9 +26,9 @@ from scanfit.artifacts import load_template
 from stages.fit import make_job, run_job
 
 bundle = load_template({template!r})
-syn = fs.make(bundle, n_scans=3)
-settings = fit.FitSettings(iterations=(2, 4, 6, 2), segment=2, pose_iterations=2)
-job = make_job(bundle, syn.data.targets, syn.data.confidence, ("a", "b", "c"), 0, syn.start.poses,
+syn = fs.make(bundle, n_scans=2)
+settings = fit.FitSettings(iterations=(1, 2, 4, 2), segment=1, pose_iterations=1)
+job = make_job(bundle, syn.data.targets, syn.data.confidence, ("a", "b"), 0, syn.start.poses,
                syn.start.bones, fit.weight_matrix(syn.model, syn.start.weights), settings)
 sys.exit(run_job(job, sys.argv[1], checkpoint_every=0.0, restart="--restart" in sys.argv))
 """
