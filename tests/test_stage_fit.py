@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from scanfit.artifacts import load_character, read_artifact, template_datasets, write_artifact
+from scanfit.artifacts import read_artifact, template_datasets, write_artifact
 from scanfit.errors import ScanfitError
 
 import fit_synthetic as fs
@@ -85,14 +85,22 @@ def test_sigterm_checkpoints_and_the_rerun_gives_the_uninterrupted_result(script
     assert rerun.returncode == 0 and "complete" in out
 
 
-def test_corrupted_checkpoint_is_refused_and_restart_recovers(script, tmp_path):
+def test_corrupted_checkpoint_is_refused_and_restart_recovers(tmp_path):
+    from scanfit import fit
+    from stages.fit import make_job, run_job
+
+    syn = fs.make(fs.template_bundle(), n_scans=2)
+    settings = fit.FitSettings(iterations=(1, 1, 1, 1), segment=1, pose_iterations=1)
+    job = make_job(syn.bundle, syn.data.targets, syn.data.confidence, ("a", "b"), 0, syn.start.poses,
+                   syn.start.bones, fit.weight_matrix(syn.model, syn.start.weights), settings)
     out = tmp_path / "bad.h5"
     out.write_bytes(b"\x89HDF\r\n\x1a\n" + b"\0" * 100)
-    proc = _run(script, out)
-    _, err = proc.communicate(timeout=120)
-    assert proc.returncode != 0
-    assert "--restart" in err and "bad.h5" in err
-    proc = _run(script, out, "--restart")
-    _, err = proc.communicate(timeout=300)
-    assert proc.returncode == 0, err
+    with pytest.raises(ScanfitError, match=r"bad\.h5.*--restart"):
+        run_job(job, out, echo=lambda _m: None)
+    assert run_job(job, out, restart=True, echo=lambda _m: None) == 0
     assert read_artifact(out, "character").attributes["status"] == "complete"
+    # A finished fit made from other settings is not silently reused.
+    other = make_job(syn.bundle, syn.data.targets, syn.data.confidence, ("a", "b"), 0, syn.start.poses,
+                     syn.start.bones, fit.weight_matrix(syn.model, syn.start.weights), fit.FitSettings())
+    with pytest.raises(ScanfitError, match="other inputs or settings"):
+        run_job(other, out, echo=lambda _m: None)
