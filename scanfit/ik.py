@@ -9,18 +9,23 @@ The energy (all residuals divided by their sigma, so the cost is a negative log-
   + |l_m - l̄_m|^2 / sigma_offset^2        offsets near the template's (two poses alone cannot
                                            separate a longer bone from a deeper marker)
   + |q_angles|^2 / sigma_pose^2 + |b_carrying|^2 / sigma_carrying^2 + quaternion norms = 1
+  + |b_lengths - s b̄|^2 / (sigma_rel s |b̄|)^2   bones weakly near the template's, scaled by the
+                                           subject's size s (what holds b without eq. 9)
 
 where h_j are the heuristic joint centres: linear combinations of the standard scan's landmarks,
 learned once from MakeHuman bodies whose joint centres are known (:class:`JointRegressor`).
 It is minimised by Levenberg-Marquardt on iteratively reweighted normal equations with analytic
-Jacobians (:func:`scanfit.skinning.rigid_points_jacobian`); markers whose residual stays above
-a threshold are then rejected (mislabelled) and the prior is re-predicted without them.
+Jacobians (:func:`scanfit.skinning.rigid_points_jacobian`), poses first (guided by joint
+centres placed segment by segment), then everything; markers whose residual stays above a
+threshold are then rejected (mislabelled) and the prior is re-predicted without them. The
+standard scan's landmarks are checked against their neighbours before they make the prior.
 
 Shapes: S scans of the subject, M markers (the template's), C regressed joint centres,
 J joints, Q pose DOFs, B bone DOFs, N training bodies. Metres and radians.
 """
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
@@ -345,6 +350,9 @@ class IkSettings:
     # sigma per bone. Two poses alone leave some bone lengths free; eq. 9 pins them, and this
     # only keeps a fit without it from running away (kept with eq. 9 too, for a fair comparison).
     bone_sigma_rel: float = 0.15
+    # Sigma of the segment-wise joint centres guiding the first, poses-only solve
+    # (:func:`segment_targets`): loose, they carry the template's marker placement.
+    segment_sigma_m: float = 0.02
     use_prior: bool = True
     min_markers: int = 30
     max_iterations: int = 200
@@ -467,8 +475,8 @@ class _Problem:
     measured: np.ndarray          # (S, M, 3), NaN absent
     offsets_prior: np.ndarray     # (M, 3)
     settings: IkSettings
-    standard: int | None          # scan index of the standard pose
-    prior_rows: np.ndarray        # (C',) joint index of each prior centre
+    prior_scans: np.ndarray       # (C',) scan index of each joint-centre target
+    prior_rows: np.ndarray        # (C',) joint index of each target (eq. 9, or segment-wise)
     prior_targets: np.ndarray     # (C', 3)
     prior_sigmas: np.ndarray      # (C',) metres per axis
     bone_rows: np.ndarray         # (B',) bone DOFs with a prior (the lengths, not carrying angles)
@@ -530,14 +538,14 @@ def _terms(p: _Problem, x: np.ndarray, active: np.ndarray) -> _Terms:
            (d_q[s_idx, m_idx] * inv, col_q + s_idx[:, None] * n_q + np.arange(n_q)),
            (d_l[s_idx, m_idx] * inv, col_l + 3 * m_idx[:, None] + np.arange(3))])
     n_robust = len(s_idx)
-    if p.standard is not None and len(p.prior_rows):
-        s0, jr, inv = p.standard, p.prior_rows, 1.0 / p.prior_sigmas[:, None]
+    if len(p.prior_rows):
+        s0, jr, inv = p.prior_scans, p.prior_rows, 1.0 / p.prior_sigmas[:, None]
         g = len(jr)
         block((kin.frames[s0, jr, :3, 3] - p.prior_targets) * inv,
               [(kin.dframes_db[s0, jr, :, :3, 3].transpose(0, 2, 1) * inv[..., None],
                 np.broadcast_to(np.arange(n_b), (g, n_b))),
                (kin.dframes_dq[s0, jr, :, :3, 3].transpose(0, 2, 1) * inv[..., None],
-                np.broadcast_to(col_q + s0 * n_q + np.arange(n_q), (g, n_q)))])
+                col_q + s0[:, None] * n_q + np.arange(n_q))])
     # Offsets near the template's: identity Jacobian blocks.
     inv = 1.0 / st.offset_sigma_m
     block((l - p.offsets_prior) * inv,
@@ -657,6 +665,35 @@ def _place_scans(skeleton: Skeleton, model: MarkerModel, rest_markers: np.ndarra
     return q, placements
 
 
+def segment_targets(skeleton: Skeleton, marker_joint: np.ndarray, rest_markers: np.ndarray, scale: float,
+                    measured: np.ndarray, active: np.ndarray, max_rms_m: float = 0.03
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Joint centres placed segment by segment: scans (G,), joints (G,) and centres (G, 3).
+
+    For every scan and every joint carrying at least three active markers (``active`` (S, M)
+    of ``measured`` (S, M, 3)), the template's markers of that joint, scaled by the subject's
+    size ``scale``, are aligned rigidly to the scan's and carry the joint's rest origin along.
+    A segment whose markers do not fit rigidly within ``max_rms_m`` (a mislabel, a twist) is
+    left out. These are only a starting guide: they locate a raised forearm or a bent thigh
+    that the marker fit, starting from the standing pose, would approach from the wrong side.
+    """
+    rest = scale * joint_centres(forward_kinematics(skeleton, skeleton.zero_pose()[None], skeleton.rest_bones()))[0]
+    model = scale * rest_markers
+    out_s, out_j, out_c = [], [], []
+    for j in np.unique(marker_joint):
+        idx = np.flatnonzero(marker_joint == j)
+        for s in np.flatnonzero(active[:, idx].sum(axis=1) >= 3):
+            use = idx[active[s, idx]]
+            _, rot, t = _kabsch(model[use], measured[s, use], scale=False)
+            rms = np.sqrt(((model[use] @ rot.T + t - measured[s, use])**2).sum(axis=1).mean())
+            if rms <= max_rms_m:
+                out_s.append(s)
+                out_j.append(j)
+                out_c.append(rot @ rest[j] + t)
+    return (np.array(out_s, dtype=np.int64), np.array(out_j, dtype=np.int64),
+            np.asarray(out_c, dtype=np.float64).reshape(-1, 3))
+
+
 def _prior_targets(skeleton: Skeleton, regressor: JointRegressor, landmarks: np.ndarray, usable: np.ndarray,
                    floor_m: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Eq. 9 from the standard scan: joint rows (C',), centres (C', 3), per-axis sigmas (C',)
@@ -679,8 +716,10 @@ def fit_subject(skeleton: Skeleton, model: MarkerModel, rest_markers: np.ndarray
     standing scan, whose regressed joint centres form the eq. 9 prior (None, or
     ``settings.use_prior`` False: markers alone).
 
-    Stages: root placement per scan; poses alone with the initial bones and offsets (plain
-    least squares); everything together (robust). Markers left further than ``reject_m`` from
+    Stages: landmarks of the standard scan inconsistent with their neighbours are dropped;
+    root placement per scan; poses alone with the initial bones and offsets (plain least
+    squares, guided by :func:`segment_targets`); everything together (robust, eq. 9 but no
+    segment guide). Markers left further than ``reject_m`` from
     their fit are then rejected as mislabelled and the fit starts again without them.
     """
     measured = np.asarray(measured, dtype=np.float64)
@@ -711,11 +750,17 @@ def fit_subject(skeleton: Skeleton, model: MarkerModel, rest_markers: np.ndarray
             b = skeleton.bones_from_joint_centres(
                 {skeleton.cube_names[j]: (c - t) @ rot for j, c in zip(rows, targets)})
         problem = _Problem(skeleton, np.asarray(model.marker_joint), measured, offsets, settings,
-                           standard if use_prior else None, rows, targets, sigmas,
-                           *bone_prior(skeleton, scale, settings.bone_sigma_rel))
-        # Plain least squares first: from the standing initial guess a seated leg is far off,
-        # and a robust loss would discount exactly the markers that must pull it into place.
-        x, _, its, _ = _levenberg_marquardt(problem, problem.join(b, q0, offsets), active, poses_only, np.inf)
+                           np.full(len(rows), standard if use_prior else 0, dtype=np.int64), rows, targets,
+                           sigmas, *bone_prior(skeleton, scale, settings.bone_sigma_rel))
+        # Poses alone first, guided by the segment-wise joint centres, in plain least squares:
+        # from the standing initial guess a seated leg or a raised arm is far off, and a
+        # robust loss would discount exactly the markers that must pull it into place.
+        seg_s, seg_j, seg_c = segment_targets(skeleton, problem.marker_joint, rest_markers, scale, measured, active)
+        guided = dataclasses.replace(
+            problem, prior_scans=np.concatenate([problem.prior_scans, seg_s]),
+            prior_rows=np.concatenate([rows, seg_j]), prior_targets=np.concatenate([targets, seg_c]),
+            prior_sigmas=np.concatenate([sigmas, np.full(len(seg_j), settings.segment_sigma_m)]))
+        x, _, its, _ = _levenberg_marquardt(guided, problem.join(b, q0, offsets), active, poses_only, np.inf)
         x, cost, its_all, converged = _levenberg_marquardt(problem, x, active, np.ones_like(poses_only),
                                                            settings.robust_scale)
         iterations += its + its_all

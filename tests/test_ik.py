@@ -133,8 +133,8 @@ def test_jacobian_matches_finite_differences(skel, world):
     rows, targets, sigmas, _ = ik._prior_targets(skel, model.regressor, measured[0],
                                                  np.ones(len(measured[0]), bool), 0.003)
     assert len(rows) == len(model.regressor.joints)
-    problem = ik._Problem(skel, model.marker_joint, measured, world["rest"] * 0.1, ik.IkSettings(), 0,
-                          rows, targets, sigmas, *ik.bone_prior(skel, 1.02, 0.15))
+    problem = ik._Problem(skel, model.marker_joint, measured, world["rest"] * 0.1, ik.IkSettings(),
+                          np.arange(len(rows)) % 2, rows, targets, sigmas, *ik.bone_prior(skel, 1.02, 0.15))
     x = problem.join(world["b"], world["q"][:2] + rng.normal(0, 0.05, (2, skel.n_pose_dofs)),
                      rng.normal(0, 0.05, (len(model.marker_joint), 3)))
     active = np.ones(measured.shape[:2], dtype=bool)
