@@ -639,6 +639,7 @@ class Fitter:
 
     def __init__(self, model: Model, data: FitData, state: FitState, settings: FitSettings = FitSettings()):
         self.model, self.data, self.state, self.settings = model, data, state, settings
+        self.terms: dict[str, float] = {}  # energy terms after the last round
 
     def step(self, interrupt: Callable[[], bool] | None = None) -> FitState:
         """One segment of the current stage; moves to the next stage when the budget is spent
@@ -668,6 +669,7 @@ class Fitter:
         char, used, converged = minimise(self.model, self.data, char, var, rest, budget,
                                          cfg.trust_standard, interrupt)
         terms, _ = energy(self.model, self.data, char, var, cfg.trust_standard)
+        self.terms = terms
         rms = residuals(self.model, self.data, char, cfg.trust_standard).rms_mm()
         spent = s.spent + max(used, 1)
         converged = converged or before - terms["total"] < cfg.tolerance * abs(before)

@@ -140,8 +140,9 @@ def run_job(job: FitJob, out: str | Path, checkpoint_every: float = 60.0, restar
                     f"iteration {fitter.state.spent} in {out}; rerun to continue")
                 return INTERRUPTED
             stage, spent, energy, rms = fitter.state.log[-1]
-            say(f"stage {stage} ({'+'.join(fit.SCHEDULE[stage])}) iteration {spent}: energy {energy:.6g}, "
-                f"rms {rms:.3f} mm")
+            terms = ", ".join(f"{k} {v:.4g}" for k, v in fitter.terms.items() if k != "total")
+            say(f"stage {stage} ({'+'.join(fit.SCHEDULE[stage])}) iteration {spent}: energy {energy:.6g} "
+                f"({terms}), rms {rms:.3f} mm")
             if not fitter.state.done and time.monotonic() - last >= checkpoint_every:
                 write_character(job, out, fitter.state, "checkpoint")
                 last = time.monotonic()

@@ -38,7 +38,7 @@ def run(job: FitJob, character: str | Path) -> fit.Variances:
 @click.option("--matched", "matched_dir", type=click.Path(file_okay=False), required=True)
 @click.option("--holdout", multiple=True, help="Scans left out of the fit (as given to scanfit fit).")
 def command(character, project, subject, template_path, weights_path, skeletons_path, matched_dir, holdout) -> None:
-    """Closed-form variances (eq. 12) of CHARACTER against its matched scans."""
+    """Re-estimate the variances of CHARACTER in closed form from its matched scans (paper eq. 12)."""
     job = load_job(project, subject, template_path, weights_path, skeletons_path, matched_dir,
                    fit.FitSettings(), tuple(holdout))
     v = run(job, character)
