@@ -35,6 +35,11 @@ from .skeleton import Skeleton, local_rotation_jacobian, local_rotations
 
 RADIUS = 0.2           # rad: every observed pose within this of a key (§2.3)
 SHOULDER_RADIUS = 0.3  # rad: the shoulder's looser spacing (§2.3)
+# RBF width as a multiple of the key radius. Measured on the small world's many-pose subject
+# (8 training poses, 2 held out): 2 lowers the held-out arm RMS 15 % below SSD alone, 1 only 6 %
+# (a held-out pose is often more than one radius from every key); the kernel matrices keep a
+# condition number below 100.
+WIDTH_FACTOR = 2.0
 _MIRROR = np.diag([-1.0, 1.0, 1.0])
 
 
@@ -104,7 +109,7 @@ def _kernel(rotations: np.ndarray, keys: np.ndarray, width: float) -> np.ndarray
 
 def build_correctives(skeleton: Skeleton, poses: np.ndarray, deformation: np.ndarray,
                       deformation_names: tuple[str, ...], mirror: np.ndarray,
-                      width_factor: float = 1.0) -> Correctives:
+                      width_factor: float = WIDTH_FACTOR) -> Correctives:
     """Keys from observed poses and the offset layout over the deformation regions.
 
     poses: (P, Q) observed poses; deformation: (V, D) bool regions (the template's) named

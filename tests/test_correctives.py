@@ -45,7 +45,7 @@ def test_every_observed_pose_is_near_a_key_and_the_shoulder_is_looser(setup):
         np.testing.assert_allclose(keys[0], np.eye(3))
         radius = 0.3 if "shoulder" in name else 0.2
         assert cv.chordal_angles(rel[:, j, None], keys[None]).min(axis=1).max() <= radius + 1e-12
-        assert corr.width[d] == radius
+        assert np.isclose(corr.width[d], cv.WIDTH_FACTOR * radius)
 
 
 def test_left_keys_mirror_the_right_ones_and_offsets_pair_mirror_vertices(setup):
