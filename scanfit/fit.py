@@ -608,13 +608,15 @@ class FitSettings:
     stage's blocks from a fresh memory; rounds are the granularity of checkpoints);
     pose_iterations: Levenberg-Marquardt steps per scan and round; tolerance: a round that
     lowers the energy by less than this fraction ends the stage; trust_standard: weight 1 on
-    the standard scan."""
+    the standard scan; block_solvers False: L-BFGS-B alone on every block of the stage (the
+    paper's optimiser, kept for comparison)."""
 
     iterations: tuple[int, ...] = (40, 60, 100, 100)
     segment: int = 25
     pose_iterations: int = 4
     tolerance: float = 1e-6
     trust_standard: bool = True
+    block_solvers: bool = True
 
 
 @dataclass
@@ -658,14 +660,16 @@ class Fitter:
             var = estimate(residuals(self.model, self.data, s.char, cfg.trust_standard), self.model)
         blocks, char = SCHEDULE[s.stage], s.char
         before = energy(self.model, self.data, char, var, cfg.trust_standard)[0]["total"]
-        if "poses" in blocks:
-            char = solve_poses(self.model, self.data, char, var, cfg.pose_iterations, cfg.trust_standard)
-        if "dress" in blocks:
-            char = solve_dress(self.model, self.data, char, cfg.trust_standard)
-        if "offsets" in blocks:
-            char = solve_offsets(self.model, self.data, char, var, cfg.trust_standard)
-            char = solve_dress(self.model, self.data, char, cfg.trust_standard)
-        rest = tuple(b for b in blocks if b not in ("poses", "dress")) or blocks
+        rest = blocks
+        if cfg.block_solvers:
+            if "poses" in blocks:
+                char = solve_poses(self.model, self.data, char, var, cfg.pose_iterations, cfg.trust_standard)
+            if "dress" in blocks:
+                char = solve_dress(self.model, self.data, char, cfg.trust_standard)
+            if "offsets" in blocks:
+                char = solve_offsets(self.model, self.data, char, var, cfg.trust_standard)
+                char = solve_dress(self.model, self.data, char, cfg.trust_standard)
+            rest = tuple(b for b in blocks if b not in ("poses", "dress")) or blocks
         char, used, converged = minimise(self.model, self.data, char, var, rest, budget,
                                          cfg.trust_standard, interrupt)
         terms, _ = energy(self.model, self.data, char, var, cfg.trust_standard)
