@@ -6,7 +6,9 @@ simulator's true joint centre; ``_many_pose`` and ``_two_pose`` split it by subj
 more than two or exactly two scans, and ``_no_prior`` is the two-pose figure of a fit without
 the eq. 9 prior (what the prior buys). ``ik.bone_length_rms_mm`` compares, per subject, the
 distance of each joint centre to its parent's at the fitted bones with the same distance
-between the true rest joint centres. Reads ``truth/`` and is for benchmarking only.
+between the true rest joint centres. ``ik.swap_*_max_move_mm``: how far a swapped marker pair
+in one scan of a two-pose subject moves its joint centres (:func:`swap_figures`). Reads
+``truth/`` and is for benchmarking only.
 """
 from __future__ import annotations
 
@@ -93,6 +95,40 @@ def bench_figures(template_path: str | Path, skeletons_path: str | Path, world_d
                       "n_skipped_scans": len(json.loads(art.attributes.get("skipped", "[]")))}
 
 
+# Far apart, on different limbs: a mislabel that drags a leg if it is not caught.
+SWAPPED_PAIR = ("Lt. Radial Styloid", "Rt. Femoral Lateral Epicn")
+
+
+def swap_figures(project_path: str | Path, template_path: str | Path, subject_id: str) -> dict[str, float]:
+    """Largest move (mm) of any joint centre of ``subject_id`` when :data:`SWAPPED_PAIR` is
+    swapped in its standard scan (``swap_standard_max_move_mm``) or in another scan
+    (``swap_other_max_move_mm``), against the fit of the unaltered markers."""
+    from stages.ik import subject_markers
+
+    from .ik import IkSettings, fit_subject
+    from .inputs import read_project
+
+    project = read_project(project_path)
+    bundle = load_template(template_path)
+    names = bundle.template.markers.names
+    rest = bundle.template.markers.positions(bundle.template.vertices)
+    subject = next(s for s in project.subjects if s.id == subject_id)
+    scans, measured = subject_markers(project, subject, names, IkSettings(), lambda message: None)
+    standard = [s.id for s in scans].index(subject.standard_scan)
+    pair = [names.index(n) for n in SWAPPED_PAIR]
+
+    def fit(markers: np.ndarray) -> np.ndarray:
+        return fit_subject(bundle.skeleton, bundle.markers, rest, markers, standard).joint_centres
+
+    clean = fit(measured)
+    out = {}
+    for key, scan in (("standard", standard), ("other", (standard + 1) % len(scans))):
+        swapped = measured.copy()
+        swapped[scan, pair] = swapped[scan, pair[::-1]]
+        out[f"swap_{key}_max_move_mm"] = float(np.linalg.norm(fit(swapped) - clean, axis=2).max() * 1000)
+    return out
+
+
 def ik_section(world) -> dict[str, float]:
     """Bench section: fit the world's project with and (two-pose subjects) without the prior
     under ``world.folder/work/bench``, reusing the template there when it is current."""
@@ -112,4 +148,5 @@ def ik_section(world) -> dict[str, float]:
     ik.run(world.project, template_path, with_prior, progress=False)
     two_pose = tuple(s.id for s in read_project(world.project).subjects if len(s.scans) == 2)
     ik.run(world.project, template_path, without, IkSettings(use_prior=False), two_pose, progress=False)
-    return bench_figures(template_path, with_prior, world.folder, without)
+    return (bench_figures(template_path, with_prior, world.folder, without)
+            | (swap_figures(world.project, template_path, two_pose[0]) if two_pose else {}))
