@@ -58,9 +58,9 @@ def marker_joints(template: Template, skeleton: Skeleton, assets: MakeHumanAsset
     its face's corners), with the upper arm and forearm split into their 50 % / 100 % twist
     halves as the influence regions are (:mod:`scanfit.regions`).
     """
-    from .regions import _split_masks, joint_weights
+    from .regions import split_joint_weights
 
-    weights = joint_weights(template.source_vertex, skeleton, assets) * _split_masks(template.vertices, skeleton)
+    weights = split_joint_weights(template.vertices, template.source_vertex, skeleton, assets)
     weights[:, [skeleton.index(n) for n in _NO_MARKERS]] = 0.0
     m = template.markers
     at_marker = np.einsum("mk,mkj->mj", m.bary, weights[template.faces[m.face]])

@@ -112,6 +112,16 @@ def _split_masks(vertices: np.ndarray, skeleton: Skeleton) -> np.ndarray:
     return keep
 
 
+def split_joint_weights(vertices: np.ndarray, source_vertex: np.ndarray, skeleton: Skeleton,
+                        assets) -> np.ndarray:
+    """(V, J) float64 MakeHuman weights per joint, the upper arm and forearm cut at mid-bone.
+
+    :func:`joint_weights` with each twist chain's bone weight kept only on its own half
+    (:func:`_split_masks`): what the influence regions and the markers' joints are read from.
+    """
+    return joint_weights(source_vertex, skeleton, assets) * _split_masks(vertices, skeleton)
+
+
 def template_mirror(source_vertex: np.ndarray, assets) -> np.ndarray:
     """(V,) template vertex mirroring each template vertex, from the HM08 mirror table."""
     index = np.full(len(assets.vertices), -1, dtype=np.int64)
@@ -144,7 +154,7 @@ def influence_regions(vertices: np.ndarray, faces: np.ndarray, source_vertex: np
     threshold: MakeHuman weight above which a vertex is in; rings: dilation in edge rings.
     Returns (V, J) bool and the J joint names.
     """
-    weights = joint_weights(source_vertex, skeleton, assets) * _split_masks(vertices, skeleton)
+    weights = split_joint_weights(vertices, source_vertex, skeleton, assets)
     masks = weights > threshold
     masks = _dilate(mesh.adjacency(faces, len(vertices)), masks, rings)
     # A vertex below the threshold everywhere goes to the joint it is weighted most to.
