@@ -1,6 +1,8 @@
 """The ``scanfit`` command: a click group with one subcommand per pipeline stage."""
 from __future__ import annotations
 
+import importlib
+import pkgutil
 import sys
 
 import click
@@ -10,7 +12,33 @@ from scanfit.errors import ScanfitError
 
 
 class ScanfitGroup(click.Group):
-    """A click group that turns :class:`ScanfitError` into a one-line message and exit code 2."""
+    """The stage group: one subcommand per ``stages/<module>.py`` that defines ``command``.
+
+    Stages are found by module name (``skin_init`` is ``skin-init``) and imported only when
+    invoked or listed, so ``scanfit match`` does not pay for importing every other stage's
+    libraries, and a new stage needs no edit here. A :class:`ScanfitError` becomes a one-line
+    message and exit code 2.
+    """
+
+    def list_commands(self, ctx: click.Context) -> list[str]:
+        import stages
+
+        names = (m.name for m in pkgutil.iter_modules(stages.__path__))
+        return sorted(n.replace("_", "-") for n in names if n != "cli" and not n.startswith("_")
+                      and self.get_command(ctx, n.replace("_", "-")) is not None)
+
+    def get_command(self, ctx: click.Context, name: str) -> click.Command | None:
+        module_name = name.replace("-", "_")
+        if module_name == "cli" or module_name.startswith("_") or not module_name.isidentifier():
+            return None
+        try:
+            module = importlib.import_module(f"stages.{module_name}")
+        except ModuleNotFoundError as exc:
+            if exc.name == f"stages.{module_name}":
+                return None
+            raise
+        command = getattr(module, "command", None)
+        return command if isinstance(command, click.Command) and command.name == name else None
 
     def invoke(self, ctx: click.Context):
         try:
@@ -28,22 +56,3 @@ def main() -> None:
     Each subcommand is one stage of Allen et al. (SCA 2006); stages read and write HDF5
     artifacts, so they can be chained by the workflow in ``workflows/`` or run by hand.
     """
-
-
-def _register() -> None:
-    # Every module of the stages package that defines a click ``command`` is a subcommand, so a
-    # new stage needs no edit here.
-    import importlib
-    import pkgutil
-
-    import stages
-
-    for info in sorted(pkgutil.iter_modules(stages.__path__), key=lambda m: m.name):
-        if info.name in {"cli"} or info.name.startswith("_"):
-            continue
-        module = importlib.import_module(f"stages.{info.name}")
-        if isinstance(getattr(module, "command", None), click.Command):
-            main.add_command(module.command)
-
-
-_register()
