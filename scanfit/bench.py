@@ -1,13 +1,16 @@
 """The benchmark: score every existing stage against a sample world's ground truth.
 
-``run_bench`` builds (or reuses) a sample world, runs the stage sections in :data:`SECTIONS`
-on it and returns one nested report, e.g. ``report["world"]["observed_fraction_mean"]``.
-A later stage adds its figures by appending ``(name, function)`` to :data:`SECTIONS`; the
-function gets the :class:`World` and returns a flat dict of figures (millimetres for lengths,
-seconds for times, plain fractions otherwise).
+``run_bench`` builds (or reuses) a sample world, runs the sections named in :data:`SECTIONS`
+on it, in that order, and returns one nested report, e.g. ``report["world"]["observed_fraction_mean"]``.
+A stage's section is the function ``<name>_section`` of the module ``scanfit.bench_<name>``
+(``world`` and ``check`` live here); it gets the :class:`World` and returns a dict of figures
+(millimetres for lengths, seconds for times, plain fractions otherwise; a nested dict for a
+dotted key such as ``ppca.novel_pose_rms_mm.ours``). A section whose module does not exist yet
+is left out of the report, so each stage adds its figures without editing this file.
 """
 from __future__ import annotations
 
+import importlib
 import json
 import time
 from dataclasses import dataclass
@@ -16,10 +19,6 @@ from typing import Callable
 
 import numpy as np
 
-from .bench_fit import fit_section
-from .bench_ik import ik_section
-from .bench_match import match_section
-from .bench_skin_init import skin_init_section
 from .errors import ScanfitError
 from .world.build import build_world, get_preset
 
@@ -103,17 +102,37 @@ def check_section(world: World) -> dict:
     return {"n_scans_valid": len(summary["scans"]), "seconds": time.perf_counter() - start}
 
 
-SECTIONS: list[tuple[str, Callable[[World], dict]]] = [("world", world_section), ("check", check_section),
-                                                     ("skin_init", skin_init_section), ("ik", ik_section),
-                                                     ("match", match_section), ("fit", fit_section)]
+SECTIONS: tuple[str, ...] = ("world", "check", "skin_init", "ik", "match", "fit", "ppca", "pose", "trend")
+
+
+def section_function(name: str) -> Callable[[World], dict] | None:
+    """The section ``name``'s function, or None if no ``scanfit.bench_<name>`` module exists."""
+    if name in ("world", "check"):
+        return globals()[f"{name}_section"]
+    try:
+        module = importlib.import_module(f"{__package__}.bench_{name}")
+    except ModuleNotFoundError as exc:
+        if exc.name != f"{__package__}.bench_{name}":
+            raise
+        return None
+    return getattr(module, f"{name}_section")
 
 
 def run_bench(preset: str = "small", seed: int = 0, world_folder: Path | None = None,
-              progress: bool = True) -> dict:
-    """Build or reuse a world, run every section, return the nested report."""
+              progress: bool = True, only: tuple[str, ...] = ()) -> dict:
+    """Build or reuse a world, run every section (or those in ``only``), return the nested report.
+
+    Sections read what earlier ones left under ``<world>/work/bench``, so ``only`` reruns a
+    later section on the earlier sections' outputs."""
+    unknown = sorted(set(only) - set(SECTIONS))
+    if unknown:
+        raise ScanfitError(f"unknown bench section(s) {', '.join(unknown)}; known: {', '.join(SECTIONS)}")
     world = obtain_world(preset, seed, world_folder, progress)
     report: dict = {"preset": preset, "seed": seed, "world_folder": str(world.folder)}
-    for name, section in SECTIONS:
+    for name in SECTIONS:
+        section = section_function(name)
+        if section is None or (only and name not in only):
+            continue
         try:
             report[name] = section(world)
         except ScanfitError as exc:
@@ -124,12 +143,15 @@ def run_bench(preset: str = "small", seed: int = 0, world_folder: Path | None = 
 def format_table(report: dict) -> str:
     """A two-column, human-readable table of every figure of the report."""
     rows = []
-    for section, figures in report.items():
-        if not isinstance(figures, dict):
-            continue
+
+    def add(prefix: str, figures: dict) -> None:
         for key, value in figures.items():
-            text = f"{value:.3f}" if isinstance(value, float) else str(value)
-            rows.append((f"{section}.{key}", text))
+            if isinstance(value, dict):
+                add(f"{prefix}{key}.", value)
+            else:
+                rows.append((f"{prefix}{key}", f"{value:.3f}" if isinstance(value, float) else str(value)))
+
+    add("", {k: v for k, v in report.items() if isinstance(v, dict)})
     width = max(len(k) for k, _ in rows)
     header = f"scanfit bench — preset {report['preset']}, seed {report['seed']}"
     return "\n".join([header, "-" * len(header)] + [f"{k.ljust(width)}  {v}" for k, v in rows])

@@ -12,9 +12,9 @@ from scanfit.world.build import PRESETS
 
 
 def run(preset: str = "small", out: str | Path = "report.json", seed: int = 0,
-        world: str | Path | None = None, progress: bool = True) -> dict:
+        world: str | Path | None = None, progress: bool = True, only: tuple[str, ...] = ()) -> dict:
     """Write the JSON report to ``out`` and return it."""
-    report = run_bench(preset, seed, Path(world) if world else None, progress)
+    report = run_bench(preset, seed, Path(world) if world else None, progress, only)
     with atomic_output(out) as tmp:
         tmp.write_text(json.dumps(report, indent=2))
     return report
@@ -27,8 +27,10 @@ def run(preset: str = "small", out: str | Path = "report.json", seed: int = 0,
               help="JSON report")
 @click.option("--world", type=click.Path(file_okay=False),
               help="folder of the sample world to reuse or build (default: under the user cache)")
-def command(preset: str, seed: int, out: str, world: str | None) -> None:
+@click.option("--only", multiple=True, help="run only this section (repeatable); later sections reuse the "
+              "outputs earlier ones left in <world>/work/bench")
+def command(preset: str, seed: int, out: str, world: str | None, only: tuple[str, ...]) -> None:
     """Score the pipeline on a simulated world with ground truth; print a table, write JSON."""
-    report = run(preset, out, seed, world)
+    report = run(preset, out, seed, world, only=only)
     click.echo(format_table(report))
     click.echo(f"report written to {out}")

@@ -51,3 +51,9 @@ def test_force_empties_the_folder(tmp_path):
     (tmp_path / "b.txt").write_text("y")
     prepare_directory(tmp_path, force=True)
     assert list(tmp_path.iterdir()) == []
+
+
+def test_bench_unknown_section(tmp_path):
+    result = _run("bench", "--only", "nosuch", "--out", str(tmp_path / "r.json"))
+    assert result.exit_code == 2 and "unknown bench section(s) nosuch" in result.output
+    assert not (tmp_path / "r.json").exists()
