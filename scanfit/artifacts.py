@@ -151,6 +151,39 @@ SCHEMAS: dict[str, Schema] = {
             "progress (the same datasets hold the optimiser state between rounds; rerunning "
             "'scanfit fit' continues it).",
         ),
+        Schema(
+            "model",
+            1,
+            {
+                "skeleton/joint_centre_names": "(C,) str: MakeHuman joint-cube names",
+                "skeleton/joint_centres": "(C, 3) float64, metres: the template's dress-pose joint centres",
+                "faces": "(F, 3) int64: template triangles",
+                "weights/data": "(Z,) float64: enveloping weights s shared by every identity, CSR values",
+                "weights/indices": "(Z,) int64", "weights/indptr": "(V + 1,) int64",
+                "weights/joint_names": "(J,) str: skinning frames, the template's influence_names",
+                "correctives/joints": "(D,) str: corrective joints (the template's deformation_names)",
+                "correctives/width": "(D,) float64, rad: RBF widths",
+                "correctives/key_joint": "(C,) int64: corrective joint of each key, zero key first",
+                "correctives/key_rotations": "(C, 3, 3) float64: key rotations relative to the parent",
+                "correctives/interpolation": "(C, C) float64: inverse RBF kernel matrices (block diagonal)",
+                "correctives/offset_vertex": "(N,) int64: vertex of each offset row",
+                "correctives/offset_key": "(N,) int64: key of each offset row (never a zero key)",
+                "correctives/offset_mirror": "(N,) int64: row holding each row's mirror image",
+                "mean": "(L,) float64, metres / radians: c̄ = [dress v̄ (V, 3) raveled | bones b (B,) | "
+                        "offsets k (N, 3) raveled], L = 3V + B + 3N",
+                "components": "(L, K) float64: W in the units of c̄ (K = 0 allowed)",
+                "offset_components": "() int64: leading columns of W whose offset rows may be non-zero",
+                "variances": "(4,) float64: sigma_v^2 (m^2), sigma_b^2 (m^2), sigma_s^2, sigma_k^2 (m^2)",
+                "subjects/ids": "(S,) str: training subjects",
+                "subjects/latents": "(S, K) float64: x of each training subject",
+                "subjects/height": "(S,) float64, metres: metadata height, NaN if unknown",
+                "subjects/weight": "(S,) float64, kg: metadata weight, NaN if unknown",
+            },
+            "The correlated body model of eq. 13 (paper §4.2): c = W x + c̄ with shared weights s, "
+            "skeleton and correctives' keys, and the training subjects' x; everything 'scanfit pose' "
+            "needs. Root attribute 'status' is 'complete', or 'checkpoint' while 'scanfit ppca' is "
+            "in progress, whose optional datasets under 'ppca/' hold the EM state needed to resume.",
+        ),
     )
 }
 
@@ -485,3 +518,59 @@ def load_character(path: str | os.PathLike, bundle: TemplateBundle):
     state = FitState(int(art["fit/stage"]), int(art["fit/spent"]), char, Variances(*art["variances"].tolist()),
                      [(int(a), int(b), c, d) for a, b, c, d in log])
     return correctives, state, tuple(art["scans/ids"]), str(art.attributes.get("status", "complete"))
+
+
+# --- the model artifact <-> library objects ---------------------------------------------------
+
+def model_datasets(model) -> dict[str, np.ndarray]:
+    """The datasets of a model artifact for ``model`` (:class:`scanfit.body_model.BodyModel`);
+    write it with ``write_artifact(path, "model", ..., attributes={"status": ...})``."""
+    from .skeleton import forward_kinematics, joint_centres
+
+    skel, corr = model.skeleton, model.correctives
+    rest = joint_centres(forward_kinematics(skel, skel.zero_pose()[None], skel.rest_bones()))[0]
+    out = {"skeleton/joint_centre_names": list(skel.cube_names), "skeleton/joint_centres": rest,
+           "faces": np.asarray(model.faces, dtype=np.int64),
+           **weights_datasets(model.weights, model.joint_names),
+           "correctives/joints": list(corr.joints),
+           "mean": model.mean, "components": model.components,
+           "offset_components": np.int64(model.offset_components), "variances": model.variances,
+           "subjects/ids": list(model.subject_ids), "subjects/latents": model.subject_latents,
+           "subjects/height": model.subject_height, "subjects/weight": model.subject_weight}
+    out.update({f"correctives/{name}": getattr(corr, name) for name in _CORRECTIVE_FIELDS})
+    return out
+
+
+def load_model(path: str | os.PathLike, template_hash: str | None = None):
+    """Read a model artifact into a :class:`scanfit.body_model.BodyModel` (the skeleton rebuilt
+    from its joint centres as :func:`load_template` does). template_hash: refuse a model made
+    for another template. Raises :class:`ScanfitError` for damaged or inconsistent arrays."""
+    import scipy.sparse as sp
+
+    from .body_model import BodyModel
+    from .correctives import Correctives
+    from .skeleton import Skeleton
+
+    art = read_artifact(path, "model", template_hash=template_hash)
+    try:
+        skeleton = Skeleton.from_joint_centres(dict(zip(art["skeleton/joint_centre_names"],
+                                                        art["skeleton/joint_centres"].astype(np.float64))))
+        joints = tuple(art["correctives/joints"])
+        correctives = Correctives(joints, np.array([skeleton.index(j) for j in joints], dtype=np.int64),
+                                  **{name: art[f"correctives/{name}"] for name in _CORRECTIVE_FIELDS})
+        n_v = len(art["weights/indptr"]) - 1
+        names = tuple(art["weights/joint_names"])
+        weights = sp.csr_matrix((art["weights/data"].astype(np.float64), art["weights/indices"],
+                                 art["weights/indptr"]), shape=(n_v, len(names)))
+        faces = art["faces"].astype(np.int64)
+        if faces.ndim != 2 or faces.shape[1] != 3 or faces.min() < 0 or faces.max() >= n_v:
+            raise ValueError("faces do not index the model's vertices")
+        components = art["components"].astype(np.float64)
+        return BodyModel(skeleton, faces, weights, names, correctives, art["mean"].astype(np.float64),
+                         components.reshape(len(components), -1), int(art["offset_components"]),
+                         art["variances"].astype(np.float64), tuple(art["subjects/ids"]),
+                         art["subjects/latents"].astype(np.float64).reshape(len(art["subjects/ids"]), -1),
+                         art["subjects/height"].astype(np.float64), art["subjects/weight"].astype(np.float64),
+                         art.template_hash)
+    except (ValueError, IndexError, KeyError) as exc:
+        raise ScanfitError(f"{art.path}: damaged model artifact: {exc}") from None

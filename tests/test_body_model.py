@@ -1,0 +1,122 @@
+"""The body model of eq. 13 and its real-time posing: against the fit's reference posing
+(:func:`scanfit.fit.posed`), the character layout, float32, save/load and bad input."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from scanfit import fit
+from scanfit.artifacts import load_model, model_datasets, write_artifact
+from scanfit.body_model import BodyModel
+from scanfit.errors import ScanfitError
+
+import fit_synthetic as fs
+
+
+@pytest.fixture(scope="module")
+def syn():
+    syn = fs.make(fs.template_bundle(), n_scans=5, pose_scale=0.4)
+    skel = syn.model.skeleton
+    # Carrying angles and bone lengths away from rest, so the bone-dependent precomputation counts.
+    bones = skel.rest_bones() * 1.03
+    for k, name in enumerate(skel.bone_dof_names):
+        if name.endswith("carrying"):
+            bones[k] = 0.1 * (1 + k % 3)
+    syn.truth = fit.replace(syn.truth, bones=bones)
+    return syn
+
+
+def _model(syn) -> BodyModel:
+    t = syn.bundle.template
+    return BodyModel.from_character(syn.model, syn.truth, t.faces, syn.bundle.influence_names, t.hash,
+                                    fit.Variances(v=2e-6), "s00", 1.7, 70.0)
+
+
+def test_k0_model_poses_as_the_fit(syn):
+    model = _model(syn)
+    assert model.n_latent == 0 and model.subject_ids == ("s00",)
+    reference = fit.posed(syn.model, syn.truth)
+    x = model.subject("s00")
+    np.testing.assert_allclose(model.pose(x, syn.truth.poses), reference, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(model.pose(x, syn.truth.poses[2]), reference[2], rtol=0, atol=1e-12)
+    dress, bones, offsets = model.character(x)
+    np.testing.assert_array_equal(dress, syn.truth.dress)
+    np.testing.assert_array_equal(bones, syn.truth.bones)
+    np.testing.assert_array_equal(offsets, syn.truth.offsets)
+
+
+def test_latent_model_poses_its_character(syn):
+    """K = 3 with random components: pose(x, q) is the fit's posing of character(x); the layout
+    of c is [dress | bones | offsets] and batched identities pose one per row."""
+    base = _model(syn)
+    rng = np.random.default_rng(1)
+    n_v, n_b = base.n_vertices, syn.model.skeleton.n_bone_dofs
+    scale = np.concatenate([np.full(3 * n_v, 5e-3), np.full(n_b, 1e-2), np.full(len(base.mean) - 3 * n_v - n_b, 2e-3)])
+    w = rng.normal(size=(len(base.mean), 3)) * scale[:, None]
+    w[3 * n_v + n_b:, 2] = 0.0
+    model = fit.replace(base, components=w, offset_components=2, subject_latents=np.zeros((1, 3)))
+    xs = rng.normal(size=(2, 3))
+    q = syn.truth.poses[:2]
+    got = model.pose(xs, q)
+    for p, x in enumerate(xs):
+        dress, bones, offsets = model.character(x)
+        c = w @ x + base.mean
+        np.testing.assert_array_equal(dress.ravel(), c[:3 * n_v])
+        char = fit.replace(syn.truth, dress=dress, bones=bones, offsets=offsets, poses=q[p:p + 1])
+        np.testing.assert_allclose(got[p], fit.posed(syn.model, char)[0], rtol=0, atol=1e-12)
+    assert model.character(xs)[0].shape == (2, n_v, 3)
+
+
+def test_float32_path_is_within_a_micrometre(syn):
+    model = _model(syn)
+    ident = model.identity(model.subject("s00"), dtype=np.float32)
+    got = ident.pose(syn.truth.poses)
+    assert got.dtype == np.float32
+    err = np.abs(got - fit.posed(syn.model, syn.truth)).max()
+    assert 0 < err < 1e-5
+
+
+def test_batches_larger_than_a_block_match_single_poses(syn):
+    from scanfit import body_model
+
+    model = _model(syn)
+    ident = model.identity(model.subject("s00"))
+    q = np.repeat(syn.truth.poses, (body_model.POSE_BLOCK // 5) + 2, axis=0)
+    assert len(q) > body_model.POSE_BLOCK
+    batch = ident.pose(q)
+    np.testing.assert_allclose(batch[-1], ident.pose(q[-1]), rtol=0, atol=1e-14)
+
+
+def test_round_trip_through_the_model_artifact(syn, tmp_path):
+    model = _model(syn)
+    path = write_artifact(tmp_path / "model.h5", "model", model_datasets(model), template_hash=model.template_hash,
+                          attributes={"status": "complete"})
+    back = load_model(path, template_hash=model.template_hash)
+    assert back.joint_names == model.joint_names and back.subject_ids == ("s00",)
+    np.testing.assert_array_equal(back.mean, model.mean)
+    np.testing.assert_array_equal(back.variances, model.variances)
+    assert back.subject_height[0] == 1.7 and back.subject_weight[0] == 70.0 and back.components.shape == (len(model.mean), 0)
+    np.testing.assert_allclose(back.pose(np.zeros(0), syn.truth.poses), model.pose(np.zeros(0), syn.truth.poses),
+                               rtol=0, atol=1e-12)
+    with pytest.raises(ScanfitError, match="not the current template"):
+        load_model(path, template_hash="0" * 64)
+
+
+def test_damaged_model_artifact_is_refused(syn, tmp_path):
+    model = _model(syn)
+    data = model_datasets(model)
+    data["mean"] = data["mean"][:-3]
+    path = write_artifact(tmp_path / "model.h5", "model", data, template_hash=model.template_hash)
+    with pytest.raises(ScanfitError, match="model.h5: damaged model artifact"):
+        load_model(path)
+
+
+def test_bad_pose_and_identity_sizes_raise(syn):
+    model = _model(syn)
+    n_q = syn.model.skeleton.n_pose_dofs
+    with pytest.raises(ScanfitError, match=f"q must have {n_q} values"):
+        model.pose(np.zeros(0), np.zeros(n_q - 1))
+    with pytest.raises(ScanfitError, match="identity x must have 0 values"):
+        model.pose(np.zeros(2), np.zeros(n_q))
+    with pytest.raises(ScanfitError, match="no subject"):
+        model.subject("nobody")
