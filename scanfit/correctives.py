@@ -17,8 +17,10 @@ Choices beyond the paper:
 - the offsets of the zero key are fixed at zero: at the dress pose the corrected shape is v̄'
   itself, otherwise v̄' and k_{j,0} could trade off freely;
 - key sets are mirror-symmetric: a joint's pool of rotations includes its mirror joint's
-  rotations seen through the sagittal mirror (S R S, S = diag(-1, 1, 1)), and a left joint's
-  keys are the mirror images of its right partner's, so that offsets can be mirrored (§4.1.5).
+  rotations seen through the sagittal mirror (S R S, S = diag(-1, 1, 1)), a left joint's
+  keys are the mirror images of its right partner's, and the key set of a joint on the
+  mid-plane (neck, back, waist) is closed under the mirror, so that every offset has a mirror
+  image (key S R S, mirror vertex) and offsets can be mirrored (§4.1.5).
 
 Shapes: P poses, Q pose DOFs, V vertices, D corrective joints, C keys over all joints,
 N offset rows (one per (joint, non-zero key, vertex in the region)). Metres and radians.
@@ -52,8 +54,8 @@ class Correctives:
     keys of a joint contiguous, its zero key first; key_rotations (C, 3, 3);
     interpolation (C, C) block-diagonal inverse of each joint's kernel matrix;
     offset_vertex (N,) and offset_key (N,) the vertex and key of each offset row (never a zero
-    key); offset_mirror (N,) the row holding the mirror image of each row (itself for joints on
-    the mid-plane, whose key sets are not paired).
+    key); offset_mirror (N,) the row holding the mirror image of each row (mirror key, mirror
+    vertex; itself for a mid-plane vertex under a self-mirror key of a mid-plane joint).
     """
 
     joints: tuple[str, ...]
@@ -86,19 +88,42 @@ def chordal_angles(ra: np.ndarray, rb: np.ndarray) -> np.ndarray:
     return 2.0 * np.arcsin(np.clip(chord, 0.0, 1.0))
 
 
-def choose_keys(pool: np.ndarray, radius: float) -> np.ndarray:
+def choose_keys(pool: np.ndarray, radius: float, mirror_closed: bool = False) -> np.ndarray:
     """Greedy farthest-point key rotations: the identity first, then the pooled rotation
     farthest from every key so far, until all are within ``radius``.
 
-    pool: (P, 3, 3) observed rotations. Returns (K, 3, 3), K >= 1.
+    pool: (P, 3, 3) observed rotations. mirror_closed: every key comes with its mirror image
+    S R S (for a joint on the mid-plane; ``pool`` should then be mirror-closed too); a key
+    within ``radius`` of its own image is replaced by the nearby self-mirror rotation (about
+    x), so that no two keys are closer than about half the radius. Returns (K, 3, 3), K >= 1.
     """
+    from scipy.spatial.transform import Rotation
+
     keys = [np.eye(3)]
     nearest = chordal_angles(pool, keys[0])
     while len(pool) and nearest.max() > radius:
-        far = int(np.argmax(nearest))
-        keys.append(pool[far])
-        nearest = np.minimum(nearest, chordal_angles(pool, pool[far]))
+        new = [pool[int(np.argmax(nearest))]]
+        if mirror_closed:
+            image = _MIRROR @ new[0] @ _MIRROR
+            if chordal_angles(new[0], image) > radius:
+                new.append(image)
+            else:
+                # Self-mirror rotations (S R S = R) near the identity are those about x.
+                new = [Rotation.from_rotvec([Rotation.from_matrix(new[0]).as_rotvec()[0], 0.0, 0.0]).as_matrix()]
+        for key in new:
+            keys.append(key)
+            nearest = np.minimum(nearest, chordal_angles(pool, key))
     return np.stack(keys)
+
+
+def _mirror_key_index(keys: np.ndarray) -> np.ndarray:
+    """(K,) index of each key's mirror image S R S in a mirror-closed key set (K, 3, 3)."""
+    images = _MIRROR @ keys @ _MIRROR
+    distance = chordal_angles(images[:, None], keys[None])
+    index = distance.argmin(axis=1)
+    if distance[np.arange(len(keys)), index].max() > 1e-9:
+        raise ValueError("build_correctives: a mid-plane joint's keys are not mirror-closed")
+    return index
 
 
 def _kernel(rotations: np.ndarray, keys: np.ndarray, width: float) -> np.ndarray:
@@ -127,7 +152,7 @@ def build_correctives(skeleton: Skeleton, poses: np.ndarray, deformation: np.nda
             continue
         jm = joint_index[partner[d]]
         pool = np.concatenate([rel[:, j], _MIRROR @ rel[:, jm] @ _MIRROR])
-        keys[d] = choose_keys(pool, radius[d])
+        keys[d] = choose_keys(pool, radius[d], mirror_closed=partner[d] == d)
         if partner[d] != d:
             keys[partner[d]] = _MIRROR @ keys[d] @ _MIRROR
     width = radius * width_factor
@@ -145,16 +170,16 @@ def build_correctives(skeleton: Skeleton, poses: np.ndarray, deformation: np.nda
             n_rows += len(region)
     offset_vertex = np.concatenate(blocks_vertex) if blocks_vertex else np.zeros(0, np.int64)
     offset_key = np.concatenate(blocks_key) if blocks_key else np.zeros(0, np.int64)
-    offset_mirror = np.arange(n_rows)
-    for d in range(len(names)):
-        if partner[d] == d:
-            continue
-        for i in range(1, len(keys[d])):
-            start, region = block_start[first_key[d] + i]
-            m_start, m_region = block_start[first_key[partner[d]] + i]
-            row_of = np.full(len(mirror), -1)
-            row_of[m_region] = m_start + np.arange(len(m_region))
-            offset_mirror[start:start + len(region)] = row_of[mirror[region]]
+    # The mirror image of the offset row (key, vertex) is the row (mirror key, mirror vertex):
+    # the same key number of the partner joint, or the image key of a mid-plane joint.
+    key_mirror = np.concatenate([first_key[partner[d]] + (_mirror_key_index(k) if partner[d] == d else np.arange(len(k)))
+                                 for d, k in enumerate(keys)])
+    offset_mirror = np.zeros(n_rows, dtype=np.int64)
+    for key, (start, region) in block_start.items():
+        m_start, m_region = block_start[int(key_mirror[key])]
+        row_of = np.full(len(mirror), -1)
+        row_of[m_region] = m_start + np.arange(len(m_region))
+        offset_mirror[start:start + len(region)] = row_of[mirror[region]]
     if np.any(offset_mirror < 0):
         raise ValueError("build_correctives: deformation regions are not mirror-symmetric")
     return Correctives(names, joint_index, width, key_joint, np.concatenate(keys), interpolation,

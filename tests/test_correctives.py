@@ -35,6 +35,15 @@ def test_choose_keys_covers_the_pool_greedily():
     for k in range(1, len(keys)):
         assert cv.chordal_angles(keys[k], keys[:k]).min() > 0.2
     assert len(cv.choose_keys(pool, 0.3)) < len(keys)
+    # Mirror-closed keys (mid-plane joints) cover a mirror-closed pool, keep the keys apart and
+    # contain each key's image S R S.
+    flip = np.diag([-1.0, 1.0, 1.0])
+    pool = np.concatenate([pool, flip @ pool @ flip])
+    keys = cv.choose_keys(pool, 0.2, mirror_closed=True)
+    assert cv.chordal_angles(pool[:, None], keys[None]).min(axis=1).max() <= 0.2
+    images = cv.chordal_angles((flip @ keys @ flip)[:, None], keys[None])
+    assert images.min(axis=1).max() < 1e-12
+    assert cv.chordal_angles(keys[:, None], keys[None])[~np.eye(len(keys), dtype=bool)].min() > 0.1
 
 
 def test_every_observed_pose_is_near_a_key_and_the_shoulder_is_looser(setup):
@@ -56,8 +65,15 @@ def test_left_keys_mirror_the_right_ones_and_offsets_pair_mirror_vertices(setup)
                                flip @ corr.key_rotations[corr.key_joint == right] @ flip, atol=1e-12)
     m = corr.offset_mirror
     np.testing.assert_array_equal(m[m], np.arange(corr.n_offsets))
-    paired = m != np.arange(corr.n_offsets)
-    np.testing.assert_array_equal(corr.offset_vertex[m[paired]], bundle.template.mirror[corr.offset_vertex[paired]])
+    np.testing.assert_array_equal(corr.offset_vertex[m], bundle.template.mirror[corr.offset_vertex])
+    # Every row's image is under the mirror image of its key, mid-plane joints included.
+    np.testing.assert_allclose(corr.key_rotations[corr.offset_key[m]],
+                               flip @ corr.key_rotations[corr.offset_key] @ flip, atol=1e-12)
+    for name in ("neck", "back", "waist"):
+        keys = corr.key_rotations[corr.key_joint == corr.joints.index(name)]
+        assert len(keys) > 2
+        images = flip @ keys @ flip
+        assert cv.chordal_angles(images[:, None], keys[None]).min(axis=1).max() < 1e-9, name
     assert np.all(corr.key_joint[corr.offset_key] >= 0)
     # No offsets for zero keys, and every offset inside its joint's deformation region.
     first = np.concatenate([[0], np.cumsum(corr.keys_per_joint())[:-1]])
