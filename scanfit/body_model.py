@@ -25,7 +25,7 @@ import scipy.sparse as sp
 
 from . import correctives as cv
 from .errors import ScanfitError
-from .skeleton import Skeleton, forward_kinematics
+from .skeleton import Skeleton, _quaternion_offset, forward_kinematics
 from .skinning import rigid_inverse
 
 # Poses skinned per block of the batch path: bounds the (V, 12 P) intermediate (7000 vertices:
@@ -128,15 +128,8 @@ class BodyModel:
         return np.stack([self.identity(xi).pose(qi) for xi, qi in zip(x, q)])
 
     @functools.cached_property
-    def _blend_layout(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """CSR structure of the (3V, C) key-offset matrix: indptr, indices and, for each stored
-        value, its position in the raveled (N, 3) offsets (so an identity only permutes)."""
-        corr = self.correctives
-        rows = (3 * corr.offset_vertex[:, None] + np.arange(3)).ravel()
-        cols = np.repeat(corr.offset_key, 3)
-        order = np.lexsort((cols, rows))
-        indptr = np.concatenate([[0], np.cumsum(np.bincount(rows, minlength=3 * self.n_vertices))])
-        return indptr, cols[order], order
+    def _blend_layout(self) -> "_BlendLayout":
+        return _BlendLayout.of(self.correctives, self.n_vertices)
 
     @functools.cached_property
     def _kinematic_layout(self) -> "_Kinematics":
@@ -163,12 +156,55 @@ class BodyModel:
 
 
 @dataclass(frozen=True)
+class _BlendLayout:
+    """Eq. 2's key blend as dense products over groups of vertices.
+
+    Vertices are grouped by the set of corrective joints whose regions hold them; a group's
+    offsets over the keys of those joints form a dense block (3 V_g, C_g) with no zeros, so
+    the blend is one small matrix product per group over the 3N offset values and no more.
+    order (V,): vertices sorted by group; inverse (V,) its inverse permutation; starts (G + 1,)
+    group boundaries in ``order``; key_concat: every group's key columns one after the other,
+    group g's at key_starts[g]:key_starts[g + 1]; gathers: (G,) indices into the raveled (N, 3)
+    offsets giving each group's block in (3 V_g, C_g) order.
+    """
+
+    order: np.ndarray
+    inverse: np.ndarray
+    starts: np.ndarray
+    key_concat: np.ndarray
+    key_starts: np.ndarray
+    gathers: tuple[np.ndarray, ...]
+
+    @classmethod
+    def of(cls, corr: cv.Correctives, n_vertices: int) -> "_BlendLayout":
+        row_joint = corr.key_joint[corr.offset_key]
+        cover = np.zeros((n_vertices, len(corr.joints)), dtype=bool)
+        cover[corr.offset_vertex, row_joint] = True
+        sets, group = np.unique(cover, axis=0, return_inverse=True)
+        group = group.ravel()
+        order = np.argsort(group, kind="stable")
+        starts = np.searchsorted(group[order], np.arange(len(sets) + 1))
+        row_of = np.full((n_vertices, corr.n_keys), -1, dtype=np.int64)
+        row_of[corr.offset_vertex, corr.offset_key] = np.arange(corr.n_offsets)
+        keys, gathers = [], []
+        for g, joints in enumerate(sets):
+            cols = np.flatnonzero(joints[corr.key_joint] & (row_of >= 0).any(axis=0))
+            rows = row_of[order[starts[g]:starts[g + 1]]][:, cols]            # (V_g, C_g)
+            if np.any(rows < 0):
+                raise ValueError("correctives: a joint's keys do not all cover its region")
+            keys.append(cols)
+            gathers.append((3 * rows[:, None, :] + np.arange(3)[None, :, None]).reshape(-1, len(cols)))
+        key_starts = np.concatenate([[0], np.cumsum([len(k) for k in keys])])
+        return cls(order, np.argsort(order), starts, np.concatenate(keys), key_starts, tuple(gathers))
+
+
+@dataclass(frozen=True)
 class _Kinematics:
     """The skeleton's rotation factors gathered for vectorised evaluation.
 
-    Every joint's local rotation is a product of at most ``slots`` factors; factor (joint,
-    slot) is a quaternion offset, a pose-angle axis rotation, a bone (carrying) rotation or
-    the identity. levels: joints grouped by tree depth, parents first.
+    Every joint's local rotation is a product of at most ``slots`` pose factors (quaternion
+    offsets or pose-angle axis rotations; the identity pads), then at most one bone factor
+    (a carrying angle), which the RBFs ignore. levels: (joints, their parents) by tree depth.
     """
 
     slots: int
@@ -179,26 +215,31 @@ class _Kinematics:
     axis_slot: np.ndarray
     axis_dof: np.ndarray
     axis_scale: np.ndarray
-    axis_skew: np.ndarray          # (na, 3, 3) K of the axis, and K^2 below
+    axis_skew: np.ndarray          # (na, 3, 3) K of each axis, and K^2 below
     axis_skew2: np.ndarray
     bone_joint: np.ndarray
-    bone_slot: np.ndarray
     bone_dof: np.ndarray
     bone_scale: np.ndarray
     bone_skew: np.ndarray
     bone_skew2: np.ndarray
     root: int
-    levels: tuple[tuple[np.ndarray, np.ndarray], ...]   # (joints, their parents) per depth
+    levels: tuple[tuple[np.ndarray, np.ndarray], ...]
 
     @classmethod
     def of(cls, skeleton: Skeleton) -> "_Kinematics":
         quat, axis, bone = [], [], []
         for j, factors in enumerate(skeleton.rotations):
             for s, f in enumerate(factors):
+                if f.bone and s != len(factors) - 1:
+                    raise ValueError(f"skeleton joint {skeleton.joint_names[j]}: a bone rotation factor "
+                                     "must come last")
                 if f.axis is None:
                     quat.append((j, s, f.dofs))
                 else:
                     (bone if f.bone else axis).append((j, s, f.dofs[0], f.scale, np.asarray(f.axis, float)))
+
+        def column(rows, i, dtype=np.int64):
+            return np.array([r[i] for r in rows], dtype=dtype)
 
         def skew(rows):
             k = np.zeros((len(rows), 3, 3))
@@ -212,14 +253,10 @@ class _Kinematics:
             depth[j] = depth[p] + 1 if p >= 0 else 0
         parents = np.asarray(skeleton.parents)
         levels = tuple((np.flatnonzero(depth == d), parents[depth == d]) for d in range(1, depth.max() + 1))
-        ints = lambda rows, i: np.array([r[i] for r in rows], dtype=np.int64)  # noqa: E731
-        floats = lambda rows, i: np.array([r[i] for r in rows], dtype=np.float64)  # noqa: E731
-        a_k, a_k2 = skew(axis)
-        b_k, b_k2 = skew(bone)
-        return cls(max(len(f) for f in skeleton.rotations), ints(quat, 0), ints(quat, 1),
-                   np.array([r[2] for r in quat], dtype=np.int64).reshape(-1, 4),
-                   ints(axis, 0), ints(axis, 1), ints(axis, 2), floats(axis, 3), a_k, a_k2,
-                   ints(bone, 0), ints(bone, 1), ints(bone, 2), floats(bone, 3), b_k, b_k2,
+        slots = max(sum(not f.bone for f in factors) for factors in skeleton.rotations)
+        return cls(slots, column(quat, 0), column(quat, 1), column(quat, 2).reshape(-1, 4),
+                   column(axis, 0), column(axis, 1), column(axis, 2), column(axis, 3, np.float64), *skew(axis),
+                   column(bone, 0), column(bone, 2), column(bone, 3, np.float64), *skew(bone),
                    skeleton.kinds.index("root"), levels)
 
 
@@ -230,34 +267,47 @@ def _rodrigues(skew: np.ndarray, skew2: np.ndarray, angle: np.ndarray) -> np.nda
     return np.eye(3) + s * skew + (1.0 - c) * skew2
 
 
+def _quaternion_map() -> np.ndarray:
+    """(16, 9) M with R(u) = (u u^T).ravel() @ M for unit quaternions u: the skeleton's own
+    rotation of a quaternion is a quadratic form in u, recovered here by polarisation (its
+    entries are 0 and +-1), so that a batch of rotations is one matrix product."""
+    d = np.eye(4) - np.array([1.0, 0.0, 0.0, 0.0])
+    pairs = [(k, l) for k in range(4) for l in range(4)]
+    mixed = np.stack([(np.eye(4)[k] + np.eye(4)[l]) / np.sqrt(2.0) - [1.0, 0, 0, 0] for k, l in pairs])
+    single = _quaternion_offset(d)[0]
+    polar = _quaternion_offset(mixed)[0].reshape(4, 4, 3, 3) - 0.5 * (single[:, None] + single[None, :])
+    m = np.where(np.eye(4, dtype=bool)[:, :, None, None], single[:, None], polar)
+    return np.rint(m).reshape(16, 9)
+
+
+_QUAT = _quaternion_map()
+
+
 def _quaternions(d: np.ndarray) -> np.ndarray:
     """Rotations (..., 3, 3) of the normalised quaternions (1 + d0, d1, d2, d3), d (..., 4)."""
     u = d + np.array([1.0, 0.0, 0.0, 0.0])
-    u = u / np.linalg.norm(u, axis=-1, keepdims=True)
-    w, x, y, z = np.moveaxis(u, -1, 0)
-    return np.stack([
-        np.stack([w * w + x * x - y * y - z * z, 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
-        np.stack([2 * (x * y + w * z), w * w - x * x + y * y - z * z, 2 * (y * z - w * x)], -1),
-        np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), w * w - x * x - y * y + z * z], -1),
-    ], -2)
+    u /= np.sqrt((u * u).sum(axis=-1, keepdims=True))
+    return ((u[..., :, None] * u[..., None, :]).reshape(u.shape[:-1] + (16,)) @ _QUAT).reshape(u.shape[:-1] + (3, 3))
 
 
 @dataclass(frozen=True, eq=False)
 class Identity:
     """One identity x made ready for posing (the real-time path).
 
-    dress (V, 3) v̄; bones (B,) b; offsets (N, 3) k; blend (3V, C) CSR: column c holds key c's
-    offsets at rows 3 v + axis; translations (J, 3) each joint's offset from its parent
-    (bone-dependent); carrying (nb, 3, 3) the bone rotation factors; inverse_dress (J, 4, 4)
-    M_{q̄,b}^-1; skin (V, J) the model's weights in ``dtype``; dtype of the key blend and skinning arithmetic (float32 roughly halves the
-    time and memory; the error is reported by the pose benchmark).
+    dress (V, 3) v̄; bones (B,) b; offsets (N, 3) k; blocks (G,) each vertex group's offsets
+    (3 V_g, C_g) (see :class:`_BlendLayout`); base (3V, 1) v̄ in the layout's vertex order;
+    translations (J, 3) each joint's offset from its parent (bone-dependent); carrying
+    (nb, 3, 3) the bone rotation factors; inverse_dress (J, 4, 4) M_{q̄,b}^-1; skin (V, J) the
+    model's weights in ``dtype``; dtype of the key blend and skinning arithmetic (float32
+    roughly halves time and memory; the pose benchmark reports its error).
     """
 
     model: BodyModel
     dress: np.ndarray
     bones: np.ndarray
     offsets: np.ndarray
-    blend: sp.csr_matrix
+    blocks: tuple[np.ndarray, ...]
+    base: np.ndarray
     translations: np.ndarray
     carrying: np.ndarray
     inverse_dress: np.ndarray
@@ -267,46 +317,46 @@ class Identity:
     @classmethod
     def build(cls, model: BodyModel, dress: np.ndarray, bones: np.ndarray, offsets: np.ndarray,
               dtype=np.float64) -> "Identity":
-        skel, layout = model.skeleton, model._kinematic_layout
-        indptr, indices, order = model._blend_layout
-        blend = sp.csr_matrix((offsets.ravel()[order].astype(dtype), indices, indptr),
-                              shape=(3 * model.n_vertices, model.correctives.n_keys))
+        skel, kin, blend = model.skeleton, model._kinematic_layout, model._blend_layout
+        flat = offsets.astype(dtype).ravel()
+        blocks = tuple(flat[g] for g in blend.gathers)
+        base = dress.astype(dtype)[blend.order].reshape(-1, 1)
         translations = np.stack([skel.offset_axes[j].T @ bones[list(skel.offset_dofs[j])]
                                  for j in range(skel.n_joints)])
-        translations[layout.root] += skel.root_position
-        carrying = _rodrigues(layout.bone_skew, layout.bone_skew2, layout.bone_scale * bones[layout.bone_dof])
+        translations[kin.root] += skel.root_position
+        carrying = _rodrigues(kin.bone_skew, kin.bone_skew2, kin.bone_scale * bones[kin.bone_dof])
         dress_frames = forward_kinematics(skel, skel.zero_pose()[None], bones)[0]
-        return cls(model, dress, bones, offsets, blend, translations, carrying,
+        return cls(model, dress, bones, offsets, blocks, base, translations, carrying,
                    rigid_inverse(dress_frames), model.weights.astype(dtype), dtype)
 
     def local_rotations(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Each joint's rotation relative to its parent for poses q (P, Q): with the carrying
         angles (P, J, 3, 3) for the kinematics, and without them (P, J, 3, 3) for the RBFs (as
         :func:`scanfit.skeleton.local_rotations`)."""
-        lay = self.model._kinematic_layout
+        kin = self.model._kinematic_layout
         n_p, n_j = len(q), self.model.skeleton.n_joints
-        factors = np.broadcast_to(np.eye(3), (n_p, n_j, lay.slots, 3, 3)).copy()
-        factors[:, lay.quat_joint, lay.quat_slot] = _quaternions(q[:, lay.quat_dofs])
-        factors[:, lay.axis_joint, lay.axis_slot] = _rodrigues(lay.axis_skew, lay.axis_skew2,
-                                                               lay.axis_scale * q[:, lay.axis_dof])
-        pose_only = functools.reduce(np.matmul, np.moveaxis(factors, 2, 0))
-        if not len(lay.bone_joint):
-            return pose_only, pose_only
-        factors[:, lay.bone_joint, lay.bone_slot] = self.carrying
-        return functools.reduce(np.matmul, np.moveaxis(factors, 2, 0)), pose_only
+        factors = np.empty((kin.slots, n_p, n_j, 3, 3))
+        factors[:] = np.eye(3)
+        factors[kin.quat_slot, :, kin.quat_joint] = np.moveaxis(_quaternions(q[:, kin.quat_dofs]), 0, 1)
+        factors[kin.axis_slot, :, kin.axis_joint] = np.moveaxis(
+            _rodrigues(kin.axis_skew, kin.axis_skew2, kin.axis_scale * q[:, kin.axis_dof]), 0, 1)
+        pose_only = functools.reduce(np.matmul, factors)
+        full = pose_only.copy()
+        full[:, kin.bone_joint] = pose_only[:, kin.bone_joint] @ self.carrying
+        return full, pose_only
 
     def frames(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """World frames M_{q,b} (P, J, 4, 4) of poses q (P, Q) and the RBF rotations (P, J, 3, 3)."""
-        lay = self.model._kinematic_layout
+        kin = self.model._kinematic_layout
         rot, rbf_rot = self.local_rotations(q)
-        local = np.zeros(rot.shape[:2] + (4, 4))
-        local[..., :3, :3] = rot
-        local[..., :3, 3] = self.translations
-        local[:, lay.root, :3, 3] += q[:, :3]
-        local[..., 3, 3] = 1.0
-        frames = local  # updated in place level by level: a joint's local frame is read before it is overwritten
-        for joints, parents in lay.levels:
-            frames[:, joints] = frames[:, parents] @ local[:, joints]
+        frames = np.zeros(rot.shape[:2] + (4, 4))
+        frames[..., :3, :3] = rot
+        frames[..., :3, 3] = self.translations
+        frames[:, kin.root, :3, 3] += q[:, :3]
+        frames[..., 3, 3] = 1.0
+        # Local frames made world frames in place, level by level (parents are done first).
+        for joints, parents in kin.levels:
+            frames[:, joints] = frames[:, parents] @ frames[:, joints]
         return frames, rbf_rot
 
     def rbf_weights(self, rbf_rot: np.ndarray) -> np.ndarray:
@@ -326,20 +376,33 @@ class Identity:
         q = np.atleast_2d(q)
         out = np.empty((len(q), self.model.n_vertices, 3), dtype=self.dtype)
         for start in range(0, len(q), POSE_BLOCK):
-            out[start:start + POSE_BLOCK] = self._pose_block(q[start:start + POSE_BLOCK])
+            self._pose_block(q[start:start + POSE_BLOCK], out[start:start + POSE_BLOCK])
         return out[0] if single else out
 
-    def _pose_block(self, q: np.ndarray) -> np.ndarray:
+    def _pose_block(self, q: np.ndarray, out: np.ndarray) -> None:
         n_p, n_v = len(q), self.model.n_vertices
+        layout = self.model._blend_layout
         frames, rbf_rot = self.frames(q)
-        omega = self.rbf_weights(rbf_rot).astype(self.dtype)
-        # Eq. 2: corrected dress (V, 3, P), vertex-major so the skinning below is elementwise.
-        dress = (self.blend @ omega.T).reshape(n_v, 3, n_p) + self.dress.astype(self.dtype)[:, :, None]
-        # Eq. 1: blended transforms sum_j s_ij M_j D_j^-1, (V, 3, 4, P).
-        transforms = (frames @ self.inverse_dress)[:, :, :3, :].astype(self.dtype)
-        blended = (self.skin @ transforms.transpose(1, 2, 3, 0).reshape(-1, 12 * n_p)
-                   ).reshape(n_v, 3, 4, n_p)
-        posed = blended[:, :, 3] + blended[:, :, 0] * dress[:, None, 0]
-        posed += blended[:, :, 1] * dress[:, None, 1]
-        posed += blended[:, :, 2] * dress[:, None, 2]
-        return posed.transpose(2, 0, 1)
+        omega_t = self.rbf_weights(rbf_rot).T.astype(self.dtype)            # (C, P)
+        # Eq. 2 in the grouped vertex order, (3V, P); then coordinate-major in vertex order,
+        # (3, V, P), so that every array below is contiguous over vertices and poses.
+        blended = np.empty((3 * n_v, n_p), dtype=self.dtype)
+        omega_g = omega_t[layout.key_concat]                                # every group's keys, one gather
+        for g, block in enumerate(self.blocks):
+            rows = slice(3 * layout.starts[g], 3 * layout.starts[g + 1])
+            if block.shape[1]:
+                np.matmul(block, omega_g[layout.key_starts[g]:layout.key_starts[g + 1]], out=blended[rows])
+            else:
+                blended[rows] = 0.0
+        blended += self.base
+        dress = blended.reshape(n_v, 3, n_p).transpose(1, 0, 2)[:, layout.inverse]
+        # Eq. 1: entry (a, b) of the blended transforms sum_j s_ij M_j D_j^-1 is one sparse
+        # product of the weights with that entry of every joint's transform, (V, P).
+        transforms = (frames @ self.inverse_dress)[:, :, :3, :].transpose(2, 3, 1, 0).astype(self.dtype)
+        term = np.empty((n_v, n_p), dtype=self.dtype)
+        for a in range(3):
+            posed = self.skin @ transforms[a, 3]
+            for b in range(3):
+                np.multiply(self.skin @ transforms[a, b], dress[b], out=term)
+                posed += term
+            out[:, :, a] = posed.T

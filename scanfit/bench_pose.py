@@ -1,0 +1,115 @@
+"""Bench figures of the real-time posing path (paper §6) on the world's template.
+
+- ``ms_per_mesh``: one pose at a time through :meth:`Identity.pose`, the identity precomputed
+  (median over the world's IK poses, single-threaded); ``ms_per_mesh_float32`` the same in
+  float32;
+- ``meshes_per_s_batch``: a batch of :data:`BATCH` poses in one call (float64), and
+  ``meshes_per_s_batch_float32``;
+- ``float32_max_error_mm``: largest vertex difference of the float32 path from float64;
+- ``identity_ms``: precomputing one identity (character(x) and its posing structure);
+- ``peak_rss_mb``: the process's peak resident memory after the batch (with ``--only pose``
+  that is this section alone).
+
+The model is ``model.h5`` under ``<world>/work/bench`` when the ppca section made it, else a
+K = 0 model from the fit section's character, else one from the template, the initial weights
+and correctives keyed on the IK poses with zero offsets (the same sizes and sparsity, so the
+same cost). The batch poses blend pairs of the world's IK poses at random.
+"""
+from __future__ import annotations
+
+import resource
+import time
+from pathlib import Path
+
+import numpy as np
+
+from .body_model import BodyModel
+
+BATCH = 1000
+SINGLE_REPEATS = 5
+
+
+def bench_model(folder: Path) -> tuple[BodyModel, str, np.ndarray]:
+    """(model, where it came from, IK poses (S, Q) of the world's scans) from the artifacts in
+    ``folder`` (a world's work/bench); raises FileNotFoundError naming what is missing."""
+    from stages.match import read_poses
+
+    from . import correctives as cv
+    from . import fit
+    from .artifacts import load_character, load_model, load_template, load_weights
+
+    needed = [folder / n for n in ("template.h5", "weights.h5", "skeletons.h5")]
+    missing = [str(p) for p in needed if not p.is_file()]
+    if missing:
+        raise FileNotFoundError(", ".join(missing))
+    bundle = load_template(needed[0])
+    poses = np.stack([p.q for p in read_poses(needed[2], bundle).values()])
+    t = bundle.template
+    if (folder / "model.h5").is_file():
+        return load_model(folder / "model.h5", bundle.hash), "model.h5", poses
+    characters = sorted(folder.glob("character_*.h5"))
+    if characters:
+        corr, state, _, _ = load_character(characters[0], bundle)
+        char, source = state.char, characters[0].name
+    else:
+        corr = cv.build_correctives(bundle.skeleton, poses, bundle.deformation, bundle.deformation_names, t.mirror)
+        char, source = None, "template + weights, zero offsets"
+    fit_model = fit.build_model(bundle.skeleton, t.faces, t.mirror, bundle.influence, t.umbrella, corr)
+    if char is None:
+        weights = load_weights(needed[1], bundle)
+        rows = np.repeat(np.arange(t.n_vertices), np.diff(fit_model.pattern.indptr))
+        char = fit.Character(t.vertices, bundle.skeleton.rest_bones(), poses,
+                             np.asarray(weights[rows, fit_model.pattern.indices]).ravel(),
+                             np.zeros((corr.n_offsets, 3)))
+    return (BodyModel.from_character(fit_model, char, t.faces, bundle.influence_names, bundle.hash),
+            source, poses)
+
+
+def blended_poses(poses: np.ndarray, n: int, seed: int = 0) -> np.ndarray:
+    """n poses (n, Q), each a random convex blend of two of ``poses`` (S, Q) (quaternion DOFs
+    blended linearly are still valid: the skeleton normalises (1 + d0, d1, d2, d3))."""
+    rng = np.random.default_rng(seed)
+    a, b = rng.integers(len(poses), size=(2, n))
+    t = rng.uniform(size=(n, 1))
+    return (1 - t) * poses[a] + t * poses[b]
+
+
+def _per_mesh_ms(ident, poses: np.ndarray) -> float:
+    times = []
+    for _ in range(SINGLE_REPEATS):
+        for q in poses:
+            start = time.perf_counter()
+            ident.pose(q)
+            times.append(time.perf_counter() - start)
+    return 1e3 * float(np.median(times))
+
+
+def pose_section(world) -> dict:
+    """Bench section: posing speed and memory at the template's size (see the module doc)."""
+    folder = Path(world.folder) / "work" / "bench"
+    try:
+        model, source, poses = bench_model(folder)
+    except FileNotFoundError as exc:
+        return {"skipped": f"missing inputs: {exc}"}
+    x = model.subject_latents[0]
+    start = time.perf_counter()
+    ident = model.identity(x)
+    identity_ms = 1e3 * (time.perf_counter() - start)
+    ident32 = model.identity(x, dtype=np.float32)
+    batch = blended_poses(poses, BATCH)
+    figures = {"ms_per_mesh": _per_mesh_ms(ident, poses), "ms_per_mesh_float32": _per_mesh_ms(ident32, poses)}
+    for suffix, engine in (("", ident), ("_float32", ident32)):
+        start = time.perf_counter()
+        out = engine.pose(batch)
+        figures[f"meshes_per_s_batch{suffix}"] = BATCH / (time.perf_counter() - start)
+        if suffix:
+            figures["float32_max_error_mm"] = 1e3 * float(np.abs(out - reference).max())
+        else:
+            reference = out
+        del out
+    figures |= {"identity_ms": identity_ms,
+                "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+                "n_vertices": model.n_vertices, "n_keys": model.correctives.n_keys,
+                "n_offset_rows": model.correctives.n_offsets, "n_latent": model.n_latent,
+                "batch": BATCH, "model": source}
+    return figures
