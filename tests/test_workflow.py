@@ -3,10 +3,14 @@ from __future__ import annotations
 
 import os
 import shutil
+import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
+import h5py
+import numpy as np
 import pytest
 
 from scanfit.artifacts import load_template, read_artifact
@@ -28,10 +32,20 @@ def tiny_world(tmp_path_factory) -> Path:
     return folder
 
 
+# A decimated template and a short fit keep the whole chain at a couple of minutes on one core;
+# a checkpoint after every fit round gives the kill below a state to resume from.
+FIT_ITERATIONS = "5,5,20,10"
+SMALL = ["template_vertices=1500", f"fit_iterations={FIT_ITERATIONS}", "checkpoint_every=0"]
+
+
+def workflow_command(world: Path, out: Path, profile: str) -> list[str]:
+    return [str(SNAKEMAKE), "-s", str(SNAKEFILE), "--profile", str(REPO / "workflows" / "profiles" / profile),
+            "--config", f"project={world / 'project.yaml'}", f"out={out}", *SMALL]
+
+
 def run_workflow(world: Path, out: Path, profile: str, env: dict | None = None) -> subprocess.CompletedProcess:
-    cmd = [str(SNAKEMAKE), "-s", str(SNAKEFILE), "--profile", str(REPO / "workflows" / "profiles" / profile),
-           "--config", f"project={world / 'project.yaml'}", f"out={out}"]
-    return subprocess.run(cmd, cwd=out.parent, capture_output=True, text=True, env=env, timeout=900)
+    return subprocess.run(workflow_command(world, out, profile), cwd=out.parent, capture_output=True, text=True,
+                          env=env, timeout=900)
 
 
 def check_outputs(world: Path, out: Path) -> None:
@@ -42,18 +56,63 @@ def check_outputs(world: Path, out: Path) -> None:
     project = read_project(world / "project.yaml")
     for _, scan in project.scans:
         read_artifact(out / "matched" / f"{scan.id}.h5", "matched", bundle.hash)
+    many_pose = max(project.subjects, key=lambda s: len(s.scans))
+    character = read_artifact(out / "characters" / f"{many_pose.id}.h5", "character", bundle.hash)
+    assert character.attributes["status"] == "complete"
+    page = (out / "report.html").read_text()
+    assert "data:image/png;base64," in page and "<img src='http" not in page
 
 
-def test_local_profile_runs_and_resumes(tiny_world: Path, tmp_path: Path):
+def character_arrays(path: Path) -> dict[str, np.ndarray]:
+    with h5py.File(path, "r") as h5:
+        return {name: h5[name][()] for name in ("dress", "bones", "scans/poses", "weights/data",
+                                                 "correctives/offsets", "variances", "fit/log")}
+
+
+def test_local_workflow_killed_during_fit_resumes_to_the_same_character(tiny_world: Path, tmp_path: Path):
     out = tmp_path / "work"
     out.mkdir()
-    first = run_workflow(tiny_world, out, "local")
-    assert first.returncode == 0, first.stderr[-3000:]
-    check_outputs(tiny_world, out)
-    stamp = (out / "skeletons.h5").stat().st_mtime_ns
+    subject = max(read_project(tiny_world / "project.yaml").subjects, key=lambda s: len(s.scans)).id
+    checkpoint = out / "characters" / f"{subject}.checkpoint.h5"
+    # Killed as a terminal's Ctrl-C or a scheduler kills: a signal to the whole process group.
+    first = subprocess.Popen(workflow_command(tiny_world, out, "local"), cwd=tmp_path, start_new_session=True,
+                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    deadline = time.monotonic() + 600
+    while not checkpoint.exists() and first.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.2)
+    assert first.poll() is None, "the workflow ended before the fit wrote a checkpoint:\n" + first.stdout.read()[-3000:]
+    os.killpg(first.pid, signal.SIGTERM)
+    log = first.communicate(timeout=120)[0]
+    assert first.returncode != 0, log[-3000:]
+    assert not (out / "characters" / f"{subject}.h5").exists()
+    with h5py.File(checkpoint, "r") as h5:
+        assert h5.attrs["status"] == "checkpoint", "the fit was complete before the kill"
+    matched = {p.name: p.stat().st_mtime_ns for p in (out / "matched").glob("*.h5")}
+    assert len(matched) == len(read_project(tiny_world / "project.yaml").scans)
+
     again = run_workflow(tiny_world, out, "local")
-    assert again.returncode == 0, again.stderr[-3000:]
-    assert "Nothing to be done" in again.stdout + again.stderr
+    assert again.returncode == 0, again.stdout[-3000:] + again.stderr[-3000:]
+    check_outputs(tiny_world, out)
+    assert {p.name: p.stat().st_mtime_ns for p in (out / "matched").glob("*.h5")} == matched
+    assert "rule match:" not in again.stdout + again.stderr
+    assert "resuming at stage" in (out / "characters" / f"{subject}.checkpoint.h5.log").read_text()
+
+    # The same fit run by hand, uninterrupted, gives the same character.
+    reference = tmp_path / "reference.h5"
+    by_hand = subprocess.run(
+        [str(SNAKEMAKE.with_name("scanfit")), "fit", str(tiny_world / "project.yaml"), "--subject", subject,
+         "--template", str(out / "template.h5"), "--weights", str(out / "weights.h5"),
+         "--skeletons", str(out / "skeletons.h5"), "--matched", str(out / "matched"), "--out", str(reference),
+         "--iterations", FIT_ITERATIONS], capture_output=True, text=True, timeout=600)
+    assert by_hand.returncode == 0, by_hand.stderr[-3000:]
+    resumed, uninterrupted = character_arrays(out / "characters" / f"{subject}.h5"), character_arrays(reference)
+    for name, value in uninterrupted.items():
+        np.testing.assert_array_equal(resumed[name], value, err_msg=name)
+
+    stamp = (out / "skeletons.h5").stat().st_mtime_ns
+    idle = run_workflow(tiny_world, out, "local")
+    assert idle.returncode == 0, idle.stderr[-3000:]
+    assert "Nothing to be done" in idle.stdout + idle.stderr
     assert (out / "skeletons.h5").stat().st_mtime_ns == stamp
 
 

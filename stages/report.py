@@ -1,0 +1,123 @@
+"""``scanfit report PROJECT --work DIR --out report.html``: one self-contained HTML page of
+pictures and figures from a workflow's outputs (paper Figs. 3, 5 and the bench tables).
+
+Reads what is in the work folder (template.h5, skeletons.h5, matched/<scan>.h5,
+characters/<subject>.h5) and, if given, a bench JSON; a section whose inputs are missing is
+listed as not available. Prints the headline figures and where the outputs are.
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import click
+import numpy as np
+from tqdm import tqdm
+
+from scanfit import report
+from scanfit.artifacts import atomic_output, load_character, load_template, read_artifact
+from scanfit.errors import ScanfitError
+from scanfit.inputs import read_project, read_scan
+
+
+def _matched(bundle, project, matched_dir: Path) -> tuple[report.Section, dict]:
+    """The matched-scans section and scan id -> (vertices, confidence) of the matched scans."""
+    entries = [e for _, e in project.scans if (matched_dir / f"{e.id}.h5").is_file()]
+    found, ids, meshes, distances, confidences = {}, [], [], [], []
+    for entry in tqdm(entries, desc="report: matched scans", unit="scan", leave=False):
+        art = read_artifact(matched_dir / f"{entry.id}.h5", "matched", template_hash=bundle.hash)
+        vertices, confidence = art["vertices"], art["confidence"]
+        scan = read_scan(entry.mesh, entry.confidence)
+        found[entry.id] = (vertices, confidence)
+        ids.append(entry.id)
+        meshes.append(report.render.aligned(vertices, bundle.template.vertices))
+        distances.append(report.surface_distance_mm(vertices, scan.vertices, scan.faces))
+        confidences.append(confidence)
+    return report.matched_section(ids, meshes, distances, confidences, bundle.template.faces), found
+
+
+def _characters(bundle, paths: list[Path], matched: dict, skeletons: Path) -> list[report.Section]:
+    """Two sections per character artifact (fit errors; SSD versus corrected in novel poses)."""
+    from stages.match import read_poses
+
+    poses = read_poses(skeletons, bundle) if skeletons.is_file() else {}
+    sections = []
+    for path in paths:
+        subject = path.stem
+        correctives, state, scan_ids, status = load_character(path, bundle)
+        if status != "complete":
+            sections.append(report.Section(f"Character {subject}", missing=f"{path} is a checkpoint, not a "
+                                                                           "complete fit"))
+            continue
+        absent = [i for i in scan_ids if i not in matched]
+        if absent:
+            sections.append(report.Section(f"Character {subject}",
+                                           missing=f"matched scans {', '.join(absent[:3])} are missing"))
+            continue
+        model = report.character_model(bundle, correctives)
+        targets = np.stack([matched[i][0] for i in scan_ids])
+        confidence = np.stack([matched[i][1] for i in scan_ids])
+        novel_ids = [i for i in poses if i not in scan_ids]
+        novel = np.stack([poses[i].q for i in novel_ids]) if novel_ids else np.zeros((0, 0))
+        sections += report.character_section(subject, model, state.char, list(scan_ids), targets, confidence,
+                                             bundle.template.vertices, bundle.template.faces, novel_ids, novel)
+    return sections
+
+
+def run(project_path: str | Path, work: str | Path, out: str | Path, bench: str | Path | None = None,
+        characters: tuple[str, ...] = ()) -> list[report.Section]:
+    """Build the report of ``work`` (a workflow output folder) into ``out`` (atomically)."""
+    project = read_project(project_path)
+    work = Path(work)
+    bench_figures = None
+    if bench is not None:
+        try:
+            bench_figures = json.loads(Path(bench).read_text())
+        except (OSError, json.JSONDecodeError) as exc:
+            raise ScanfitError(f"{bench}: not a readable bench JSON report ({exc})") from None
+        if not isinstance(bench_figures, dict):
+            raise ScanfitError(f"{bench}: a bench report is a JSON object of sections")
+    template_path = work / "template.h5"
+    character_paths = [Path(c) for c in characters] or sorted(
+        p for p in (work / "characters").glob("*.h5") if not p.name.endswith(".checkpoint.h5"))
+    sections: list[report.Section] = []
+    if template_path.is_file():
+        bundle = load_template(template_path)
+        matched_section, matched = _matched(bundle, project, work / "matched")
+        sections.append(matched_section)
+        if character_paths:
+            sections += _characters(bundle, character_paths, matched, work / "skeletons.h5")
+        else:
+            sections.append(report.Section("Fitted characters", missing=f"no character in {work / 'characters'} "
+                                                                        "(scanfit fit)"))
+    else:
+        sections += [report.Section(title, missing=f"{template_path} is missing (scanfit template build)")
+                     for title in ("Matched scans: distance to the scan surface", "Fitted characters")]
+    sections.append(report.Section("Weight editing at constant height (Fig. 6)",
+                                   missing="no attribute-trend model (scanfit trend has not been built or run)"))
+    sections.append(report.bench_section(bench_figures, str(bench)))
+    notes = [f"Project {project.name}: {len(project.subjects)} subjects, {len(project.scans)} scans; "
+             f"outputs in {work}."]
+    page = report.to_html(f"scanfit report: {project.name}", sections, notes)
+    with atomic_output(out) as tmp:
+        tmp.write_text(page)
+    return sections
+
+
+@click.command("report")
+@click.argument("project", type=click.Path(exists=True))
+@click.option("--work", type=click.Path(file_okay=False, exists=True), required=True,
+              help="Workflow output folder (template.h5, skeletons.h5, matched/, characters/).")
+@click.option("--out", type=click.Path(dir_okay=False), required=True, help="HTML page to write.")
+@click.option("--bench", type=click.Path(dir_okay=False, exists=True), help="A scanfit bench JSON report.")
+@click.option("--character", "characters", multiple=True, type=click.Path(dir_okay=False, exists=True),
+              help="Character artifact(s) to show (default: WORK/characters/*.h5).")
+def command(project, work, out, bench, characters) -> None:
+    """Write an HTML report with error heat maps, novel-pose comparisons and bench tables."""
+    sections = run(project, work, out, bench, tuple(characters))
+    for s in sections:
+        if s.missing:
+            click.echo(f"  {s.title}: not available ({s.missing})")
+        for key, value in s.headline.items():
+            click.echo(f"  {s.title}: {key} = {value:.2f}")
+    click.echo(f"report: {Path(out).resolve()}; artifacts in {Path(work).resolve()}")
