@@ -108,10 +108,20 @@ def bench_section(report: dict | None, source: str) -> Section:
     section.text = f"From {html.escape(source)}."
     for name, figures in report.items():
         if isinstance(figures, dict):
-            section.tables.append((name, flatten(figures)))
+            section.tables.append((name, flatten(figures, name)))
         else:
             section.tables.append((name, [(name, html.escape(str(figures)))]))
     return section
+
+
+def summary(sections: list[Section], page, work) -> dict:
+    """Headline figures per section title (or why the section is not available) and where the
+    report and the artifacts are: what ``scanfit report`` and ``scanfit run`` print."""
+    from pathlib import Path
+
+    return {"sections": {s.title: s.missing if s.missing else dict(s.headline) for s in sections
+                         if s.missing or s.headline},
+            "report": str(Path(page).resolve()), "work": str(Path(work).resolve())}
 
 
 _STYLE = """

@@ -65,8 +65,9 @@ def _characters(bundle, paths: list[Path], matched: dict, skeletons: Path) -> li
 
 
 def run(project_path: str | Path, work: str | Path, out: str | Path, bench: str | Path | None = None,
-        characters: tuple[str, ...] = ()) -> list[report.Section]:
-    """Build the report of ``work`` (a workflow output folder) into ``out`` (atomically)."""
+        characters: tuple[str, ...] = (), summary: str | Path | None = None) -> list[report.Section]:
+    """Build the report of ``work`` (a workflow output folder) into ``out`` (atomically), and
+    its headline figures as JSON into ``summary`` if given."""
     project = read_project(project_path)
     work = Path(work)
     bench_figures = None
@@ -101,7 +102,20 @@ def run(project_path: str | Path, work: str | Path, out: str | Path, bench: str 
     page = report.to_html(f"scanfit report: {project.name}", sections, notes)
     with atomic_output(out) as tmp:
         tmp.write_text(page)
+    if summary is not None:
+        with atomic_output(summary) as tmp:
+            tmp.write_text(json.dumps(report.summary(sections, out, work), indent=2) + "\n")
     return sections
+
+
+def print_summary(summary: dict, echo=click.echo) -> None:
+    """The headline figures and where the outputs are, as :func:`scanfit.report.summary` lists them."""
+    for title, figures in summary["sections"].items():
+        if isinstance(figures, str):
+            echo(f"  {title}: not available ({figures})")
+        for key, value in figures.items() if isinstance(figures, dict) else ():
+            echo(f"  {title}: {key} = {value:.2f}")
+    echo(f"report: {summary['report']}; artifacts in {summary['work']}")
 
 
 @click.command("report")
@@ -112,12 +126,8 @@ def run(project_path: str | Path, work: str | Path, out: str | Path, bench: str 
 @click.option("--bench", type=click.Path(dir_okay=False, exists=True), help="A scanfit bench JSON report.")
 @click.option("--character", "characters", multiple=True, type=click.Path(dir_okay=False, exists=True),
               help="Character artifact(s) to show (default: WORK/characters/*.h5).")
-def command(project, work, out, bench, characters) -> None:
+@click.option("--summary", type=click.Path(dir_okay=False), help="Also write the headline figures as JSON here.")
+def command(project, work, out, bench, characters, summary) -> None:
     """Write an HTML report with error heat maps, novel-pose comparisons and bench tables."""
-    sections = run(project, work, out, bench, tuple(characters))
-    for s in sections:
-        if s.missing:
-            click.echo(f"  {s.title}: not available ({s.missing})")
-        for key, value in s.headline.items():
-            click.echo(f"  {s.title}: {key} = {value:.2f}")
-    click.echo(f"report: {Path(out).resolve()}; artifacts in {Path(work).resolve()}")
+    sections = run(project, work, out, bench, tuple(characters), summary)
+    print_summary(report.summary(sections, out, work))

@@ -1,0 +1,133 @@
+"""scanfit report: headless renders, the report's error figures, and the page degrading gracefully."""
+from __future__ import annotations
+
+import base64
+import io
+import re
+from pathlib import Path
+
+import numpy as np
+import pytest
+import trimesh
+from click.testing import CliRunner
+
+from scanfit import fit, render, report
+from stages.cli import main
+
+import fit_synthetic as fs
+
+
+def png_pixels(png: bytes) -> np.ndarray:
+    import matplotlib.image
+
+    return matplotlib.image.imread(io.BytesIO(png))
+
+
+def test_draw_mesh_culls_back_faces_and_colours_by_value():
+    import matplotlib.pyplot as plt
+
+    sphere = trimesh.creation.icosphere(subdivisions=3)
+    fig, ax = plt.subplots()
+    render.draw_mesh(ax, sphere.vertices, sphere.faces, sphere.vertices[:, 0], norm=None, view="front")
+    drawn = len(ax.collections[0].get_paths())
+    plt.close(fig)
+    # A closed sphere seen from the front shows about half its faces.
+    assert 0.4 * len(sphere.faces) < drawn < 0.6 * len(sphere.faces)
+    # Values rising with x: the right of the picture is darker (YlOrRd) than its left.
+    pixels = png_pixels(render.heat_map_row([sphere.vertices], sphere.faces, [sphere.vertices[:, 0] + 1], ["x"],
+                                            2.0, "value"))[..., :3]
+    body = pixels.sum(axis=-1) < 2.9  # not the white background
+    cols = np.nonzero(body.any(axis=0))[0]
+    left, right = cols[0] + (cols[-1] - cols[0]) // 6, cols[-1] - (cols[-1] - cols[0]) // 6 - 60  # colour bar
+    assert pixels[body[:, left], left].mean() > pixels[body[:, right], right].mean() + 0.1
+
+
+def test_aligned_undoes_a_rigid_motion():
+    rng = np.random.default_rng(0)
+    reference = rng.normal(size=(50, 3))
+    motion = trimesh.transformations.random_rotation_matrix(rng.random(3))
+    motion[:3, 3] = [0.3, -1.0, 2.0]
+    np.testing.assert_allclose(render.aligned(trimesh.transform_points(reference, motion), reference), reference,
+                               atol=1e-9)
+
+
+def test_surface_distance_is_the_distance_to_the_scan_surface():
+    square = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]], float)
+    faces = np.array([[0, 1, 2], [0, 2, 3]])
+    points = np.array([[0.5, 0.5, 0.01], [0.2, 0.7, -0.003], [1.003, 0.5, 0.004]])
+    np.testing.assert_allclose(report.surface_distance_mm(points, square, faces), [10.0, 3.0, 5.0], atol=1e-9)
+
+
+@pytest.fixture(scope="module")
+def synthetic():
+    return fs.make(fs.template_bundle(), n_scans=3)
+
+
+def test_fitted_errors_against_matched_scans(synthetic):
+    s = synthetic
+    posed, error = report.fitted_errors_mm(s.model, s.truth, s.data.targets, s.data.confidence)
+    np.testing.assert_allclose(posed, fit.posed(s.model, s.truth))
+    assert np.array_equal(np.isnan(error), s.data.confidence == 0)
+    expected = 1e3 * np.linalg.norm(posed - s.data.targets, axis=-1)
+    seen = s.data.confidence > 0
+    np.testing.assert_allclose(error[seen], expected[seen])
+    assert 0.6 < report.rms(error) < 1.2  # 0.5 mm noise per coordinate: about 0.87 mm
+
+
+def test_novel_pose_meshes_show_where_the_correctives_move_the_surface(synthetic):
+    s = synthetic
+    poses = fit.normalised_quaternions(s.bundle.skeleton, np.random.default_rng(1).normal(
+        scale=0.3, size=(5, s.bundle.skeleton.n_pose_dofs)))
+    order, ssd, corrected, shift = report.novel_pose_meshes(s.model, s.truth, poses, count=3)
+    moved = fit.replace(s.truth, poses=poses[order])
+    np.testing.assert_allclose(ssd, fit.posed(s.model, moved, use_offsets=False))
+    np.testing.assert_allclose(corrected, fit.posed(s.model, moved))
+    all_shift = 1e3 * np.linalg.norm(fit.posed(s.model, fit.replace(s.truth, poses=poses))
+                                     - fit.posed(s.model, fit.replace(s.truth, poses=poses), use_offsets=False),
+                                     axis=-1).max(axis=1)
+    assert list(order) == list(np.argsort(-all_shift)[:3]) and shift.max() > 0
+    _, _, _, none = report.novel_pose_meshes(s.model, fit.replace(s.truth, offsets=0 * s.truth.offsets), poses)
+    assert np.all(none == 0)
+
+
+def test_character_sections_embed_pictures(synthetic):
+    s = synthetic
+    t = s.bundle.template
+    sections = report.character_section("syn", s.model, s.truth, ["a", "b", "c"], s.data.targets,
+                                        s.data.confidence, t.vertices, t.faces, ["d", "e"], s.truth.poses[:2])
+    assert [len(x.figures) for x in sections] == [1, 2] and not any(x.missing for x in sections)
+    page = report.to_html("test", sections, [])
+    images = re.findall(r"src='data:image/png;base64,([A-Za-z0-9+/=]+)'", page)
+    assert len(images) == 3 and png_pixels(base64.b64decode(images[0])).shape[0] > 50
+    assert "http" not in page
+
+
+def test_report_without_outputs_lists_every_section_as_not_available(tiny_project: Path, tmp_path: Path):
+    work = tmp_path / "work"
+    work.mkdir()
+    result = CliRunner().invoke(main, ["report", str(tiny_project), "--work", str(work), "--out",
+                                       str(tmp_path / "r.html"), "--summary", str(tmp_path / "s.json")])
+    assert result.exit_code == 0, result.output
+    page = (tmp_path / "r.html").read_text()
+    assert page.count("not available") >= 4 and "<img" not in page
+    assert "not available" in result.output and str(tmp_path / "r.html") in result.output
+
+
+def test_bench_figures_become_tables(tiny_project: Path, tmp_path: Path):
+    bench = tmp_path / "bench.json"
+    bench.write_text('{"fit": {"train_rms_mm": 4.25, "variances": {"sigma_v_mm": 1.5}}, "world": {"skipped": "x"}}')
+    result = CliRunner().invoke(main, ["report", str(tiny_project), "--work", str(tmp_path), "--out",
+                                       str(tmp_path / "r.html"), "--bench", str(bench)])
+    assert result.exit_code == 0, result.output
+    page = (tmp_path / "r.html").read_text()
+    assert "fit.variances.sigma_v_mm" in page and "4.25" in page
+
+
+def test_bad_bench_report_is_a_one_line_error_and_writes_nothing(tiny_project: Path, tmp_path: Path):
+    bench = tmp_path / "bench.json"
+    bench.write_text("{not json")
+    result = CliRunner().invoke(main, ["report", str(tiny_project), "--work", str(tmp_path), "--out",
+                                       str(tmp_path / "r.html"), "--bench", str(bench)])
+    assert result.exit_code == 2
+    assert str(bench) in result.output and len(result.output.strip().splitlines()) == 1
+    assert not (tmp_path / "r.html").exists()
