@@ -184,6 +184,22 @@ SCHEMAS: dict[str, Schema] = {
             "needs. Root attribute 'status' is 'complete', or 'checkpoint' while 'scanfit ppca' is "
             "in progress, whose optional datasets under 'ppca/' hold the EM state needed to resume.",
         ),
+        Schema(
+            "posed_sequence",
+            1,
+            {
+                "vertices": "(P, V, 3) float64, metres: the posed mesh of every frame",
+                "faces": "(F, 3) int64: template triangles",
+                "poses": "(P, Q) float64: pose DOFs q of every frame",
+                "pose_dof_names": "(Q,) str: the skeleton's pose DOFs",
+                "identity": "(K,) float64: the latent x posed",
+                "frame_time": "() float64, seconds between frames (NaN for poses not from a motion)",
+                "retarget_error": "(P,) float64, rad: largest rotation a BVH joint misses by (NaN without a motion)",
+            },
+            "Meshes made by 'scanfit pose' from a model: one identity at a sequence of poses (a q file "
+            "or a BVH motion retargeted to the skeleton); root attribute 'subject' when x is a training "
+            "subject's.",
+        ),
     )
 }
 
