@@ -362,13 +362,19 @@ def check_markers(surface: ScanSurface, scan_markers: np.ndarray, settings: Matc
                            f"{settings.max_marker_gap_m * 1000:.0f} mm: markers and scan do not overlap")
 
 
+class Interrupted(Exception):
+    """Matching was asked to stop (``interrupt()`` returned True) between closest-point rounds."""
+
+
 def match(initial: np.ndarray, faces: np.ndarray, marker_face: np.ndarray, marker_bary: np.ndarray,
           surface: ScanSurface, scan_markers: np.ndarray, settings: MatchSettings = MatchSettings(),
-          progress: Callable[[int], None] | None = None) -> MatchResult:
+          progress: Callable[[int], None] | None = None,
+          interrupt: Callable[[], bool] | None = None) -> MatchResult:
     """Fit the template with initial vertices (V, 3) and faces (F, 3) to a scan.
 
     marker_face (M,), marker_bary (M, 3): the template markers; scan_markers (M, 3) in the same
-    order, NaN where absent. progress(n) is called after every closest-point round.
+    order, NaN where absent. progress(n) is called after every closest-point round, and
+    interrupt() before each: when it returns True, :class:`Interrupted` is raised.
     Raises :class:`ScanfitError` when the markers cannot guide the match (see :func:`check_markers`).
     """
     start, cpu_start = time.perf_counter(), time.process_time()
@@ -382,6 +388,8 @@ def match(initial: np.ndarray, faces: np.ndarray, marker_face: np.ndarray, marke
     iterations = 0
     for stage in settings.schedule:
         for _ in range(stage.iterations):
+            if interrupt is not None and interrupt():
+                raise Interrupted
             corr = surface.closest(current)
             usable = compatible(corr, current, mesh.vertex_normals(current, faces),
                                 stage.max_distance_m, settings.max_normal_angle_deg)

@@ -4,12 +4,17 @@ Each scan gets ``<out-dir>/<scan id>.h5`` (the ``matched`` artifact). A scan who
 already exists with the same inputs (mesh, markers, confidence, template, weights, the scan's
 IK pose) and parameters is skipped, so an interrupted run resumes scan by scan; writes are
 atomic. A scan that cannot be matched (no markers, markers off the scan, no IK pose, unreadable
-mesh) is reported and the others go on; the command then fails listing them.
+mesh) is reported and the others go on; the command then fails listing them. SIGTERM or SIGINT
+drops the scan being matched (nothing of it is written), keeps the finished ones and exits with
+status 75 (EX_TEMPFAIL); a rerun goes on from the first scan not yet matched.
 """
 from __future__ import annotations
 
 import hashlib
 import json
+import signal
+import threading
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -23,6 +28,7 @@ from scanfit.inputs import ScanEntry, read_markers, read_project, read_scan
 from scanfit.landmarks import CAESAR_LANDMARKS
 
 INITS = ("skinned", "standard")
+INTERRUPTED = 75  # EX_TEMPFAIL, as scanfit fit: stopped by a signal, rerun to continue
 MESH_SUFFIXES = (".ply", ".obj", ".off", ".stl")
 
 
@@ -97,9 +103,10 @@ def _up_to_date(out: Path, bundle: TemplateBundle, inputs: dict[str, str], param
 
 def match_scan(entry: ScanEntry, known: tuple[str, ...], bundle: TemplateBundle, init: str,
                weights=None, pose: Pose | None = None,
-               settings: matching.MatchSettings = matching.MatchSettings()
-               ) -> tuple[matching.MatchResult, np.ndarray]:
-    """Match one scan; returns the result and the initial vertices (V, 3)."""
+               settings: matching.MatchSettings = matching.MatchSettings(),
+               interrupt=None) -> tuple[matching.MatchResult, np.ndarray]:
+    """Match one scan; returns the result and the initial vertices (V, 3). ``interrupt`` as in
+    :func:`scanfit.matching.match`."""
     template = bundle.template
     scan = read_scan(entry.mesh, entry.confidence)
     markers = scan_markers(entry, known, template.markers.names)
@@ -116,8 +123,29 @@ def match_scan(entry: ScanEntry, known: tuple[str, ...], bundle: TemplateBundle,
         initial = matching.standard_initialisation(
             template.vertices, template.markers.positions(template.vertices), markers)
     result = matching.match(initial, template.faces, template.markers.face, template.markers.bary,
-                            surface, markers, settings)
+                            surface, markers, settings, interrupt=interrupt)
     return result, initial
+
+
+@contextmanager
+def stop_on_signals():
+    """Within the block, SIGTERM and SIGINT only record their number in the yielded dict
+    (``{"signal": None}`` until one arrives), so work can stop at a clean point. Outside the
+    main thread (where handlers cannot be installed) signals keep their usual effect."""
+    stop: dict = {"signal": None}
+    if threading.current_thread() is not threading.main_thread():
+        yield stop
+        return
+
+    def handler(signum, _frame):
+        stop["signal"] = signum
+
+    previous = {s: signal.signal(s, handler) for s in (signal.SIGTERM, signal.SIGINT)}
+    try:
+        yield stop
+    finally:
+        for s, h in previous.items():
+            signal.signal(s, h)
 
 
 def run(project_or_scan: str | Path, template_path: str | Path, out_dir: str | Path, init: str = "skinned",
@@ -127,7 +155,9 @@ def run(project_or_scan: str | Path, template_path: str | Path, out_dir: str | P
     """Match every (or the named) scan into ``out_dir``; return a summary.
 
     Summary: matched / skipped (up to date) scan ids, failed (scan id -> message), seconds
-    (scan id -> matching time of the scans matched now).
+    (scan id -> matching time of the scans matched now); after SIGTERM or SIGINT, ``interrupted``
+    is the signal's number (else None) and ``pending`` the scans left unmatched, the one that was
+    being matched (dropped) first.
     """
     from tqdm import tqdm
 
@@ -150,29 +180,42 @@ def run(project_or_scan: str | Path, template_path: str | Path, out_dir: str | P
         raise ScanfitError(f"{project_or_scan}: no scan {', '.join(unknown)}")
     entries = [e for e in entries if not scan_ids or e.id in scan_ids]
     parameters = {"init": init} | settings.as_dict()
-    summary: dict = {"matched": [], "skipped": [], "failed": {}, "seconds": {}}
+    summary: dict = {"matched": [], "skipped": [], "failed": {}, "seconds": {}, "interrupted": None,
+                     "pending": []}
     bar = tqdm(entries, desc=f"match ({init})", unit="scan", disable=not progress)
-    for entry in bar:
-        bar.set_postfix_str(entry.id)
-        out = out_dir / f"{entry.id}.h5"
-        try:
-            pose = poses.get(entry.id) if poses is not None else None
-            inputs = _inputs(entry, template_path, weights_path, skeletons_path, pose)
-            if _up_to_date(out, bundle, inputs, parameters):
-                summary["skipped"].append(entry.id)
+    with stop_on_signals() as stop:
+        def interrupt() -> bool:
+            return stop["signal"] is not None
+
+        for position, entry in enumerate(bar):
+            bar.set_postfix_str(entry.id)
+            out = out_dir / f"{entry.id}.h5"
+            try:
+                if interrupt():
+                    raise matching.Interrupted
+                pose = poses.get(entry.id) if poses is not None else None
+                inputs = _inputs(entry, template_path, weights_path, skeletons_path, pose)
+                if _up_to_date(out, bundle, inputs, parameters):
+                    summary["skipped"].append(entry.id)
+                    continue
+                result, initial = match_scan(entry, known, bundle, init, weights, pose, settings, interrupt)
+            except ScanfitError as exc:
+                summary["failed"][entry.id] = str(exc)
                 continue
-            result, initial = match_scan(entry, known, bundle, init, weights, pose, settings)
-        except ScanfitError as exc:
-            summary["failed"][entry.id] = str(exc)
-            continue
-        write_artifact(out, "matched",
-                       {"vertices": result.vertices, "confidence": result.confidence, "initial_vertices": initial},
-                       template_hash=bundle.hash, parameters=parameters, inputs=inputs,
-                       attributes={"scan_id": entry.id, "init": init, "iterations": result.iterations,
-                                   "seconds": result.seconds, "cpu_seconds": result.cpu_seconds}
-                       | {f"energy_{k}": v for k, v in result.energies.items()})
-        summary["matched"].append(entry.id)
-        summary["seconds"][entry.id] = result.seconds
+            except matching.Interrupted:
+                summary["interrupted"] = stop["signal"]
+                summary["pending"] = [e.id for e in entries[position:]]
+                break
+            write_artifact(out, "matched",
+                           {"vertices": result.vertices, "confidence": result.confidence,
+                            "initial_vertices": initial},
+                           template_hash=bundle.hash, parameters=parameters, inputs=inputs,
+                           attributes={"scan_id": entry.id, "init": init, "iterations": result.iterations,
+                                       "seconds": result.seconds, "cpu_seconds": result.cpu_seconds}
+                           | {f"energy_{k}": v for k, v in result.energies.items()})
+            summary["matched"].append(entry.id)
+            summary["seconds"][entry.id] = result.seconds
+    bar.close()
     return summary
 
 
@@ -201,6 +244,10 @@ def command(project_or_scan: str, template_path: str, weights_path: str | None, 
                f"{len(s['failed'])} failed{mean} -> {out_dir}")
     for scan_id, message in s["failed"].items():
         click.echo(f"scanfit match: scan {scan_id} failed: {message}", err=True)
+    if s["interrupted"] is not None:
+        click.echo(f"scanfit match: stopped by signal {s['interrupted']}; scan {s['pending'][0]} dropped, "
+                   f"{len(s['pending'])} scans left unmatched; rerun to continue", err=True)
+        raise SystemExit(INTERRUPTED)
     if s["failed"]:
         raise ScanfitError(f"{len(s['failed'])} of {len(s['failed']) + len(s['matched']) + len(s['skipped'])} "
                            f"scans failed: {', '.join(s['failed'])}")

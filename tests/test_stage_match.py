@@ -2,6 +2,8 @@
 from __future__ import annotations
 
 import csv
+import os
+import signal
 from pathlib import Path
 
 import numpy as np
@@ -32,8 +34,9 @@ def _write_markers(path: Path, names, positions) -> None:
 
 @pytest.fixture(scope="module")
 def built(tmp_path_factory) -> dict:
-    """A small template and weights, and a project of three scans of the moved template:
-    ``good``, ``nomarkers`` (a marker file without rows) and ``offside`` (markers 0.5 m off)."""
+    """A small template and weights, and a project of four scans of the moved template:
+    ``good`` and ``good2``, ``nomarkers`` (a marker file without rows) and ``offside`` (markers
+    0.5 m off)."""
     from stages import skin_init, template
 
     folder = tmp_path_factory.mktemp("match")
@@ -47,7 +50,8 @@ def built(tmp_path_factory) -> dict:
     markers = t.markers.positions(moved)
     (folder / "s00").mkdir()
     scans = []
-    for scan_id, marker_rows in (("good", markers), ("nomarkers", markers[:0]), ("offside", markers + [0.5, 0, 0])):
+    for scan_id, marker_rows in (("good", markers), ("nomarkers", markers[:0]), ("offside", markers + [0.5, 0, 0]),
+                                 ("good2", markers)):
         mesh_path = folder / "s00" / f"{scan_id}.ply"
         mesh_path.write_bytes(trimesh.exchange.ply.export_ply(trimesh.Trimesh(moved, t.faces, process=False)))
         _write_markers(folder / "s00" / f"{scan_id}.markers.csv", t.markers.names, marker_rows)
@@ -59,13 +63,18 @@ def built(tmp_path_factory) -> dict:
             "weights": weights_path, "bundle": bundle, "moved": moved}
 
 
-def test_failures_are_reported_and_the_good_scan_is_matched(built, tmp_path: Path):
+def test_failures_are_reported_and_the_good_scans_are_matched(built, tmp_path: Path):
     summary = stage.run(built["project"], built["template"], tmp_path, "standard", settings=FAST, progress=False)
-    assert summary["matched"] == ["good"]
+    # The failing scans come between the good ones: the run goes on past them.
+    assert summary["matched"] == ["good", "good2"]
     assert set(summary["failed"]) == {"nomarkers", "offside"}
+    assert summary["interrupted"] is None and summary["pending"] == []
     assert "no markers" in summary["failed"]["nomarkers"]
+    assert "nomarkers.markers.csv" in summary["failed"]["nomarkers"]
     assert "do not overlap" in summary["failed"]["offside"]
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["good.h5"]
+    assert "offside.markers.csv" in summary["failed"]["offside"]
+    assert all("\n" not in m for m in summary["failed"].values())
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["good.h5", "good2.h5"]
     art = read_artifact(tmp_path / "good.h5", "matched", template_hash=built["bundle"].hash)
     assert art.attributes["init"] == "standard" and art.attributes["energy_matched_fraction"] > 0.9
     error = np.linalg.norm(art["vertices"] - built["moved"], axis=1)
@@ -97,6 +106,68 @@ def test_the_command_fails_listing_the_failed_scans(built, tmp_path: Path):
     assert "scan nomarkers failed" in result.output and "scan offside failed" in result.output
     assert "2 of 2 scans failed" in result.output
     assert not (tmp_path / "matched").exists() or not any((tmp_path / "matched").iterdir())
+
+
+def _signal_during(monkeypatch, scan_id: str, signum: int) -> list[str]:
+    """Make matching.match send ``signum`` to this process in its first round on ``scan_id``
+    (as a batch system's SIGTERM would arrive); returns the list of scans match was called on."""
+    calls: list[str] = []
+    original = matching.match
+
+    def match(initial, *args, interrupt=None, **kwargs):
+        calls.append(current[0])
+
+        def first_round() -> bool:
+            if current[0] == scan_id:
+                os.kill(os.getpid(), signum)
+            return interrupt()
+
+        return original(initial, *args, interrupt=first_round, **kwargs)
+
+    current = [""]
+    match_scan = stage.match_scan
+
+    def tracked(entry, *args, **kwargs):
+        current[0] = entry.id
+        return match_scan(entry, *args, **kwargs)
+
+    monkeypatch.setattr(stage.matching, "match", match)
+    monkeypatch.setattr(stage, "match_scan", tracked)
+    return calls
+
+
+def test_a_signal_drops_the_current_scan_and_a_rerun_resumes(built, tmp_path: Path, monkeypatch):
+    out = tmp_path / "matched"
+    run = lambda: stage.run(built["project"], built["template"], out, "standard",  # noqa: E731
+                            scan_ids=("good", "good2"), settings=FAST, progress=False)
+    handler = signal.getsignal(signal.SIGTERM)
+    calls = _signal_during(monkeypatch, "good2", signal.SIGTERM)
+    summary = run()
+    assert summary["interrupted"] == signal.SIGTERM and summary["pending"] == ["good2"]
+    assert summary["matched"] == ["good"] and calls == ["good", "good2"]
+    assert signal.getsignal(signal.SIGTERM) is handler          # the stage's handler is gone
+    # The finished scan is kept, complete; of the dropped one nothing is on disk, not even a
+    # temporary file.
+    assert sorted(p.name for p in out.iterdir()) == ["good.h5"]
+    good = read_artifact(out / "good.h5", "matched", template_hash=built["bundle"].hash)
+    before = (out / "good.h5").stat().st_mtime_ns
+    monkeypatch.undo()
+    summary = run()
+    assert summary["skipped"] == ["good"] and summary["matched"] == ["good2"]
+    assert summary["interrupted"] is None
+    assert (out / "good.h5").stat().st_mtime_ns == before
+    again = read_artifact(out / "good2.h5", "matched", template_hash=built["bundle"].hash)
+    np.testing.assert_allclose(again["vertices"], good["vertices"], atol=1e-9)  # the same scan twice
+
+
+def test_the_command_exits_75_after_a_signal(built, tmp_path: Path, monkeypatch):
+    _signal_during(monkeypatch, "good", signal.SIGINT)
+    result = CliRunner().invoke(main, ["match", str(built["project"]), "--template", str(built["template"]),
+                                       "--init", "standard", "--scan", "good", "--scan", "good2",
+                                       "--out-dir", str(tmp_path / "matched")])
+    assert result.exit_code == stage.INTERRUPTED, result.output
+    assert "stopped by signal 2; scan good dropped, 2 scans left unmatched; rerun to continue" in result.output
+    assert not any((tmp_path / "matched").glob("*"))
 
 
 def test_skinned_initialisation_at_the_rest_pose_is_the_template(built):
