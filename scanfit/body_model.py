@@ -160,12 +160,14 @@ class _BlendLayout:
     """Eq. 2's key blend as dense products over groups of vertices.
 
     Vertices are grouped by the set of corrective joints whose regions hold them; a group's
-    offsets over the keys of those joints form a dense block (3 V_g, C_g) with no zeros, so
-    the blend is one small matrix product per group over the 3N offset values and no more.
+    offsets over the keys of those joints form a dense block (3 V_g, C_g), so the blend is one
+    small matrix product per group over the 3N offset values. Groups whose merging adds fewer
+    than :data:`MERGE_ENTRIES` zeros to the blocks are merged (a product call costs about as
+    much as that many multiply-adds), which also makes the single-pose path cheaper.
     order (V,): vertices sorted by group; inverse (V,) its inverse permutation; starts (G + 1,)
     group boundaries in ``order``; key_concat: every group's key columns one after the other,
     group g's at key_starts[g]:key_starts[g + 1]; gathers: (G,) indices into the raveled (N, 3)
-    offsets giving each group's block in (3 V_g, C_g) order.
+    offsets followed by one zero, giving each group's block in (3 V_g, C_g) order.
     """
 
     order: np.ndarray
@@ -181,21 +183,48 @@ class _BlendLayout:
         cover = np.zeros((n_vertices, len(corr.joints)), dtype=bool)
         cover[corr.offset_vertex, row_joint] = True
         sets, group = np.unique(cover, axis=0, return_inverse=True)
-        group = group.ravel()
+        sets, group = _merge_groups(sets, group.ravel(), np.bincount(row_joint, minlength=len(corr.joints)) > 0,
+                                    corr.keys_per_joint() - 1)
         order = np.argsort(group, kind="stable")
         starts = np.searchsorted(group[order], np.arange(len(sets) + 1))
         row_of = np.full((n_vertices, corr.n_keys), -1, dtype=np.int64)
         row_of[corr.offset_vertex, corr.offset_key] = np.arange(corr.n_offsets)
+        has_offsets = (row_of >= 0).any(axis=0)
         keys, gathers = [], []
         for g, joints in enumerate(sets):
-            cols = np.flatnonzero(joints[corr.key_joint] & (row_of >= 0).any(axis=0))
-            rows = row_of[order[starts[g]:starts[g + 1]]][:, cols]            # (V_g, C_g)
-            if np.any(rows < 0):
-                raise ValueError("correctives: a joint's keys do not all cover its region")
+            cols = np.flatnonzero(joints[corr.key_joint] & has_offsets)
+            rows = row_of[order[starts[g]:starts[g + 1]]][:, cols]            # (V_g, C_g), -1: none
+            index = 3 * rows[:, None, :] + np.arange(3)[None, :, None]
             keys.append(cols)
-            gathers.append((3 * rows[:, None, :] + np.arange(3)[None, :, None]).reshape(-1, len(cols)))
+            gathers.append(np.where(rows[:, None, :] >= 0, index, 3 * corr.n_offsets).reshape(-1, len(cols)))
         key_starts = np.concatenate([[0], np.cumsum([len(k) for k in keys])])
         return cls(order, np.argsort(order), starts, np.concatenate(keys), key_starts, tuple(gathers))
+
+
+MERGE_ENTRIES = 12_000
+
+
+def _merge_groups(sets: np.ndarray, group: np.ndarray, used: np.ndarray, keys: np.ndarray
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """Greedily merge vertex groups (sets (G, D) bool joint sets, group (V,) labels) while the
+    cheapest merge adds fewer than MERGE_ENTRIES block entries; keys (D,) non-zero keys per
+    joint, used (D,) joints with offsets. Returns the merged sets and labels."""
+    sets = sets & used
+    sizes = np.bincount(group, minlength=len(sets))
+    label = np.arange(len(sets))
+    while len(sets) > 1:
+        own = 3 * sizes * (sets @ keys)
+        union = sets[:, None, :] | sets[None, :, :]                        # (G, G, D)
+        extra = 3 * (sizes[:, None] + sizes[None, :]) * (union @ keys) - own[:, None] - own[None, :]
+        extra[np.tril_indices(len(sets))] = np.iinfo(np.int64).max
+        a, b = np.unravel_index(np.argmin(extra), extra.shape)
+        if extra[a, b] >= MERGE_ENTRIES:
+            break
+        sets[a], sizes[a] = union[a, b], sizes[a] + sizes[b]
+        label[label == b] = a
+        label[label > b] -= 1
+        sets, sizes = np.delete(sets, b, axis=0), np.delete(sizes, b)
+    return sets, label[group]
 
 
 @dataclass(frozen=True)
@@ -318,7 +347,7 @@ class Identity:
     def build(cls, model: BodyModel, dress: np.ndarray, bones: np.ndarray, offsets: np.ndarray,
               dtype=np.float64) -> "Identity":
         skel, kin, blend = model.skeleton, model._kinematic_layout, model._blend_layout
-        flat = offsets.astype(dtype).ravel()
+        flat = np.append(offsets.astype(dtype).ravel(), dtype(0))      # a zero for merged groups' padding
         blocks = tuple(flat[g] for g in blend.gathers)
         base = dress.astype(dtype)[blend.order].reshape(-1, 1)
         translations = np.stack([skel.offset_axes[j].T @ bones[list(skel.offset_dofs[j])]
@@ -335,12 +364,12 @@ class Identity:
         :func:`scanfit.skeleton.local_rotations`)."""
         kin = self.model._kinematic_layout
         n_p, n_j = len(q), self.model.skeleton.n_joints
-        factors = np.empty((kin.slots, n_p, n_j, 3, 3))
+        factors = np.empty((n_p, kin.slots, n_j, 3, 3))
         factors[:] = np.eye(3)
-        factors[kin.quat_slot, :, kin.quat_joint] = np.moveaxis(_quaternions(q[:, kin.quat_dofs]), 0, 1)
-        factors[kin.axis_slot, :, kin.axis_joint] = np.moveaxis(
-            _rodrigues(kin.axis_skew, kin.axis_skew2, kin.axis_scale * q[:, kin.axis_dof]), 0, 1)
-        pose_only = functools.reduce(np.matmul, factors)
+        factors[:, kin.quat_slot, kin.quat_joint] = _quaternions(q[:, kin.quat_dofs])
+        factors[:, kin.axis_slot, kin.axis_joint] = _rodrigues(kin.axis_skew, kin.axis_skew2,
+                                                               kin.axis_scale * q[:, kin.axis_dof])
+        pose_only = functools.reduce(np.matmul, np.moveaxis(factors, 1, 0))
         full = pose_only.copy()
         full[:, kin.bone_joint] = pose_only[:, kin.bone_joint] @ self.carrying
         return full, pose_only
@@ -395,10 +424,20 @@ class Identity:
             else:
                 blended[rows] = 0.0
         blended += self.base
+        transforms = (frames @ self.inverse_dress)[:, :, :3, :].transpose(2, 3, 1, 0).astype(self.dtype)
+        if n_p == 1:
+            # One pose: one sparse product for all 12 transform entries beats 12 thin ones.
+            dress = blended.reshape(n_v, 3)[layout.inverse]
+            skin = (self.skin @ transforms.reshape(12, -1).T).reshape(n_v, 3, 4)
+            posed = out[0]
+            np.multiply(skin[:, :, 0], dress[:, :1], out=posed)
+            for b in (1, 2):
+                posed += skin[:, :, b] * dress[:, b:b + 1]
+            posed += skin[:, :, 3]
+            return
         dress = blended.reshape(n_v, 3, n_p).transpose(1, 0, 2)[:, layout.inverse]
         # Eq. 1: entry (a, b) of the blended transforms sum_j s_ij M_j D_j^-1 is one sparse
         # product of the weights with that entry of every joint's transform, (V, P).
-        transforms = (frames @ self.inverse_dress)[:, :, :3, :].transpose(2, 3, 1, 0).astype(self.dtype)
         term = np.empty((n_v, n_p), dtype=self.dtype)
         for a in range(3):
             posed = self.skin @ transforms[a, 3]
