@@ -59,10 +59,11 @@ def train_figures(model: fit.Model, data: fit.FitData, char: fit.Character,
 HELDOUT = ("pose05-bent-elbows", "pose09-any")  # pose names of the many-pose subject kept out
 
 
-def fit_section(world, iterations: tuple[int, ...] = (10, 20, 40, 20)) -> dict:
-    """Bench section: fit the world's first many-pose subject from the artifacts the earlier
-    sections left under ``world.folder/work/bench`` (template, weights, skeletons, matched/),
-    holding out the scans named in :data:`HELDOUT`; skipped when an input is missing."""
+def fit_section(world, iterations: tuple[int, ...] = (10, 20, 40, 20), subject: str | None = None) -> dict:
+    """Bench section: fit the world's first many-pose subject (or ``subject``) from the
+    artifacts the earlier sections left under ``world.folder/work/bench`` (template, weights,
+    skeletons, matched/), holding out the scans named in :data:`HELDOUT`; skipped when an
+    input is missing. Settings are tuned on another many-pose subject than the reported one."""
     import resource
     import time
     from pathlib import Path
@@ -77,7 +78,9 @@ def fit_section(world, iterations: tuple[int, ...] = (10, 20, 40, 20)) -> dict:
 
     folder = Path(world.folder) / "work" / "bench"
     needed = [folder / n for n in ("template.h5", "weights.h5", "skeletons.h5")]
-    subject = max(read_project(world.project).subjects, key=lambda s: len(s.scans))
+    subjects = read_project(world.project).subjects
+    subject = (max(subjects, key=lambda s: len(s.scans)) if subject is None
+               else next(s for s in subjects if s.id == subject))
     heldout = tuple(e.id for e in subject.scans if e.id.endswith(HELDOUT))
     needed += [folder / "matched" / f"{e.id}.h5" for e in subject.scans]
     missing = [str(p) for p in needed if not p.is_file()]

@@ -10,6 +10,7 @@ import numpy as np
 
 from scanfit import fit, variances
 from scanfit.artifacts import load_character, read_artifact
+from scanfit.errors import ScanfitError
 from stages.fit import FitJob, load_job, write_character
 
 
@@ -18,7 +19,8 @@ def run(job: FitJob, character: str | Path) -> fit.Variances:
     rewritten atomically with the new variances, its status and everything else unchanged."""
     correctives, state, scan_ids, status = load_character(character, job.bundle)
     if scan_ids != job.scan_ids:
-        raise click.UsageError(f"{character} was fitted to other scans than the ones given")
+        raise ScanfitError(f"{character}: was fitted to other scans than the ones given "
+                           f"({len(scan_ids)} in the file, {len(job.scan_ids)} given; check --holdout)")
     t = job.bundle.template
     model = fit.build_model(job.bundle.skeleton, t.faces, t.mirror, job.bundle.influence, t.umbrella, correctives)
     var = variances.estimate(fit.residuals(model, job.data, state.char, job.settings.trust_standard), model, state.var)

@@ -2,8 +2,10 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from scanfit import fit, variances
+from scanfit.errors import ScanfitError
 
 import fit_synthetic as fs
 
@@ -18,7 +20,10 @@ def test_eq_12_recovers_the_noise_and_minimises_eq_8():
     total, count = float((res.offsets ** 2).sum()), res.offsets.size
     nll = lambda s2: 0.5 * count * np.log(s2) + total / (2 * s2)
     assert nll(var.k) < min(nll(var.k * 1.01), nll(var.k / 1.01))
-    np.testing.assert_allclose(var.s, (res.weights ** 2).sum() / res.weights.size)
+    # Eq. 10 counts the entries of U^2 s that the weights can reach, not all V x J.
+    reach = (abs(syn.model.umbrella2) @ abs(syn.model.pattern)).toarray() > 0
+    assert 0 < reach.sum() < 0.5 * reach.size and np.all(res.weights[~reach] == 0)
+    np.testing.assert_allclose(var.s, (res.weights ** 2).sum() / reach.sum())
     assert var.b == fit.Variances().b  # no prior joints: the previous value is kept
 
 
@@ -38,3 +43,8 @@ def test_variances_stage_rewrites_the_character(tmp_path):
     assert status == "complete" and state.var == var
     expected = variances.estimate(fit.residuals(job.model, job.data, truth), job.model)
     np.testing.assert_allclose(state.var.as_array(), expected.as_array())
+    # A character fitted to other scans is refused with a one-line error naming the file.
+    other = make_job(syn.bundle, syn.data.targets[:1], syn.data.confidence[:1], ("a",), 0, syn.truth.poses[:1],
+                     syn.truth.bones, fit.weight_matrix(syn.model, syn.truth.weights), fit.FitSettings())
+    with pytest.raises(ScanfitError, match=r"character\.h5: was fitted to other scans"):
+        run(other, path)
