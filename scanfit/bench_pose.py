@@ -1,13 +1,16 @@
 """Bench figures of the real-time posing path (paper §6) on the world's template.
 
-- ``ms_per_mesh``: one pose at a time through :meth:`Identity.pose`, the identity precomputed
-  (median over the world's IK poses, single-threaded); ``ms_per_mesh_float32`` the same in
-  float32;
-- ``meshes_per_s_batch``: a batch of :data:`BATCH` poses in one call (float64), and
-  ``meshes_per_s_batch_float32``;
-- ``float32_max_error_mm``: largest vertex difference of the float32 path from float64;
+The real-time path is :meth:`BodyModel.identity` (everything that depends only on x,
+precomputed once) then :meth:`Identity.pose`, in float32 (``dtype=np.float32``); its largest
+difference from the float64 path is ``float32_max_error_um``. Times are CPU seconds of this
+single-threaded process (``time.process_time``), so that other jobs on a shared machine do not
+count; the ``*_wall`` figures are wall-clock, and ``load_average`` says how busy the machine was.
+
+- ``ms_per_mesh``: one pose per call (median over the world's IK poses, repeated);
+  ``ms_per_mesh_float64`` the same in float64;
+- ``meshes_per_s_batch``: :data:`BATCH` poses in one call; ``meshes_per_s_batch_float64``;
 - ``identity_ms``: precomputing one identity (character(x) and its posing structure);
-- ``peak_rss_mb``: the process's peak resident memory after the batch (with ``--only pose``
+- ``peak_rss_mb``: the process's peak resident memory after the batches (with ``--only pose``
   that is this section alone).
 
 The model is ``model.h5`` under ``<world>/work/bench`` when the ppca section made it, else a
@@ -27,6 +30,7 @@ from .body_model import BodyModel
 
 BATCH = 1000
 SINGLE_REPEATS = 5
+CHECKED = 100      # batch poses whose float32 meshes are compared with float64
 
 
 def bench_model(folder: Path) -> tuple[BodyModel, str, np.ndarray]:
@@ -74,42 +78,53 @@ def blended_poses(poses: np.ndarray, n: int, seed: int = 0) -> np.ndarray:
     return (1 - t) * poses[a] + t * poses[b]
 
 
-def _per_mesh_ms(ident, poses: np.ndarray) -> float:
-    times = []
+def _per_mesh_ms(ident, poses: np.ndarray) -> tuple[float, float]:
+    """Median (CPU ms, wall ms) of posing one pose per call."""
+    cpu, wall = [], []
     for _ in range(SINGLE_REPEATS):
         for q in poses:
-            start = time.perf_counter()
+            c, w = time.process_time(), time.perf_counter()
             ident.pose(q)
-            times.append(time.perf_counter() - start)
-    return 1e3 * float(np.median(times))
+            cpu.append(time.process_time() - c)
+            wall.append(time.perf_counter() - w)
+    return 1e3 * float(np.median(cpu)), 1e3 * float(np.median(wall))
+
+
+def _batch_rate(ident, poses: np.ndarray) -> tuple[float, float, np.ndarray]:
+    """(CPU meshes/s, wall meshes/s, the meshes) of posing ``poses`` in one call."""
+    c, w = time.process_time(), time.perf_counter()
+    out = ident.pose(poses)
+    return len(poses) / (time.process_time() - c), len(poses) / (time.perf_counter() - w), out
 
 
 def pose_section(world) -> dict:
     """Bench section: posing speed and memory at the template's size (see the module doc)."""
+    import os
+
     folder = Path(world.folder) / "work" / "bench"
     try:
         model, source, poses = bench_model(folder)
     except FileNotFoundError as exc:
         return {"skipped": f"missing inputs: {exc}"}
+    load = os.getloadavg()[0]
     x = model.subject_latents[0]
-    start = time.perf_counter()
-    ident = model.identity(x)
-    identity_ms = 1e3 * (time.perf_counter() - start)
-    ident32 = model.identity(x, dtype=np.float32)
+    start = time.process_time()
+    fast = model.identity(x, dtype=np.float32)
+    identity_ms = 1e3 * (time.process_time() - start)
+    exact = model.identity(x)
     batch = blended_poses(poses, BATCH)
-    figures = {"ms_per_mesh": _per_mesh_ms(ident, poses), "ms_per_mesh_float32": _per_mesh_ms(ident32, poses)}
-    for suffix, engine in (("", ident), ("_float32", ident32)):
-        start = time.perf_counter()
-        out = engine.pose(batch)
-        figures[f"meshes_per_s_batch{suffix}"] = BATCH / (time.perf_counter() - start)
-        if suffix:
-            figures["float32_max_error_mm"] = 1e3 * float(np.abs(out - reference).max())
-        else:
-            reference = out
+    figures = {}
+    for suffix, ident in (("", fast), ("_float64", exact)):
+        figures[f"ms_per_mesh{suffix}"], figures[f"ms_per_mesh{suffix}_wall"] = _per_mesh_ms(ident, poses)
+        cpu, wall, out = _batch_rate(ident, batch)
+        figures[f"meshes_per_s_batch{suffix}"], figures[f"meshes_per_s_batch{suffix}_wall"] = cpu, wall
+        if not suffix:
+            sample = out[:CHECKED].astype(np.float64)
         del out
-    figures |= {"identity_ms": identity_ms,
+    error_um = 1e6 * float(np.abs(sample - exact.pose(batch[:CHECKED])).max())
+    figures |= {"float32_max_error_um": error_um, "identity_ms": identity_ms,
                 "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
-                "n_vertices": model.n_vertices, "n_keys": model.correctives.n_keys,
+                "load_average": load, "n_vertices": model.n_vertices, "n_keys": model.correctives.n_keys,
                 "n_offset_rows": model.correctives.n_offsets, "n_latent": model.n_latent,
                 "batch": BATCH, "model": source}
     return figures

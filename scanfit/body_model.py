@@ -32,6 +32,9 @@ from .skinning import rigid_inverse
 # 64 poses -> 43 MB in float64) while keeping every numpy call long enough to amortise its
 # overhead.
 POSE_BLOCK = 64
+# Vertices skinned per chunk of the batch path: its (chunk, P) arrays (256 KB in float32 at 64
+# poses) stay in the CPU cache between the sparse products and the elementwise combine.
+VERTEX_CHUNK = 1024
 
 
 @dataclass(frozen=True, eq=False)
@@ -327,7 +330,8 @@ class Identity:
     (3 V_g, C_g) (see :class:`_BlendLayout`); base (3V, 1) v̄ in the layout's vertex order;
     translations (J, 3) each joint's offset from its parent (bone-dependent); carrying
     (nb, 3, 3) the bone rotation factors; inverse_dress (J, 4, 4) M_{q̄,b}^-1; skin (V, J) the
-    model's weights in ``dtype``; dtype of the key blend and skinning arithmetic (float32
+    model's weights in ``dtype``, and skin_chunks its rows in blocks of :data:`VERTEX_CHUNK`
+    (first row, end row, CSR); dtype of the key blend and skinning arithmetic (float32
     roughly halves time and memory; the pose benchmark reports its error).
     """
 
@@ -341,6 +345,7 @@ class Identity:
     carrying: np.ndarray
     inverse_dress: np.ndarray
     skin: sp.csr_matrix
+    skin_chunks: tuple[tuple[int, int, sp.csr_matrix], ...]
     dtype: type
 
     @classmethod
@@ -355,8 +360,11 @@ class Identity:
         translations[kin.root] += skel.root_position
         carrying = _rodrigues(kin.bone_skew, kin.bone_skew2, kin.bone_scale * bones[kin.bone_dof])
         dress_frames = forward_kinematics(skel, skel.zero_pose()[None], bones)[0]
+        skin = model.weights.astype(dtype)
+        chunks = tuple((lo, min(lo + VERTEX_CHUNK, model.n_vertices), skin[lo:lo + VERTEX_CHUNK])
+                       for lo in range(0, model.n_vertices, VERTEX_CHUNK))
         return cls(model, dress, bones, offsets, blocks, base, translations, carrying,
-                   rigid_inverse(dress_frames), model.weights.astype(dtype), dtype)
+                   rigid_inverse(dress_frames), skin, chunks, dtype)
 
     def local_rotations(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Each joint's rotation relative to its parent for poses q (P, Q): with the carrying
@@ -435,13 +443,16 @@ class Identity:
                 posed += skin[:, :, b] * dress[:, b:b + 1]
             posed += skin[:, :, 3]
             return
-        dress = blended.reshape(n_v, 3, n_p).transpose(1, 0, 2)[:, layout.inverse]
-        # Eq. 1: entry (a, b) of the blended transforms sum_j s_ij M_j D_j^-1 is one sparse
-        # product of the weights with that entry of every joint's transform, (V, P).
-        term = np.empty((n_v, n_p), dtype=self.dtype)
-        for a in range(3):
-            posed = self.skin @ transforms[a, 3]
-            for b in range(3):
-                np.multiply(self.skin @ transforms[a, b], dress[b], out=term)
-                posed += term
-            out[:, :, a] = posed.T
+        # Eq. 1 over chunks of vertices small enough for the CPU cache: entry (a, b) of the
+        # blended transforms sum_j s_ij M_j D_j^-1 is one sparse product of the chunk's weights
+        # with that entry of every joint's transform, (n, P), contiguous over poses.
+        grouped = blended.reshape(n_v, 3, n_p)
+        for lo, hi, skin in self.skin_chunks:
+            dress = grouped[layout.inverse[lo:hi]]                          # (n, 3, P)
+            term = np.empty((hi - lo, n_p), dtype=self.dtype)
+            for a in range(3):
+                posed = skin @ transforms[a, 3]
+                for b in range(3):
+                    np.multiply(skin @ transforms[a, b], dress[:, b], out=term)
+                    posed += term
+                out[:, lo:hi, a] = posed.T
