@@ -393,13 +393,13 @@ class Identity:
         frames[..., 3, 3] = 1.0
         # Local frames made world frames in place, level by level (parents are done first).
         for joints, parents in kin.levels:
-            frames[:, joints] = frames[:, parents] @ frames[:, joints]
+            frames[:, joints] = np.take(frames, parents, axis=1) @ np.take(frames, joints, axis=1)
         return frames, rbf_rot
 
     def rbf_weights(self, rbf_rot: np.ndarray) -> np.ndarray:
         """omega (P, C) of eq. 2 from the joints' RBF rotations (P, J, 3, 3)."""
         corr = self.model.correctives
-        rot = rbf_rot[:, corr.joint_index[corr.key_joint]]                  # (P, C, 3, 3)
+        rot = np.take(rbf_rot, corr.joint_index[corr.key_joint], axis=1)    # (P, C, 3, 3)
         sq = ((rot - corr.key_rotations) ** 2).sum(axis=(-2, -1))
         return np.exp(-sq / (2.0 * corr.width[corr.key_joint] ** 2)) @ corr.interpolation
 
@@ -424,7 +424,7 @@ class Identity:
         # Eq. 2 in the grouped vertex order, (3V, P); then coordinate-major in vertex order,
         # (3, V, P), so that every array below is contiguous over vertices and poses.
         blended = np.empty((3 * n_v, n_p), dtype=self.dtype)
-        omega_g = omega_t[layout.key_concat]                                # every group's keys, one gather
+        omega_g = np.take(omega_t, layout.key_concat, axis=0)               # every group's keys, one gather
         for g, block in enumerate(self.blocks):
             rows = slice(3 * layout.starts[g], 3 * layout.starts[g + 1])
             if block.shape[1]:
@@ -435,7 +435,7 @@ class Identity:
         transforms = (frames @ self.inverse_dress)[:, :, :3, :].transpose(2, 3, 1, 0).astype(self.dtype)
         if n_p == 1:
             # One pose: one sparse product for all 12 transform entries beats 12 thin ones.
-            dress = blended.reshape(n_v, 3)[layout.inverse]
+            dress = np.take(blended.reshape(n_v, 3), layout.inverse, axis=0)
             skin = (self.skin @ transforms.reshape(12, -1).T).reshape(n_v, 3, 4)
             posed = out[0]
             np.multiply(skin[:, :, 0], dress[:, :1], out=posed)
@@ -448,7 +448,7 @@ class Identity:
         # with that entry of every joint's transform, (n, P), contiguous over poses.
         grouped = blended.reshape(n_v, 3, n_p)
         for lo, hi, skin in self.skin_chunks:
-            dress = grouped[layout.inverse[lo:hi]]                          # (n, 3, P)
+            dress = np.take(grouped, layout.inverse[lo:hi], axis=0)         # (n, 3, P)
             term = np.empty((hi - lo, n_p), dtype=self.dtype)
             for a in range(3):
                 posed = skin @ transforms[a, 3]
