@@ -11,6 +11,15 @@ with the same markers):
 ``seconds_per_scan``   mean matching time per scan on one core (processor time, single-threaded
                        numerical libraries), and ``wall_seconds_per_scan`` its wall-clock time.
 
+Every method's per-scan results are cached under the work folder (``matched/``,
+``matched-standard/``: the stage's own artifacts, skipped when up to date; ``matched-nricp/``),
+so a rerun only computes what is missing. nricp takes minutes per scan, so by default it runs
+on an evenly spread subset of at most :data:`NRICP_SCANS` scans: ``match.nricp.n_scans`` says
+how many, ``match.nricp.scans`` which, and ``match.nricp.ours`` gives our figures on the same
+scans for the comparison.
+
+The true correspondence of a template vertex is the true body's vertex it was made from
+(``hm08_body[template.source_vertex]``), so a decimated template is benchmarked as well.
 Reads ``truth/`` and is for benchmarking only; no stage does.
 """
 from __future__ import annotations
@@ -21,22 +30,25 @@ from pathlib import Path
 import numpy as np
 
 from . import matching, mesh
-from .artifacts import file_hash, load_template, read_artifact
+from .artifacts import atomic_output, file_hash, load_template, read_artifact
 
 POSED_DEG = 60.0
+NRICP_SCANS = 6
 # nricp_amberg's data cut-off in metres (converted to its normalised units where it is called);
 # its default schedule of smoothness, landmark and normal weights is kept.
 NRICP_DISTANCE_M = 0.05
 
 
-def _truth(world_dir: Path, scan_id: str) -> dict:
+def _truth(world_dir: Path, scan_id: str, source_vertex: np.ndarray) -> dict:
+    """The true body (hm08 vertices, (H, 3) m), the correspondences (V, 3) of the template
+    vertices made from ``source_vertex`` (V,) and whether the scan counts as posed."""
     import h5py
 
     with h5py.File(world_dir / "truth" / "scans" / f"{scan_id}.h5", "r") as h5:
         names = [n.decode() if isinstance(n, bytes) else str(n) for n in h5["pose/angle_names"][()]]
         angles = dict(zip(names, np.degrees(h5["pose/angles"][()])))
-        return {"correspondence": h5["correspondence"][()].astype(np.float64),
-                "body": h5["hm08_body"][()].astype(np.float64),
+        body = h5["hm08_body"][()].astype(np.float64)
+        return {"correspondence": body[source_vertex], "body": body,
                 "posed": max(v for k, v in angles.items() if k.startswith(("elbow", "knee"))) > POSED_DEG}
 
 
@@ -74,8 +86,8 @@ def _nricp_cached(folder: Path, bundle, entry, known) -> tuple[np.ndarray, float
         if str(cached["key"]) == key:
             return cached["vertices"], float(cached["seconds"]), float(cached["cpu_seconds"])
     vertices, seconds, cpu_seconds = nricp_match(bundle, entry, known)
-    folder.mkdir(parents=True, exist_ok=True)
-    np.savez(path, vertices=vertices, seconds=seconds, cpu_seconds=cpu_seconds, key=key)
+    with atomic_output(path) as tmp, open(tmp, "wb") as fh:
+        np.savez(fh, vertices=vertices, seconds=seconds, cpu_seconds=cpu_seconds, key=key)
     return vertices, seconds, cpu_seconds
 
 
@@ -85,13 +97,15 @@ def _rms_mm(values: list[np.ndarray]) -> float:
 
 
 def _figures(results: dict[str, tuple[np.ndarray, np.ndarray, float, float]], world_dir: Path,
-             triangles: np.ndarray) -> dict[str, float]:
+             triangles: np.ndarray, source_vertex: np.ndarray) -> dict[str, float]:
     """Figures of one method from scan id -> (vertices (V, 3), confidence (V,), wall seconds,
     processor seconds)."""
     surface, corr, posed, seconds, cpu = [], [], [], [], []
     for scan_id, (vertices, confidence, secs, cpu_secs) in results.items():
-        truth = _truth(world_dir, scan_id)
-        body = matching.ScanSurface(truth["body"], triangles, np.ones(len(truth["body"])))
+        truth = _truth(world_dir, scan_id, source_vertex)
+        # The body mesh's edges are far from uniform: look at more triangles than on a scan
+        # (8 nearest vertices' triangles agree with trimesh's exact closest points).
+        body = matching.ScanSurface(truth["body"], triangles, np.ones(len(truth["body"])), neighbours=8)
         kept = vertices[confidence > 0]
         surface.append(np.linalg.norm(body.closest(kept).points - kept, axis=1))
         error = np.linalg.norm(vertices - truth["correspondence"], axis=1)
@@ -119,11 +133,20 @@ def _compatible_confidence(vertices: np.ndarray, faces: np.ndarray, entry, setti
     return np.where(usable, corr.confidence, 0.0)
 
 
+def spread(ids: tuple[str, ...], n: int | None) -> tuple[str, ...]:
+    """At most ``n`` of ``ids`` (all if None), evenly spaced through the list."""
+    if n is None or len(ids) <= n:
+        return ids
+    return tuple(ids[int(k)] for k in np.linspace(0, len(ids) - 1, n).round())
+
+
 def bench_figures(template_path: str | Path, weights_path: str | Path, skeletons_path: str | Path,
                   world_dir: str | Path, work: str | Path, scan_ids: tuple[str, ...] = (),
-                  nricp: bool = True, progress: bool = False) -> dict:
-    """Run ``scanfit match`` (skinned and standard) and nricp on the world's scans (or the named
-    ones) into ``work`` and return the nested ``match`` figures (see the module)."""
+                  nricp_scans: int | None = NRICP_SCANS, progress: bool = False,
+                  settings: matching.MatchSettings = matching.MatchSettings()) -> dict:
+    """Run ``scanfit match`` (skinned and standard) on the world's scans (or the named ones) and
+    nricp on ``nricp_scans`` of them (0: none, None: all) into ``work`` and return the nested
+    ``match`` figures (see the module)."""
     from stages import match as stage
 
     from .assets import default_assets
@@ -131,12 +154,13 @@ def bench_figures(template_path: str | Path, weights_path: str | Path, skeletons
 
     world_dir, work = Path(world_dir), Path(work)
     bundle = load_template(template_path)
-    settings = matching.MatchSettings()
+    source_vertex = bundle.template.source_vertex
     entries, known = stage.scan_entries(world_dir / "project.yaml", None)
     entries = [e for e in entries if not scan_ids or e.id in scan_ids]
     ids = tuple(e.id for e in entries)
     triangles = _triangles(default_assets())
     out: dict = {}
+    ours: dict = {}
     for init, key in (("skinned", None), ("standard", "standard")):
         folder = work / ("matched" if init == "skinned" else "matched-standard")
         summary = stage.run(world_dir / "project.yaml", template_path, folder, init, weights_path, skeletons_path,
@@ -148,24 +172,30 @@ def bench_figures(template_path: str | Path, weights_path: str | Path, skeletons
             art = read_artifact(folder / f"{scan_id}.h5", "matched", template_hash=bundle.hash)
             results[scan_id] = (art["vertices"], art["confidence"], float(art.attributes["seconds"]),
                                 float(art.attributes["cpu_seconds"]))
-        figures = _figures(results, world_dir, triangles) | {"n_failed": len(summary["failed"])}
+        figures = _figures(results, world_dir, triangles, source_vertex) | {"n_failed": len(summary["failed"])}
         if key is None:
             out |= figures
+            ours = results
         else:
             out[key] = figures
-    if nricp:
+    subset = spread(ids, nricp_scans)
+    if subset:
         results = {}
-        for entry in entries:
+        for entry in (e for e in entries if e.id in subset):
             vertices, seconds, cpu_seconds = _nricp_cached(work / "matched-nricp", bundle, entry, known)
             results[entry.id] = (vertices, _compatible_confidence(vertices, bundle.template.faces, entry, settings),
                                  seconds, cpu_seconds)
-        out["nricp"] = _figures(results, world_dir, triangles)
+        same = _figures({k: v for k, v in ours.items() if k in subset}, world_dir, triangles, source_vertex)
+        out["nricp"] = _figures(results, world_dir, triangles, source_vertex) | {
+            "scans": " ".join(subset),
+            "ours": {k: same[k] for k in ("surface_rms_mm", "corr_rms_mm", "corr_rms_mm_posed", "n_scans")}}
     return out
 
 
 def match_section(world) -> dict:
     """Bench section: the template, weights and IK poses under ``world.folder/work/bench`` (made
-    by the earlier sections, or here when missing), then :func:`bench_figures` on every scan."""
+    by the earlier sections, or here when missing), then :func:`bench_figures` on every scan
+    (nricp on its default subset)."""
     from stages import ik, skin_init, template
 
     folder = Path(world.folder) / "work" / "bench"

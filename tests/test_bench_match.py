@@ -1,0 +1,96 @@
+"""bench match on a one-subject world: the figures against the truth, computed another way, and
+the per-scan caches."""
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+import trimesh
+
+from scanfit import bench_match, matching
+from scanfit.artifacts import load_template, read_artifact
+from scanfit.world.build import Preset, build_world
+from scanfit.world.scanner import ScannerConfig
+
+# One subject standing and seated, scanned coarsely; a decimated template and a short schedule.
+TINY = Preset("tiny", (2,), 0, replace(ScannerConfig(), edge_m=0.015, surface_samples_per_m2=100_000.0))
+SHORT = matching.MatchSettings(schedule=(matching.Stage(0.0, 0.1, 10.0, 0.0, 1),
+                                         matching.Stage(0.1, 0.1, 10.0, 0.10, 2),
+                                         matching.Stage(1.0, 0.01, 1.0, 0.03, 3)))
+
+
+@pytest.fixture(scope="module")
+def bench(tmp_path_factory) -> dict:
+    from stages import ik, skin_init, template
+
+    folder = tmp_path_factory.mktemp("bench_match")
+    world = folder / "world"
+    build_world(world, TINY, seed=3, progress=False)
+    work = folder / "work"
+    paths = {k: work / f"{k}.h5" for k in ("template", "weights", "skeletons")}
+    template.run(paths["template"], target_vertices=1500)
+    skin_init.run(paths["template"], paths["weights"])
+    ik.run(world / "project.yaml", paths["template"], paths["skeletons"], progress=False)
+    run = lambda: bench_match.bench_figures(paths["template"], paths["weights"], paths["skeletons"],  # noqa: E731
+                                            world, work, nricp_scans=1, settings=SHORT)
+    return {"world": world, "work": work, "paths": paths, "run": run, "figures": run()}
+
+
+def _body(world: Path, scan_id: str) -> tuple[np.ndarray, np.ndarray]:
+    with h5py.File(world / "truth" / "scans" / f"{scan_id}.h5", "r") as h5:
+        body, source, correspondence = h5["hm08_body"][()], h5["template_source_vertex"][()], h5["correspondence"][()]
+    # The bench's truth for any template: the body vertex a template vertex was made from, as
+    # the world's own correspondences are for the world's template.
+    np.testing.assert_allclose(body[source], correspondence, atol=1e-6)  # stored as float32
+    return body, source
+
+
+def test_figures_match_the_truth_computed_independently(bench):
+    figures, world, work = bench["figures"], bench["world"], bench["work"]
+    bundle = load_template(bench["paths"]["template"])
+    from scanfit.assets import default_assets
+    from scanfit.world.build import _triangles
+
+    triangles = _triangles(default_assets())
+    ids = sorted(p.stem for p in (work / "matched").glob("*.h5"))
+    assert len(ids) == 2 and figures["n_scans"] == 2 and figures["n_failed"] == 0
+    corr, surface = [], []
+    for scan_id in ids:
+        art = read_artifact(work / "matched" / f"{scan_id}.h5", "matched", template_hash=bundle.hash)
+        body, _ = _body(world, scan_id)
+        corr.append(np.linalg.norm(art["vertices"] - body[bundle.template.source_vertex], axis=1))
+        kept = art["vertices"][art["confidence"] > 0]
+        _, distance, _ = trimesh.proximity.closest_point(trimesh.Trimesh(body, triangles, process=False), kept)
+        surface.append(distance)
+    rms = lambda v: 1000 * np.sqrt(np.mean(np.concatenate(v) ** 2))  # noqa: E731
+    assert figures["corr_rms_mm"] == pytest.approx(rms(corr), rel=1e-9)
+    assert figures["surface_rms_mm"] == pytest.approx(rms(surface), rel=1e-3, abs=1e-3)
+    # Sanity of the method itself, loose for the decimated template and short schedule: on
+    # the surface, near the truth, better than the unposed start.
+    assert figures["surface_rms_mm"] < 3.0
+    assert figures["corr_rms_mm"] < 40.0
+    assert figures["corr_rms_mm"] < figures["standard"]["corr_rms_mm"]
+    assert figures["seconds_per_scan"] > 0
+
+
+def test_nricp_runs_on_the_announced_subset_beside_ours(bench):
+    nricp = bench["figures"]["nricp"]
+    assert nricp["n_scans"] == 1 and nricp["ours"]["n_scans"] == 1
+    assert sorted(p.stem for p in (bench["work"] / "matched-nricp").glob("*.npz")) == [nricp["scans"]]
+    assert np.isfinite(nricp["corr_rms_mm"]) and np.isfinite(nricp["surface_rms_mm"])
+    assert bench_match.spread(tuple("abcdefg"), 3) == ("a", "d", "g")
+    assert bench_match.spread(tuple("ab"), 3) == ("a", "b")
+
+
+def test_a_rerun_reads_every_method_from_its_cache(bench):
+    work = bench["work"]
+    cached = sorted(work.glob("matched*/*"))
+    stamps = [p.stat().st_mtime_ns for p in cached]
+    again = bench["run"]()
+    assert json.dumps(again, sort_keys=True) == json.dumps(bench["figures"], sort_keys=True)  # NaN == NaN
+    assert sorted(work.glob("matched*/*")) == cached
+    assert [p.stat().st_mtime_ns for p in cached] == stamps
