@@ -212,3 +212,42 @@ def test_cmu_names_and_a_turned_rest_pose_give_the_same_posed_bones(tmp_path, sk
     centres = forward_kinematics(skeleton, out.q, skeleton.rest_bones())[:, :, :3, 3]
     truth = forward_kinematics(skeleton, q, skeleton.rest_bones())[:, :, :3, 3]
     np.testing.assert_allclose(centres, truth, atol=1e-6)
+
+
+FOLDED = """HIERARCHY
+ROOT Hips
+{
+  OFFSET 0 0 0
+  CHANNELS 6 Xposition Yposition Zposition Zrotation Xrotation Yrotation
+  JOINT LowerBack
+  {
+    OFFSET 0 5 0
+    CHANNELS 3 Zrotation Xrotation Yrotation
+    JOINT Spine
+    {
+      OFFSET 0 5 0
+      CHANNELS 3 Zrotation Xrotation Yrotation
+      End Site
+      {
+        OFFSET 0 10 0
+      }
+    }
+  }
+}
+MOTION
+Frames: 1
+Frame Time: 0.04
+0 90 0 5 -10 20 10 20 30 -15 5 25
+"""
+
+
+def test_a_joint_without_counterpart_is_folded_into_the_next_mapped_one(tmp_path, skeleton):
+    """CMU's LowerBack has no skeleton joint: the waist takes LowerBack's and Spine's rotations."""
+    path = tmp_path / "folded.bvh"
+    path.write_text(FOLDED)
+    out = bvh.retarget(bvh.read_bvh(path), skeleton)
+    zxy = [Rotation.from_euler("ZXY", a, degrees=True).as_matrix() for a in ([5, -10, 20], [10, 20, 30], [-15, 5, 25])]
+    rot = local_rotations(skeleton, out.q)[0]
+    np.testing.assert_allclose(rot[skeleton.index("root")], zxy[0], atol=1e-12)
+    np.testing.assert_allclose(rot[skeleton.index("waist")], zxy[1] @ zxy[2], atol=1e-12)
+    assert out.mapping == {"Hips": "root", "LowerBack": None, "Spine": "waist"} and out.error.max() < 1e-9
