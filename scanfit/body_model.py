@@ -6,11 +6,13 @@ the correctives' keys are shared by everyone. Posing an identity x at a pose q i
 key blend of the offsets) followed by eq. 1 (linear blend skinning).
 
 The real-time path (:class:`Identity`) precomputes everything that depends only on x: the dress
-shape, the per-key offset matrix (3V, C) as a sparse matrix, the dress frames' inverses, the
-joints' bone-dependent translations and carrying rotations. Per pose it then computes the
-joints' local rotations for all joints at once, forward kinematics one tree level at a time,
-the few RBF values, the key blend (one sparse product) and the skinning (one sparse (V, J)
-product with the stacked (J, 12) transforms), vectorised over a batch of poses.
+shape, the offsets rearranged as dense per-vertex-group blocks (:class:`_BlendLayout`), the
+dress frames' inverses, the joints' bone-dependent translations and carrying rotations. Per
+pose it then computes every joint's local rotation at once, forward kinematics one tree level
+at a time, the RBF values of the keys, the key blend (one small dense product per vertex
+group) and the skinning (sparse (V, J) products with the joints' transforms), vectorised over
+a block of poses and, for the skinning, over cache-sized chunks of vertices. float32 arithmetic
+(``dtype``) roughly halves the time at a sub-micrometre cost (see :mod:`scanfit.bench_pose`).
 
 Shapes: V vertices, J skinning frames (= skeleton joints), Q pose DOFs, B bone DOFs, C keys,
 N offset rows, K latent dimensions, L = 3V + B + 3N, P poses. Metres and radians.
@@ -28,9 +30,8 @@ from .errors import ScanfitError
 from .skeleton import Skeleton, _quaternion_offset, forward_kinematics
 from .skinning import rigid_inverse
 
-# Poses skinned per block of the batch path: bounds the (V, 12 P) intermediate (7000 vertices:
-# 64 poses -> 43 MB in float64) while keeping every numpy call long enough to amortise its
-# overhead.
+# Poses per block of the batch path: long enough numpy calls to amortise their overhead, while
+# the block's blended dress (3V, P) stays small (7000 vertices: 5 MB in float32).
 POSE_BLOCK = 64
 # Vertices skinned per chunk of the batch path: its (chunk, P) arrays (256 KB in float32 at 64
 # poses) stay in the CPU cache between the sparse products and the elementwise combine.
