@@ -54,10 +54,11 @@ def rms(values: np.ndarray) -> float:
     return float(np.sqrt(np.mean(v ** 2))) if v.size else float("nan")
 
 
-def character_model(bundle, correctives) -> fit.Model:
-    """The fit structure of a character stored with ``correctives`` on ``bundle``'s template."""
+def character_model(bundle, correctives, skeleton=None) -> fit.Model:
+    """The fit structure of a character or model stored with ``correctives`` on ``bundle``'s
+    template (``skeleton``: the artifact's own, default the template's)."""
     t = bundle.template
-    return fit.build_model(bundle.skeleton, t.faces, t.mirror, bundle.influence, t.umbrella, correctives)
+    return fit.build_model(skeleton or bundle.skeleton, t.faces, t.mirror, bundle.influence, t.umbrella, correctives)
 
 
 def fitted_errors_mm(model: fit.Model, char: fit.Character, targets: np.ndarray, confidence: np.ndarray
@@ -83,6 +84,88 @@ def novel_pose_meshes(model: fit.Model, char: fit.Character, poses: np.ndarray, 
     shift = 1e3 * np.linalg.norm(corrected - ssd, axis=-1)
     order = np.argsort(-shift.max(axis=1))[:count]
     return order, ssd[order], corrected[order], shift[order]
+
+
+def model_section(fit_model: fit.Model, body_model, subjects: list[tuple[str, list[str], np.ndarray, np.ndarray,
+                                                                        np.ndarray]],
+                  reference: np.ndarray, pose_iterations: int = 10, per_row: int = 6) -> Section:
+    """Heat maps of the correlated model (eq. 13) against the matched scans of its subjects.
+
+    subjects: per training subject (id, scan ids, targets (S, V, 3), confidence (S, V), start
+    poses (S, Q) from IK); each subject's character c = W x + c̄ is posed by solving only its
+    poses (Gauss-Newton, ``pose_iterations``), as the paper reconstructs its training scans.
+    fit_model: :func:`character_model` of the model's correctives and skeleton.
+    """
+    section = Section("Correlated model (PPCA): reconstruction of the matched scans")
+    if not subjects:
+        section.missing = "no matched scans of the model's subjects"
+        return section
+    rows = np.repeat(np.arange(fit_model.pattern.shape[0]), np.diff(fit_model.pattern.indptr))
+    weights = np.asarray(body_model.weights[rows, fit_model.pattern.indices]).ravel()
+    ids, meshes, errors = [], [], []
+    for subject, scan_ids, targets, confidence, poses in subjects:
+        dress, bones, offsets = body_model.character(body_model.subject(subject))
+        char = fit.Character(dress, bones, np.asarray(poses, float), weights, offsets)
+        data = fit.FitData(targets, confidence, None)
+        char = fit.solve_poses(fit_model, data, char, fit.Variances(), pose_iterations, trust_standard=False)
+        posed, error = fitted_errors_mm(fit_model, char, targets, confidence)
+        ids += scan_ids
+        meshes += [render.aligned(p, reference) for p in posed]
+        errors += list(error)
+    per_scan = [rms(e) for e in errors]
+    section.headline = {"model reconstruction RMS, mm (observed vertices, all scans)": rms(np.stack(errors)),
+                        "worst scan RMS, mm": float(np.nanmax(per_scan))}
+    vmax = float(np.nanpercentile(np.stack(errors), 99))
+    for start in range(0, len(ids), per_row):
+        part = slice(start, start + per_row)
+        titles = [f"{i}\n{r:.2f} mm RMS" for i, r in zip(ids[part], per_scan[part])]
+        section.figures.append(Figure(render.heat_map_row(meshes[part], np.asarray(body_model.faces), errors[part],
+                                                          titles, vmax, "|model - e| (mm)"),
+                                      f"Scans {', '.join(ids[part])}: blue-grey where the scan has no data."))
+    section.text = (f"Each training subject's identity x in the {body_model.n_latent}-dimensional model, posed "
+                    "to each of its matched scans (poses solved, everything else from the model) and "
+                    "coloured by its distance to the matched scan.")
+    return section
+
+
+def weight_series_section(body_model, changes_kg: tuple[float, ...] = (-20.0, -10.0, 0.0, 10.0, 20.0)) -> Section:
+    """The weight-editing series of Fig. 6: one training subject's identity moved along the
+    population's height/weight trend (x regressed on the metadata, :mod:`scanfit.trends`) by
+    ``changes_kg``, in the dress pose, coloured by the displacement from the original (mm)."""
+    from .errors import ScanfitError
+    from . import trends
+
+    section = Section("Weight editing at constant height (Fig. 6)")
+    try:
+        trend = trends.fit_trend(body_model)
+    except ScanfitError as exc:
+        section.missing = str(exc)
+        return section
+    weights = dict(zip(body_model.subject_ids, body_model.subject_weight))
+    subject = sorted(trend.subjects, key=lambda s: weights[s])[len(trend.subjects) // 2]  # the median weight
+    x = body_model.subject(subject)
+    original = body_model.character(x)[0]
+    meshes, values, titles = [], [], []
+    for change in changes_kg:
+        edited = trends.edit_weight(body_model, trend, x, change)
+        dress = body_model.character(edited)[0]
+        height, weight = trends.measure(body_model, edited)
+        meshes.append(dress)
+        values.append(1e3 * np.linalg.norm(dress - original, axis=1))
+        titles.append(f"{change:+.0f} kg\n{height:.3f} m, {weight:.1f} kg")
+    top = max(float(np.max(values)), 1e-3)
+    section.figures.append(Figure(render.heat_map_row(meshes, np.asarray(body_model.faces), values, titles, top,
+                                                      "displacement from the subject (mm)"),
+                                  f"Subject {subject} edited by {', '.join(f'{c:+.0f}' for c in changes_kg)} kg "
+                                  "along the weight trend at constant height (measured height and weight of "
+                                  "each dress mesh above it)."))
+    h0, w0 = trends.measure(body_model, x)
+    hi, wi = trends.measure(body_model, trends.edit_weight(body_model, trend, x, changes_kg[-1]))
+    section.headline = {f"measured weight change for {changes_kg[-1]:+.0f} kg, kg": wi - w0,
+                        f"height change for {changes_kg[-1]:+.0f} kg, mm": 1e3 * (hi - h0)}
+    section.text = (f"The trend is fitted on {len(trend.subjects)} subjects' height and weight metadata "
+                    "(paper §5, Fig. 6).")
+    return section
 
 
 def flatten(figures: dict, prefix: str = "") -> list[tuple[str, str]]:

@@ -64,6 +64,36 @@ def _characters(bundle, paths: list[Path], matched: dict, skeletons: Path) -> li
     return sections
 
 
+def _model(bundle, path: Path, project, matched: dict, skeletons: Path) -> list[report.Section]:
+    """The model's reconstruction of its subjects' matched scans and the weight series (Fig. 6)."""
+    import h5py
+
+    from scanfit.artifacts import load_model
+    from stages.match import read_poses
+
+    titles = ("Correlated model (PPCA): reconstruction of the matched scans",
+              "Weight editing at constant height (Fig. 6)")
+    if not path.is_file():
+        return [report.Section(t, missing=f"{path} is missing (scanfit ppca)") for t in titles]
+    body_model = load_model(path, bundle.hash)
+    with h5py.File(path, "r") as h5:
+        status = str(h5.attrs.get("status", "complete"))
+    if status != "complete":
+        return [report.Section(t, missing=f"{path} is a checkpoint, not a complete model") for t in titles]
+    poses = read_poses(skeletons, bundle) if skeletons.is_file() else {}
+    subjects = []
+    for subject in project.subjects:
+        if subject.id not in body_model.subject_ids:
+            continue
+        ids = [e.id for e in subject.scans if e.id in matched and e.id in poses]
+        if ids:
+            subjects.append((subject.id, ids, np.stack([matched[i][0] for i in ids]),
+                             np.stack([matched[i][1] for i in ids]), np.stack([poses[i].q for i in ids])))
+    fit_model = report.character_model(bundle, body_model.correctives, body_model.skeleton)
+    return [report.model_section(fit_model, body_model, subjects, bundle.template.vertices),
+            report.weight_series_section(body_model)]
+
+
 def run(project_path: str | Path, work: str | Path, out: str | Path, bench: str | Path | None = None,
         characters: tuple[str, ...] = (), summary: str | Path | None = None) -> list[report.Section]:
     """Build the report of ``work`` (a workflow output folder) into ``out`` (atomically), and
@@ -91,11 +121,11 @@ def run(project_path: str | Path, work: str | Path, out: str | Path, bench: str 
         else:
             sections.append(report.Section("Fitted characters", missing=f"no character in {work / 'characters'} "
                                                                         "(scanfit fit)"))
+        sections += _model(bundle, work / "model.h5", project, matched, work / "skeletons.h5")
     else:
         sections += [report.Section(title, missing=f"{template_path} is missing (scanfit template build)")
-                     for title in ("Matched scans: distance to the scan surface", "Fitted characters")]
-    sections.append(report.Section("Weight editing at constant height (Fig. 6)",
-                                   missing="no attribute-trend model (scanfit trend has not been built or run)"))
+                     for title in ("Matched scans: distance to the scan surface", "Fitted characters",
+                                   "Correlated model (PPCA)", "Weight editing at constant height (Fig. 6)")]
     sections.append(report.bench_section(bench_figures, str(bench)))
     notes = [f"Project {project.name}: {len(project.subjects)} subjects, {len(project.scans)} scans; "
              f"outputs in {work}."]

@@ -4,6 +4,7 @@ from __future__ import annotations
 import base64
 import io
 import re
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -12,9 +13,11 @@ import trimesh
 from click.testing import CliRunner
 
 from scanfit import fit, render, report
+from scanfit.body_model import BodyModel
 from stages.cli import main
 
 import fit_synthetic as fs
+from test_trends import model as trend_model  # noqa: F401 (a fixture: the stretch/widen K = 3 model)
 
 
 def png_pixels(png: bytes) -> np.ndarray:
@@ -100,6 +103,30 @@ def test_character_sections_embed_pictures(synthetic):
     images = re.findall(r"src='data:image/png;base64,([A-Za-z0-9+/=]+)'", page)
     assert len(images) == 3 and png_pixels(base64.b64decode(images[0])).shape[0] > 50
     assert "http" not in page
+
+
+def test_model_section_reconstructs_the_scans_of_its_subjects(synthetic):
+    s = synthetic
+    t = s.bundle.template
+    body = BodyModel.from_character(s.model, s.truth, t.faces, s.bundle.influence_names, t.hash, subject_id="syn")
+    fit_model = report.character_model(s.bundle, body.correctives, body.skeleton)
+    start = s.truth.poses + 0.01  # the model's own poses are solved again, from IK-like starts
+    section = report.model_section(fit_model, body, [("syn", ["a", "b", "c"], s.data.targets, s.data.confidence,
+                                                      start)], t.vertices)
+    assert not section.missing and len(section.figures) == 1
+    # The model is the truth: what is left is the 0.5 mm noise (about 0.87 mm RMS).
+    assert 0.6 < section.headline["model reconstruction RMS, mm (observed vertices, all scans)"] < 1.2
+    assert report.model_section(fit_model, body, [], t.vertices).missing
+
+
+def test_weight_series_edits_along_the_trend(trend_model):
+    section = report.weight_series_section(trend_model, changes_kg=(-10.0, 0.0, 10.0))
+    assert not section.missing and len(section.figures) == 1
+    assert abs(section.headline["measured weight change for +10 kg, kg"] - 10.0) < 2.0
+    assert abs(section.headline["height change for +10 kg, mm"]) < 5.0
+    k0 = replace(trend_model, components=np.zeros((len(trend_model.mean), 0)), offset_components=0,
+                 subject_latents=np.zeros((len(trend_model.subject_ids), 0)))
+    assert "no latent dimensions" in report.weight_series_section(k0).missing
 
 
 def test_report_without_outputs_lists_every_section_as_not_available(tiny_project: Path, tmp_path: Path):
