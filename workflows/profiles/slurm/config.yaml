@@ -11,7 +11,11 @@ default-resources:
   mem_mb: 2000
   runtime: 30
   cpus_per_task: 1
-# Long stages checkpoint; a job killed by its time limit is resubmitted and resumes.
+# A failed job is resubmitted twice. fit and ppca checkpoint and exit 75 on the SIGTERM that
+# Slurm sends at the time limit: they are resubmitted up to five times, each attempt continuing
+# from the checkpoint with a longer time limit (runtime scales with the attempt in the Snakefile).
 retries: 2
+preemptible-rules: [fit, ppca]
+preemptible-retries: 5
 slurm-no-account: true
 slurm-init-seconds-before-status-checks: 5
