@@ -6,8 +6,9 @@ difference from the float64 path is ``float32_max_error_um``. Times are CPU seco
 single-threaded process (``time.process_time``), so that other jobs on a shared machine do not
 count; the ``*_wall`` figures are wall-clock, and ``load_average`` says how busy the machine was.
 
-- ``ms_per_mesh``: one pose per call (median over the world's IK poses, repeated);
-  ``ms_per_mesh_float64`` the same in float64;
+- ``ms_per_mesh``: one pose per call (median over the world's IK poses, repeated; ``_least``
+  the fastest call, nearer what an idle machine gives); ``ms_per_mesh_float64`` the same in
+  float64;
 - ``meshes_per_s_batch``: :data:`BATCH` poses in one call; ``meshes_per_s_batch_float64``;
 - ``identity_ms``: precomputing one identity (character(x) and its posing structure);
 - ``peak_rss_mb``: the process's peak resident memory after the batches (with ``--only pose``
@@ -78,8 +79,8 @@ def blended_poses(poses: np.ndarray, n: int, seed: int = 0) -> np.ndarray:
     return (1 - t) * poses[a] + t * poses[b]
 
 
-def _per_mesh_ms(ident, poses: np.ndarray) -> tuple[float, float]:
-    """Median (CPU ms, wall ms) of posing one pose per call."""
+def _per_mesh_ms(ident, poses: np.ndarray) -> tuple[float, float, float]:
+    """Median CPU ms, median wall ms and least CPU ms of posing one pose per call."""
     cpu, wall = [], []
     for _ in range(SINGLE_REPEATS):
         for q in poses:
@@ -87,7 +88,7 @@ def _per_mesh_ms(ident, poses: np.ndarray) -> tuple[float, float]:
             ident.pose(q)
             cpu.append(time.process_time() - c)
             wall.append(time.perf_counter() - w)
-    return 1e3 * float(np.median(cpu)), 1e3 * float(np.median(wall))
+    return 1e3 * float(np.median(cpu)), 1e3 * float(np.median(wall)), 1e3 * float(np.min(cpu))
 
 
 def _batch_rate(ident, poses: np.ndarray) -> tuple[float, float, np.ndarray]:
@@ -115,7 +116,8 @@ def pose_section(world) -> dict:
     batch = blended_poses(poses, BATCH)
     figures = {}
     for suffix, ident in (("", fast), ("_float64", exact)):
-        figures[f"ms_per_mesh{suffix}"], figures[f"ms_per_mesh{suffix}_wall"] = _per_mesh_ms(ident, poses)
+        (figures[f"ms_per_mesh{suffix}"], figures[f"ms_per_mesh{suffix}_wall"],
+         figures[f"ms_per_mesh{suffix}_least"]) = _per_mesh_ms(ident, poses)
         cpu, wall, out = _batch_rate(ident, batch)
         figures[f"meshes_per_s_batch{suffix}"], figures[f"meshes_per_s_batch{suffix}_wall"] = cpu, wall
         if not suffix:
