@@ -20,8 +20,8 @@ The EM alternates blocks (§4.2.1), each kept only if it lowers E:
   subjects (A^T A taken as a multiple of I as in :func:`scanfit.fit.solve_offsets`, eq. 11
   linearised around the neighbours), then mirror-averaged;
 - ``bones``: the bone rows of [c̄ W] by Levenberg-Marquardt (data and eq. 9, exact Jacobians);
-- ``latents``: each subject's x by Levenberg-Marquardt (:func:`fit_latent`);
-- ``poses``: each scan's q by :func:`scanfit.fit.solve_poses`.
+- ``latents``: each subject's x and its scans' poses q together by Levenberg-Marquardt
+  (:func:`fit_latent`).
 
 x is initialised by PCA of the subjects' (IK) bone DOFs, each DOF standardised (§4.2.2); only
 the first ``offset_components`` columns of W carry offsets k (§4.2.3: 3 of 9). The variances
@@ -43,7 +43,7 @@ from . import fit
 from .body_model import BodyModel, Identity
 from .skinning import kinematics
 
-STEPS = ("basis", "bones", "latents", "poses")
+STEPS = ("basis", "bones", "latents")
 # Prior standard deviations tau of the components' entries, by part (metres, metres / radians,
 # metres): weak beside the data (a 1 mm noise weighs 1e6 per observation against 1e2 here).
 TAU = {"dress": 0.1, "bones": 0.1, "offsets": 0.01}
@@ -222,9 +222,11 @@ def _prior_system(model: fit.Model, subject: Subject, bones: np.ndarray, poses: 
 
 
 def _subject_system(model: fit.Model, basis: Basis, subject: Subject, x: np.ndarray, poses: np.ndarray,
-                    weights: np.ndarray, var: fit.Variances, wrt: str) -> tuple[np.ndarray, np.ndarray]:
-    """Scaled residual r and Jacobian of the subject's data and eq. 9 terms (|r|^2 / 2 is their
-    share of E) wrt x (``wrt='latents'``: (R, K)) or wrt the bone DOFs b (``'bones'``: (R, B))."""
+                    weights: np.ndarray, var: fit.Variances, wrt: str) -> tuple[list, list]:
+    """Per scan, the scaled residual r_p and Jacobian of the subject's data term (and of eq. 9
+    on the standard scan, its rows last, as :func:`scanfit.fit.solve_poses` lays them out):
+    |r|^2 / 2 is their share of E. Jacobians wrt x (``wrt='latents'``: (R_p, K)) or wrt the
+    bone DOFs b (``'bones'``: (R_p, B)). Returns the lists (r_p), (J_p)."""
     corr = model.correctives
     char = subject_character(basis, x, poses, weights)
     w = fit.weight_matrix(model, weights)
@@ -248,50 +250,67 @@ def _subject_system(model: fit.Model, basis: Basis, subject: Subject, x: np.ndar
         j = np.einsum("vab,mvb->vam", blend[:, :, :3], comps) + d_b @ basis.bones[1:].T
         jacs.append((scale[..., None] * j).reshape(-1, basis.n_latent))
     r_prior, j_prior = _prior_system(model, subject, char.bones, poses)
-    rs.append(r_prior / np.sqrt(var.b))
-    jacs.append((j_prior if wrt == "bones" else j_prior @ basis.bones[1:].T) / np.sqrt(var.b))
-    return np.concatenate(rs), np.concatenate(jacs)
+    if len(r_prior):
+        std = subject.data.standard
+        rs[std] = np.concatenate([rs[std], r_prior / np.sqrt(var.b)])
+        jacs[std] = np.concatenate([jacs[std], (j_prior if wrt == "bones" else j_prior @ basis.bones[1:].T)
+                                    / np.sqrt(var.b)])
+    return rs, jacs
 
 
 # --- the blocks -----------------------------------------------------------------------------
 
 def fit_latent(model: fit.Model, basis: Basis, subject: Subject, x: np.ndarray, poses: np.ndarray,
-               weights: np.ndarray, var: fit.Variances, iterations: int = 3) -> np.ndarray:
-    """Levenberg-Marquardt on one subject's latent x (K,) with everything else fixed: data,
-    eq. 9 and eq. 11 through c = W x + c̄, and the prior |x|^2 / 2. Exact Jacobians of the data
-    and eq. 9 terms (eq. 11 is quadratic in x and enters through its exact Gauss-Newton block);
-    a step is kept only if it lowers the subject's energy."""
+               weights: np.ndarray, var: fit.Variances, iterations: int = 3) -> tuple[np.ndarray, np.ndarray]:
+    """Levenberg-Marquardt on one subject's latent x (K,) and its poses (T_beta, Q) together,
+    W, c̄ and s fixed: data, eq. 9 and eq. 11 through c = W x + c̄, and the prior |x|^2 / 2.
+    x and q are strongly coupled (a shape change is partly a pose change), so they are solved
+    jointly rather than in turn. Exact Jacobians (q's from :func:`scanfit.fit.solve_poses`'s
+    system; eq. 11 is quadratic in x and enters exactly); a step is kept only if it lowers the
+    subject's energy. Returns x and the poses."""
     x = np.asarray(x, dtype=np.float64).copy()
-    if basis.n_latent == 0:
-        return x
-    n_o = basis.offset_components
+    poses = np.asarray(poses, dtype=np.float64).copy()
+    n_k, n_o, n_q = basis.n_latent, basis.offset_components, poses.shape[1]
     # Eq. 11 of k(x) = k̄ + sum_m x_m k_m: residual D k̄ + sum_m x_m D k_m.
     d_k = np.stack([model.smoothness @ basis.offsets[m] for m in range(n_o + 1)])   # (Ko+1, E', 3)
-    k_jac = np.zeros((d_k[0].size, basis.n_latent))
+    k_jac = np.zeros((d_k[0].size, n_k))
     k_jac[:, :n_o] = d_k[1:].reshape(n_o, -1).T
-
     shell = poser(model, weights)
+    conf = subject.data.data_weights(True)
 
-    def energy(x_):
-        return subject_energy(model, shell, subject, subject_character(basis, x_, poses, weights), var, x_)[0]
+    def energy(x_, q_):
+        return subject_energy(model, shell, subject, subject_character(basis, x_, q_, weights), var, x_)[0]
 
-    current = energy(x)
-    lam = 1e-3
+    current, lam = energy(x, poses), 1e-3
+    n = n_k + len(poses) * n_q
     for _ in range(iterations):
-        r, jac = _subject_system(model, basis, subject, x, poses, weights, var, "latents")
+        rs, jxs = _subject_system(model, basis, subject, x, poses, weights, var, "latents")
+        char = subject_character(basis, x, poses, weights)
+        h, g = np.zeros((n, n)), np.zeros(n)
         r_k = np.tensordot(_z(x)[:n_o + 1], d_k, 1).ravel() / np.sqrt(var.k)
-        h = jac.T @ jac + k_jac.T @ k_jac / var.k + np.eye(len(x))
-        g = jac.T @ r + k_jac.T @ r_k / np.sqrt(var.k) + x
+        h[:n_k, :n_k] = k_jac.T @ k_jac / var.k + np.eye(n_k)
+        g[:n_k] = k_jac.T @ r_k / np.sqrt(var.k) + x
+        for p, (r, jx) in enumerate(zip(rs, jxs)):
+            jq = fit._scan_system(model, subject.data, char, var, p, conf)[1]
+            qs = slice(n_k + p * n_q, n_k + (p + 1) * n_q)
+            h[:n_k, :n_k] += jx.T @ jx
+            h[:n_k, qs] = jx.T @ jq
+            h[qs, :n_k] = h[:n_k, qs].T
+            h[qs, qs] = jq.T @ jq
+            g[:n_k] += jx.T @ r
+            g[qs] = jq.T @ r
         while lam < 1e8:
-            trial = x - np.linalg.solve(h + lam * np.diag(np.diag(h)), g)
-            e = energy(trial)
+            step = np.linalg.solve(h + lam * np.diag(np.diag(h)) + 1e-9 * np.eye(n), g)
+            trial_x = x - step[:n_k]
+            trial_q = fit.normalised_quaternions(model.skeleton, poses - step[n_k:].reshape(poses.shape))
+            e = energy(trial_x, trial_q)
             if e < current:
-                x, current, lam = trial, e, lam * 0.3
+                x, poses, current, lam = trial_x, trial_q, e, lam * 0.3
                 break
             lam *= 10.0
         else:
             break
-    return x
+    return x, poses
 
 
 def solve_bones(model: fit.Model, subjects: list[Subject], state: PpcaState, iterations: int = 3) -> Basis:
@@ -311,7 +330,8 @@ def solve_bones(model: fit.Model, subjects: list[Subject], state: PpcaState, ite
         theta = basis.bones.ravel()
         g = ridge @ theta
         for s, seg, x in zip(subjects, _segments(subjects), state.latents):
-            r, jac = _subject_system(model, basis, s, x, state.poses[seg], state.weights, state.var, "bones")
+            rs, jacs = _subject_system(model, basis, s, x, state.poses[seg], state.weights, state.var, "bones")
+            r, jac = np.concatenate(rs), np.concatenate(jacs)
             z = _z(x)
             h += np.kron(np.outer(z, z), jac.T @ jac)
             g += np.kron(z, jac.T @ r)
@@ -328,87 +348,121 @@ def solve_bones(model: fit.Model, subjects: list[Subject], state: PpcaState, ite
     return basis
 
 
-def solve_basis(model: fit.Model, subjects: list[Subject], state: PpcaState, chunk: int = 128,
+def solve_basis(model: fit.Model, subjects: list[Subject], state: PpcaState, chunk: int = 512,
                 only_if_lower: bool = True) -> Basis:
-    """The dress and offset rows of [c̄ W] minimising E given x, q, b and s (one block-Jacobi
-    sweep: each vertex's dress mean and components and all its key offsets together, eq. 11
-    linearised around the neighbours' current offsets), mirror-averaged; kept only if E drops.
+    """The dress and offset rows of [c̄ W] lowering E given x, q, b and s, mirror-averaged and
+    kept only if E drops (``only_if_lower``).
+
+    The dress rows first, exactly: each vertex's mean and components (3 (K+1) unknowns) from
+    every scan of every subject. Then the offsets one corrective joint at a time (Gauss-Seidel
+    over joints): each vertex of the joint's region solves all its keys' mean and offset
+    components together, A^T A taken as a multiple of I and eq. 11 summed over subjects and
+    linearised around the neighbours (as :func:`scanfit.fit.solve_offsets` does for one
+    character).
     """
     corr, basis = model.correctives, state.basis
-    n_v, n_k, n_o = len(basis.dress[0]), basis.n_latent, basis.offset_components
-    segments = _segments(subjects)
-    blends, rhs, conf, omega, zs = [], [], [], [], []
+    n_v, n_d, n_e = len(basis.dress[0]), basis.n_latent + 1, basis.offset_components + 1
     shell = poser(model, state.weights)
-    for s, seg, x in zip(subjects, segments, state.latents):
+    a_all, rhs, conf, omega, zs, offs = [], [], [], [], [], []
+    for s, seg, x in zip(subjects, _segments(subjects), state.latents):
         char = subject_character(basis, x, state.poses[seg], state.weights)
         ident = Identity.build(shell, char.dress, char.bones, char.offsets)
         frames, rbf_rot = ident.frames(char.poses)
         transforms = (frames @ ident.inverse_dress)[:, :, :3, :]                   # (T_beta, J, 3, 4)
+        om = ident.rbf_weights(rbf_rot)
         c = s.data.data_weights(True) / state.var.v
+        moved = cv.corrected_dress(corr, np.zeros((n_v, 3)), char.offsets, om)   # (T_beta, V, 3)
         for p in range(len(char.poses)):
             blend = np.asarray(shell.weights @ transforms[p].reshape(len(transforms[p]), 12)).reshape(-1, 3, 4)
-            a = blend[..., :3]
-            blends.append((a ** 2).sum(axis=(1, 2)) / 3.0)
-            rhs.append(np.einsum("vba,vb->va", a, np.nan_to_num(s.data.targets[p]) - blend[..., 3]))
+            a_all.append(blend[..., :3])
+            rhs.append(np.nan_to_num(s.data.targets[p]) - blend[..., 3])           # e - t
             conf.append(c[p])
             zs.append(_z(x))
-        omega.append(ident.rbf_weights(rbf_rot))
-    ata, rhs, conf = np.stack(blends), np.stack(rhs), np.stack(conf)             # (T, V), (T, V, 3), (T, V)
+            offs.append(moved[p])
+        omega.append(om)
+    a_all, rhs, conf, offs = np.stack(a_all), np.stack(rhs), np.stack(conf), np.stack(offs)
     omega, zs = np.concatenate(omega), np.stack(zs)                               # (T, C), (T, K+1)
-    zo = zs[:, :n_o + 1]
-    z_subjects = np.stack([_z(x)[:n_o + 1] for x in state.latents])
+
+    # Dress rows, exact: sum_a c (z z^T kron A^T A) theta = sum_a c z kron A^T (e - t - A o).
+    ata = np.einsum("tvba,tvbc->tvac", a_all, a_all)                             # (T, V, 3, 3)
+    resid = np.einsum("tvba,tvb->tva", a_all, rhs - np.einsum("tvab,tvb->tva", a_all, offs))
+    prior = np.repeat(np.r_[0.0, np.full(n_d - 1, 1.0 / TAU["dress"] ** 2)], 3)
+    zz = zs[:, :, None] * zs[:, None, :]                                          # (T, K+1, K+1)
+    new_dress = np.zeros_like(basis.dress)
+    for start in range(0, n_v, chunk):
+        vs = slice(start, min(start + chunk, n_v))
+        h = np.einsum("tv,tmn,tvab->vmanb", conf[:, vs], zz, ata[:, vs]).reshape(-1, 3 * n_d, 3 * n_d)
+        g = np.einsum("tv,tm,tva->vma", conf[:, vs], zs, resid[:, vs]).reshape(-1, 3 * n_d)
+        h[:, np.arange(3 * n_d), np.arange(3 * n_d)] += prior + 1e-12
+        new_dress[:, vs] = np.linalg.solve(h, g[..., None])[..., 0].reshape(-1, n_d, 3).transpose(1, 0, 2)
+    md = model.mirrors["dress"]
+    new_dress = np.stack([md.expand(md.project(d.ravel())).reshape(d.shape) for d in new_dress])
+
+    # Offsets, joint by joint, against the data left by the new dress and the other joints' offsets.
+    alpha = np.trace(ata, axis1=2, axis2=3) / 3.0                                 # (T, V)
+    dress_t = np.einsum("tm,mva->tva", zs, new_dress)
+    target = np.einsum("tvba,tvb->tva", a_all, rhs) / np.where(alpha > 0, alpha, 1.0)[..., None] - dress_t
+    zo = zs[:, :n_e]
+    z_subjects = np.stack([_z(x)[:n_e] for x in state.latents])
     gram_z = z_subjects.T @ z_subjects                                            # eq. 11 summed over subjects
-    # Each vertex's offset rows, padded to the largest count (as in fit.solve_offsets).
-    order = np.argsort(corr.offset_vertex, kind="stable")
-    counts = np.bincount(corr.offset_vertex, minlength=n_v)
-    n_max = int(counts.max()) if len(counts) else 0
-    rank = np.arange(len(order)) - np.repeat(np.cumsum(counts) - counts, counts)
-    slots = np.full((n_v, n_max), -1)
-    slots[corr.offset_vertex[order], rank] = order
     gram = model.smoothness.T @ model.smoothness
     diag = gram.diagonal()
-    neighbours = np.stack([gram @ o - diag[:, None] * o for o in basis.offsets])    # (Ko+1, N, 3)
-    n_d, n_e = n_k + 1, n_o + 1
-    size = n_d + n_max * n_e
-    prior = np.zeros(size)
-    prior[1:n_d] = 1.0 / TAU["dress"] ** 2
-    prior[n_d:] = np.tile(np.r_[0.0, np.full(n_o, 1.0 / TAU["offsets"] ** 2)], n_max)
-    new_dress, new_offsets = np.zeros_like(basis.dress), basis.offsets.copy()
-    for start in range(0, n_v, chunk):
-        vs = np.arange(start, min(start + chunk, n_v))
-        rows = slots[vs]
-        present = rows >= 0
-        safe = np.where(present, rows, 0)
-        om = np.where(present[None], omega[:, corr.offset_key[safe]], 0.0)         # (T, v, n)
-        phi = np.concatenate([np.broadcast_to(zs[:, None, :], (len(zs), len(vs), n_d)),
-                              (om[..., None] * zo[:, None, None, :]).reshape(len(zs), len(vs), -1)], axis=2)
-        cw = (conf[:, vs] * ata[:, vs])                                             # (T, v)
-        pt = phi.transpose(1, 2, 0)                                                 # (v, P, T)
-        h = (pt * cw.T[:, None, :]) @ phi.transpose(1, 0, 2)                        # (v, P, P)
-        g = (pt * conf[:, vs].T[:, None, :]) @ rhs[:, vs].transpose(1, 0, 2)        # (v, P, 3)
-        h[:, np.arange(size), np.arange(size)] += prior
-        # Eq. 11 per subject, linearised: d_r k_r - (neighbours' sum), summed with z z^T.
-        d_r = np.where(present, diag[safe], 0.0) / state.var.k                      # (v, n)
-        block = d_r[:, :, None, None] * gram_z                                      # (v, n, e, e)
-        nb = np.where(present[None, ..., None], neighbours[:, safe], 0.0)           # (e, v, n, 3)
-        g_nb = -np.einsum("ef,fvna->vnea", gram_z, nb) / state.var.k
-        for i in range(n_max):
-            sl = slice(n_d + i * n_e, n_d + (i + 1) * n_e)
-            h[:, sl, sl] += block[:, i]
-            g[:, sl] += g_nb[:, i]
-        # Absent slots: unit diagonal (their rows are otherwise empty; the solution there is 0).
-        h[:, np.arange(n_d, size), np.arange(n_d, size)] += np.repeat(~present, n_e, axis=1)
-        sol = np.linalg.solve(h, g)                                                 # (v, P, 3)
-        new_dress[:, vs] = sol[:, :n_d].transpose(1, 0, 2)
-        off = sol[:, n_d:].reshape(len(vs), n_max, n_e, 3)
-        new_offsets[:, rows[present]] = off[present].transpose(1, 0, 2)
-    md, mo = model.mirrors["dress"], model.mirrors["offsets"]
-    trial = Basis(np.stack([md.expand(md.project(d.ravel())).reshape(d.shape) for d in new_dress]), basis.bones,
+    new_offsets = basis.offsets.copy()
+    cw = conf * alpha                                                             # (T, V)
+    key_first = np.concatenate([[0], np.cumsum(corr.keys_per_joint())])
+    for d in range(len(corr.joints)):
+        keys = np.arange(key_first[d] + 1, key_first[d + 1])
+        rows = np.flatnonzero(np.isin(corr.offset_key, keys))
+        if not len(rows):
+            continue
+        region = np.unique(corr.offset_vertex[rows])
+        table = np.full((n_v, len(keys)), -1)
+        table[corr.offset_vertex[rows], corr.offset_key[rows] - keys[0]] = rows
+        table = table[region]                                                     # (R, n) rows of each key
+        # Data left for this joint: the target minus every other joint's current offsets.
+        others = offs - _joint_moves(corr, new_offsets, zo, omega, rows, n_v)
+        left = target[:, region] - others[:, region]                              # (T, R, 3)
+        om = omega[:, keys]                                                       # (T, n)
+        phi = (om[:, :, None] * zo[:, None, :]).reshape(len(zo), -1)              # (T, n e)
+        size = phi.shape[1]
+        neighbours = np.stack([gram @ o - diag[:, None] * o for o in new_offsets])  # (e, N, 3)
+        ridge = np.tile(np.r_[0.0, np.full(n_e - 1, 1.0 / TAU["offsets"] ** 2)], len(keys))
+        for start in range(0, len(region), chunk):
+            sl = slice(start, min(start + chunk, len(region)))
+            vs, tb = region[sl], table[sl]
+            h = np.einsum("tv,tp,tq->vpq", cw[:, vs], phi, phi)
+            g = np.einsum("tv,tp,tva->vpa", conf[:, vs] * alpha[:, vs], phi, left[:, sl])
+            d_r = diag[tb] / state.var.k                                          # (v, n)
+            h = h.reshape(len(vs), len(keys), n_e, len(keys), n_e)
+            idx = np.arange(len(keys))
+            h[:, idx, :, idx, :] += d_r.T[:, :, None, None] * gram_z
+            g = g.reshape(len(vs), len(keys), n_e, 3)
+            g -= np.einsum("ef,fvna->vnea", gram_z, neighbours[:, tb]) / state.var.k
+            h = h.reshape(len(vs), size, size)
+            h[:, np.arange(size), np.arange(size)] += ridge + 1e-12
+            sol = np.linalg.solve(h, g.reshape(len(vs), size, 3)).reshape(len(vs), len(keys), n_e, 3)
+            new_offsets[:, tb.ravel()] = sol.reshape(-1, n_e, 3).transpose(1, 0, 2)
+        offs = others + _joint_moves(corr, new_offsets, zo, omega, rows, n_v)
+    mo = model.mirrors["offsets"]
+    trial = Basis(new_dress, basis.bones,
                   np.stack([mo.expand(mo.project(o.ravel())).reshape(o.shape) for o in new_offsets]))
     if not only_if_lower:
         return trial
     before = total_energy(model, subjects, state)[0]
     return trial if total_energy(model, subjects, replace(state, basis=trial))[0] < before else basis
+
+
+def _joint_moves(corr: cv.Correctives, offsets: np.ndarray, zo: np.ndarray, omega: np.ndarray,
+                 rows: np.ndarray, n_v: int) -> np.ndarray:
+    """(T, V, 3) dress displacement sum_c omega_ac k_c(x_a) of the offset ``rows`` alone in each
+    scan a (zo (T, Ko+1) the scan's subject's [1, x_1..x_Ko])."""
+    out = np.zeros((len(zo), n_v, 3))
+    vert, key = corr.offset_vertex[rows], corr.offset_key[rows]
+    for t in range(len(zo)):
+        k = np.tensordot(zo[t], offsets[:, rows], 1) * omega[t, key][:, None]     # (n_rows, 3)
+        for a in range(3):
+            out[t, :, a] = np.bincount(vert, k[:, a], minlength=n_v)
+    return out
 
 
 # --- initialisation and the estimator ----------------------------------------------------------
@@ -435,20 +489,19 @@ class PPCA:
     n_components: K (the paper's 9); offset_components: leading components carrying k (3);
     iterations: EM sweeps over :data:`STEPS`; variance_iteration: the sweep at whose start
     eq. 12 re-estimates the variances (None: never); latent_iterations, bone_iterations,
-    pose_iterations: Levenberg-Marquardt steps per subject / bone block / scan and sweep;
+    latent_iterations, bone_iterations: Levenberg-Marquardt steps per subject / bone block and sweep;
     seed: for the components beyond the bones' rank.
     Fitted attributes: ``basis_``, ``latents_`` (S, K), ``poses_`` (T, Q), ``variances_``, ``log_``.
     """
 
     def __init__(self, n_components: int = 9, offset_components: int = 3, iterations: int = 3,
-                 variance_iteration: int | None = 1, latent_iterations: int = 3, bone_iterations: int = 2,
-                 pose_iterations: int = 2, seed: int = 0):
+                 variance_iteration: int | None = 1, latent_iterations: int = 4, bone_iterations: int = 2,
+                 seed: int = 0):
         if not 0 <= offset_components <= n_components:
             raise ValueError("PPCA: offset_components must be within 0..n_components")
         self.n_components, self.offset_components = n_components, offset_components
         self.iterations, self.variance_iteration = iterations, variance_iteration
-        self.latent_iterations, self.bone_iterations, self.pose_iterations = (latent_iterations, bone_iterations,
-                                                                              pose_iterations)
+        self.latent_iterations, self.bone_iterations = latent_iterations, bone_iterations
         self.seed = seed
 
     def initial_state(self, model: fit.Model, subjects: list[Subject], weights: np.ndarray,
@@ -468,8 +521,10 @@ class PPCA:
         basis = Basis(np.zeros((self.n_components + 1, n_v, 3)), bone_rows, k0)
         poses = np.concatenate([s.poses for s in subjects])
         state = PpcaState(0, 0, basis, x, poses, np.asarray(weights, dtype=np.float64), var)
-        # The dress starts from nothing: the first solve is kept whatever the placeholder's energy.
+        # The dress starts from nothing: the first solve is kept whatever the placeholder's
+        # energy, and it is the first sweep's basis block.
         state.basis = solve_basis(model, subjects, state, only_if_lower=False)
+        state.step = 1
         return state
 
     def step(self, model: fit.Model, subjects: list[Subject], state: PpcaState) -> PpcaState:
@@ -486,16 +541,12 @@ class PPCA:
             state.basis = solve_basis(model, subjects, state)
         elif name == "bones":
             state.basis = solve_bones(model, subjects, state, self.bone_iterations)
-        elif name == "latents":
-            state.latents = np.stack([
-                fit_latent(model, state.basis, s, x, state.poses[seg], state.weights, var, self.latent_iterations)
-                for s, seg, x in zip(subjects, _segments(subjects), state.latents)])
         else:
-            poses = state.poses.copy()
-            for s, seg, x in zip(subjects, _segments(subjects), state.latents):
-                char = subject_character(state.basis, x, poses[seg], state.weights)
-                poses[seg] = fit.solve_poses(model, s.data, char, var, self.pose_iterations).poses
-            state.poses = poses
+            latents, poses = state.latents.copy(), state.poses.copy()
+            for k, (s, seg) in enumerate(zip(subjects, _segments(subjects))):
+                latents[k], poses[seg] = fit_latent(model, state.basis, s, latents[k], poses[seg], state.weights,
+                                                    var, self.latent_iterations)
+            state.latents, state.poses = latents, poses
         energy, rms = total_energy(model, subjects, state)
         state.log.append((state.iteration, state.step, energy, rms))
         state.step += 1
@@ -521,24 +572,20 @@ class PPCA:
         self.variances_, self.log_ = state.var, state.log
         return self
 
-    def transform(self, model: fit.Model, subjects: list[Subject], rounds: int = 3) -> tuple[np.ndarray, np.ndarray]:
-        """x (S', K) and poses (T', Q) of new subjects with the learned model fixed: x from 0,
-        alternating :func:`fit_latent` and :func:`scanfit.fit.solve_poses`."""
-        return fit_subjects(model, self.basis_, subjects, self.state_.weights, self.variances_, rounds,
-                            self.latent_iterations, self.pose_iterations)
+    def transform(self, model: fit.Model, subjects: list[Subject], iterations: int = 10
+                  ) -> tuple[np.ndarray, np.ndarray]:
+        """x (S', K) and poses (T', Q) of new subjects with the learned model fixed
+        (:func:`fit_subjects`)."""
+        return fit_subjects(model, self.basis_, subjects, self.state_.weights, self.variances_, iterations)
 
 
 def fit_subjects(model: fit.Model, basis: Basis, subjects: list[Subject], weights: np.ndarray,
-                 var: fit.Variances, rounds: int = 3, latent_iterations: int = 3, pose_iterations: int = 2
-                 ) -> tuple[np.ndarray, np.ndarray]:
-    """Latents (S, K) from 0 and poses (T, Q) from the subjects' own of subjects not in training,
-    the model fixed: ``rounds`` of poses then latent."""
+                 var: fit.Variances, iterations: int = 10) -> tuple[np.ndarray, np.ndarray]:
+    """Latents (S, K) and poses (T, Q) of subjects not in training, the model fixed: x from 0
+    (the mean person) and q from the subjects' own, by :func:`fit_latent`."""
     xs, poses = [], []
     for s in subjects:
-        x, q = np.zeros(basis.n_latent), np.asarray(s.poses, dtype=np.float64)
-        for _ in range(rounds):
-            q = fit.solve_poses(model, s.data, subject_character(basis, x, q, weights), var, pose_iterations).poses
-            x = fit_latent(model, basis, s, x, q, weights, var, latent_iterations)
+        x, q = fit_latent(model, basis, s, np.zeros(basis.n_latent), s.poses, weights, var, iterations)
         xs.append(x)
         poses.append(q)
     return np.stack(xs).reshape(len(subjects), basis.n_latent), np.concatenate(poses)

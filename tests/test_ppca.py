@@ -31,7 +31,7 @@ def population(bundle, n_scans=(3, 2, 2, 2, 2), k=2, ko=1, seed=0, noise=5e-4):
     weights = dense[rows, model.pattern.indices]
     v = t.vertices
     md, mo = model.mirrors["dress"], model.mirrors["offsets"]
-    dress = np.stack([v] + [0.02 * np.sin((m + 2) * v[:, [1, 2, 0]] + m) for m in range(k)])
+    dress = np.stack([v] + [0.02 * np.sin(4 * (m + 2) * v[:, [1, 2, 0]] + m) for m in range(k)])
     xo = v[corr.offset_vertex]
     phase = rng.uniform(0, 2 * np.pi, size=(ko + 1, corr.n_keys, 3))
     offsets = np.stack([3e-3 * np.sin(6 * xo[:, [1, 2, 0]] + phase[m][corr.offset_key]) for m in range(ko + 1)])
@@ -89,11 +89,14 @@ def test_latent_jacobian_matches_central_differences(pop):
     data = fit.FitData(s.data.targets, s.data.confidence, 0, np.array([3, 8]), s.data.targets[0, [10, 20]] + 0.01)
     s = ppca.Subject(s.id, data, s.poses, s.bones)
     var = fit.Variances()
-    r, jac = ppca._subject_system(model, basis, s, x[1], s.poses, weights, var, "latents")
+    def system(x_):
+        rs, jacs = ppca._subject_system(model, basis, s, x_, s.poses, weights, var, "latents")
+        return np.concatenate(rs), np.concatenate(jacs)
+
+    r, jac = system(x[1])
     d = np.array([0.3, -0.7])
     h = 1e-6
-    rp = ppca._subject_system(model, basis, s, x[1] + h * d, s.poses, weights, var, "latents")[0]
-    rm = ppca._subject_system(model, basis, s, x[1] - h * d, s.poses, weights, var, "latents")[0]
+    rp, rm = system(x[1] + h * d)[0], system(x[1] - h * d)[0]
     np.testing.assert_allclose((rp - rm) / (2 * h), jac @ d, atol=1e-6 * np.abs(jac @ d).max())
 
 

@@ -1,0 +1,87 @@
+"""``scanfit fit-subject MODEL SCAN...``: fit the learned model to a new subject's scans (paper §5).
+
+Marker IK gives the scans' poses and the subject's bones (the first scan, or ``--standard``, is
+the standing scan of eq. 9); each scan is matched by the skinned template with the model's
+weights; then the subject's latent x and every pose q are optimised against the matched scans
+(:mod:`scanfit.subject_fit`). Writes ``<out-dir>/<scan id>.ply`` (the fitted mesh per scan) and
+``<out-dir>/subject.json`` (x, q per scan, RMS per scan in mm), atomically.
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import click
+import numpy as np
+
+from scanfit import fit, ik
+from scanfit.artifacts import atomic_output, load_model, load_template
+from scanfit.errors import ScanfitError
+from scanfit.landmarks import CAESAR_LANDMARKS
+from scanfit.subject_fit import SubjectFit, fit_structure, fit_subject
+from stages.match import Pose, match_scan, scan_entries, scan_markers
+
+
+def run(model_path: str | Path, scans: tuple[str | Path, ...], template_path: str | Path,
+        standard: int = 0, iterations: int = 10, progress: bool = True) -> tuple[SubjectFit, list[str], dict]:
+    """IK, matching and the x, q fit of one new subject's scan files (markers beside each as
+    ``<stem>.markers.csv``). Returns the fit, the scan ids and the matched scans' confidence
+    and vertices (for the caller's reports)."""
+    from tqdm import tqdm
+
+    bundle = load_template(template_path)
+    body = load_model(model_path, bundle.hash)
+    entries = [scan_entries(s, None)[0][0] for s in scans]
+    if not 0 <= standard < len(entries):
+        raise ScanfitError(f"--standard {standard}: want a scan index in 0..{len(entries) - 1}")
+    names = bundle.template.markers.names
+    measured = np.stack([scan_markers(e, tuple(CAESAR_LANDMARKS), names) for e in entries])
+    settings = ik.IkSettings()
+    for e, m in zip(entries, measured):
+        reason = ik.check_scan(m, settings)
+        if reason:
+            raise ScanfitError(f"{e.markers}: {reason}")
+    rest = bundle.template.markers.positions(bundle.template.vertices)
+    skeleton_fit = ik.fit_subject(bundle.skeleton, bundle.markers, rest, measured, standard, settings)
+    targets, confidence = [], []
+    for e, q in tqdm(list(zip(entries, skeleton_fit.poses)), desc="fit-subject: match", unit="scan",
+                     disable=not progress):
+        result, _ = match_scan(e, tuple(CAESAR_LANDMARKS), bundle, "skinned", body.weights,
+                               Pose(q, skeleton_fit.bones))
+        targets.append(result.vertices)
+        confidence.append(result.confidence)
+    data = fit.FitData(np.stack(targets), np.stack(confidence), standard)
+    result = fit_subject(body, fit_structure(body, bundle), data, skeleton_fit.poses, iterations)
+    return result, [e.id for e in entries], {"targets": data.targets, "confidence": data.confidence}
+
+
+def write_outputs(out_dir: str | Path, result: SubjectFit, scan_ids: list[str], faces: np.ndarray) -> None:
+    """The fitted mesh per scan (PLY) and subject.json, each written atomically."""
+    import trimesh
+
+    out_dir = Path(out_dir)
+    for scan_id, vertices in zip(scan_ids, result.posed):
+        with atomic_output(out_dir / f"{scan_id}.ply") as tmp:
+            trimesh.Trimesh(vertices, faces, process=False).export(tmp, file_type="ply")
+    summary = {"x": result.x.tolist(), "scans": {i: {"q": q.tolist(), "rms_mm": float(r)}
+                                                 for i, q, r in zip(scan_ids, result.poses, result.rms_mm)}}
+    with atomic_output(out_dir / "subject.json") as tmp:
+        tmp.write_text(json.dumps(summary, indent=1))
+
+
+@click.command("fit-subject")
+@click.argument("model", type=click.Path(dir_okay=False, exists=True))
+@click.argument("scans", nargs=-1, required=True, type=click.Path(dir_okay=False, exists=True))
+@click.option("--template", "template_path", type=click.Path(dir_okay=False), required=True,
+              help="The template artifact the model was made for.")
+@click.option("--out-dir", type=click.Path(file_okay=False), required=True,
+              help="Folder for <scan>.ply and subject.json.")
+@click.option("--standard", type=int, default=0, show_default=True, help="Index of the standing scan among SCANS.")
+@click.option("--iterations", type=click.IntRange(1), default=10, show_default=True,
+              help="Levenberg-Marquardt steps on x and the poses together.")
+def command(model, scans, template_path, out_dir, standard, iterations) -> None:
+    """Fit the model's latent x and a pose per scan to a new subject's scans (paper §5)."""
+    result, ids, _ = run(model, scans, template_path, standard, iterations)
+    bundle_faces = load_template(template_path).template.faces
+    write_outputs(out_dir, result, ids, bundle_faces)
+    click.echo(f"fit-subject: {len(ids)} scans, RMS {', '.join(f'{r:.2f}' for r in result.rms_mm)} mm -> {out_dir}")

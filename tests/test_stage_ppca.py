@@ -1,0 +1,107 @@
+"""``scanfit ppca`` resumability: SIGTERM mid-way writes a checkpoint and exits 75, the rerun
+continues to the uninterrupted result; a complete model is readable by load_model and poses
+like the EM's own characters; --restart and changed settings. Runs the stage's run_job on a
+synthetic population (tests/test_ppca.py) in a subprocess."""
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from scanfit.artifacts import load_model, read_artifact, template_datasets, write_artifact
+from scanfit.errors import ScanfitError
+
+import fit_synthetic as fs
+
+SCRIPT = """
+import sys
+sys.path.insert(0, {tests!r})
+import numpy as np
+from scanfit import ppca
+from scanfit.artifacts import load_template
+from stages.ppca import PpcaJob, run_job
+from test_ppca import population
+
+bundle = load_template({template!r})
+model, basis, x, weights, subjects, _ = population(bundle, n_scans=(2, 2, 2))
+iterations = int(sys.argv[2]) if len(sys.argv) > 2 and sys.argv[2].isdigit() else 2
+est = ppca.PPCA(n_components=2, offset_components=1, iterations=iterations, variance_iteration=None,
+                latent_iterations=1, bone_iterations=1)
+job = PpcaJob(bundle, model, subjects, weights, None, np.array([1.7, 1.8, np.nan]), np.full(3, 70.0), est, {{}},
+              {{"estimator": vars(est)}})
+sys.exit(run_job(job, sys.argv[1], checkpoint_every=0.0, restart="--restart" in sys.argv))
+"""
+
+
+@pytest.fixture(scope="module")
+def script(tmp_path_factory) -> Path:
+    folder = tmp_path_factory.mktemp("ppca")
+    bundle = fs.template_bundle()
+    template = folder / "template.h5"
+    write_artifact(template, "template", template_datasets(bundle), template_hash=bundle.hash)
+    path = folder / "run_ppca.py"
+    path.write_text(SCRIPT.format(tests=str(Path(__file__).parent), template=str(template)))
+    return path
+
+
+def _run(script: Path, out: Path, *args: str) -> subprocess.Popen:
+    env = dict(os.environ, OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1", MKL_NUM_THREADS="1")
+    return subprocess.Popen([sys.executable, str(script), str(out), *args], env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def _arrays(path: Path) -> dict[str, np.ndarray]:
+    art = read_artifact(path, "model")
+    assert art.attributes["status"] == "complete"
+    return {k: art[k] for k in ("mean", "components", "subjects/latents", "ppca/poses", "variances")}
+
+
+def test_sigterm_checkpoints_and_the_rerun_gives_the_uninterrupted_result(script, tmp_path):
+    whole = tmp_path / "whole.h5"
+    ran = _run(script, whole)
+    assert ran.wait(timeout=900) == 0, ran.stderr.read()
+    cut = tmp_path / "cut.h5"
+    proc = _run(script, cut)
+    deadline = time.monotonic() + 900
+    while not cut.exists() and time.monotonic() < deadline:
+        time.sleep(0.2)
+    proc.send_signal(signal.SIGTERM)
+    assert proc.wait(timeout=900) == 75, proc.stderr.read()
+    art = read_artifact(cut, "model")
+    assert art.attributes["status"] == "checkpoint"
+    assert (int(art["ppca/iteration"]), int(art["ppca/step"])) < (2, 0)
+    again = _run(script, cut)
+    out = again.communicate(timeout=900)[0]
+    assert again.returncode == 0 and "resuming" in out
+    a, b = _arrays(whole), _arrays(cut)
+    for key in a:
+        np.testing.assert_allclose(b[key], a[key], rtol=1e-10, atol=1e-12, err_msg=key)
+
+    # The model file is what scanfit pose reads: it poses a subject as the EM's own character.
+    body = load_model(whole)
+    assert body.n_latent == 2 and body.offset_components == 1 and body.subject_ids == ("s0", "s1", "s2")
+    assert not body.components[-3 * body.correctives.n_offsets:, 1:].any()
+    assert np.isnan(body.subject_height[2]) and body.subject_weight[0] == 70.0
+    posed = body.pose(body.subject_latents[1], a["ppca/poses"][2:4])
+    assert posed.shape == (2, body.n_vertices, 3) and np.isfinite(posed).all()
+
+    # A complete model is not redone; other settings are refused; --restart replaces it.
+    rerun = _run(script, whole)
+    assert rerun.wait(timeout=60) == 0 and "is complete" in rerun.stdout.read()
+    changed = _run(script, whole, "3")
+    _, err = changed.communicate(timeout=300)
+    assert changed.returncode != 0 and "other inputs or settings" in err
+
+
+def test_corrupted_checkpoint_is_refused(script, tmp_path):
+    out = tmp_path / "bad.h5"
+    out.write_bytes(b"not hdf5")
+    proc = _run(script, out)
+    _, err = proc.communicate(timeout=300)
+    assert proc.returncode != 0 and "cannot resume" in err and "--restart" in err

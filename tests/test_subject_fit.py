@@ -1,0 +1,50 @@
+"""Fitting the model to a new subject (§5): x and q recovered for a subject drawn from a known
+model (synthetic, tests/test_ppca.py), and the structure refuses another template."""
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from scanfit import fit
+from scanfit.body_model import BodyModel
+from scanfit.subject_fit import fit_structure, fit_subject, pattern_weights
+
+import fit_synthetic as fs
+from test_ppca import population
+
+
+@pytest.fixture(scope="module")
+def setup():
+    bundle = fs.template_bundle()
+    model, basis, x, weights, subjects, truth = population(bundle, n_scans=(2, 2))
+    mean, comps = basis.vectors()
+    body = BodyModel(model.skeleton, bundle.template.faces, fit.weight_matrix(model, weights),
+                     model.skeleton.joint_names, model.correctives, mean, comps, basis.offset_components,
+                     fit.Variances(v=(5e-4) ** 2).as_array(), ("a",), np.zeros((1, basis.n_latent)),
+                     np.array([np.nan]), np.array([np.nan]), bundle.hash)
+    return bundle, model, body, x, weights, subjects, truth
+
+
+def test_pattern_weights_round_trip(setup):
+    bundle, model, body, x, weights, *_ = setup
+    np.testing.assert_array_equal(pattern_weights(fit_structure(body, bundle), body.weights), weights)
+
+
+def test_new_subject_x_and_poses_are_recovered(setup):
+    bundle, model, body, x, weights, subjects, truth = setup
+    s = subjects[1]
+    start = 1e3 * np.sqrt(((body.pose(np.zeros(2), s.poses) - truth[1]) ** 2).sum(axis=-1).mean())
+    result = fit_subject(body, fit_structure(body, bundle), s.data, s.poses, iterations=8)
+    np.testing.assert_allclose(result.x, x[1], atol=0.05)
+    err = 1e3 * np.sqrt(((result.posed - truth[1]) ** 2).sum(axis=-1).mean())
+    assert err < 1.0 < start
+    assert result.rms_mm.shape == (2,) and (result.rms_mm < 1.5).all()
+
+
+def test_structure_refuses_another_template(setup):
+    bundle, model, body, *_ = setup
+    other = replace(body, template_hash="0" * 64)
+    with pytest.raises(ValueError, match="another template"):
+        fit_structure(other, bundle)
