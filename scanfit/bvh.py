@@ -18,7 +18,8 @@ form for a single quaternion joint, by Levenberg-Marquardt otherwise (the should
 Euler angles; the elbow's flexion with the forearm twist; the knee's flexion, whose BVH twist
 and abduction cannot be followed and show in the retarget error). The carrying angles are
 taken as zero (they belong to the identity, not to the motion). Root translation: the
-file's root position times ``scale`` (default: the skeleton's rest height over the file's),
+position of the file joint driving the root (below a ground bone such as MakeHuman's 'Root',
+if any) times ``scale`` (default: the skeleton's rest height over the file's),
 minus the skeleton's rest root position.
 
 Shapes: F frames, G file joints, Q pose DOFs. Metres and radians.
@@ -146,6 +147,18 @@ class Motion:
         for k, chan in enumerate(self.channels[0]):
             if chan.lower().endswith("position"):
                 pos[:, "xyz".index(chan[0].lower())] += self.values[:, self.first_channel[0] + k]
+        return pos
+
+    def world_positions(self, joint: int, world: np.ndarray | None = None) -> np.ndarray:
+        """(F, 3) one joint's position every frame, file units (other joints' position
+        channels are ignored, as is usual); world: :meth:`world_rotations` if already known."""
+        world = self.world_rotations() if world is None else world
+        chain = [joint]
+        while self.parents[chain[-1]] >= 0:
+            chain.append(self.parents[chain[-1]])
+        pos = self.root_positions()
+        for child in reversed(chain[:-1]):
+            pos = pos + world[:, self.parents[child]] @ self.offsets[child]
         return pos
 
 
@@ -322,7 +335,8 @@ def retarget(motion: Motion, skeleton: Skeleton, mapping: Mapping[str, str | Non
     world = motion.world_rotations()
     n_f = motion.n_frames
     q = np.zeros((n_f, skeleton.n_pose_dofs))
-    q[:, :3] = scale * motion.root_positions() - skeleton.root_position
+    # The skeleton's root follows the file joint driving it (below a ground bone, if any).
+    q[:, :3] = scale * motion.world_positions(driven["root"], world) - skeleton.root_position
     solved_world = {}
     error = np.zeros(n_f)
     for j in range(skeleton.n_joints):

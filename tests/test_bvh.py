@@ -251,3 +251,43 @@ def test_a_joint_without_counterpart_is_folded_into_the_next_mapped_one(tmp_path
     np.testing.assert_allclose(rot[skeleton.index("root")], zxy[0], atol=1e-12)
     np.testing.assert_allclose(rot[skeleton.index("waist")], zxy[1] @ zxy[2], atol=1e-12)
     assert out.mapping == {"Hips": "root", "LowerBack": None, "Spine": "waist"} and out.error.max() < 1e-9
+
+
+GROUND = """HIERARCHY
+ROOT Root
+{
+  OFFSET 0 0 0
+  CHANNELS 6 Xposition Yposition Zposition Zrotation Xrotation Yrotation
+  JOINT pelvis
+  {
+    OFFSET 0 100 0
+    CHANNELS 3 Zrotation Xrotation Yrotation
+    JOINT spine_01
+    {
+      OFFSET 0 10 0
+      CHANNELS 3 Zrotation Xrotation Yrotation
+      End Site
+      {
+        OFFSET 0 10 0
+      }
+    }
+  }
+}
+MOTION
+Frames: 1
+Frame Time: 0.04
+10 0 -20 0 0 90 30 0 0 0 0 0
+"""
+
+
+def test_the_root_follows_the_pelvis_below_a_ground_bone(tmp_path, skeleton):
+    """MakeHuman's 'Root' is a ground bone (no skeleton counterpart); the skeleton's root takes
+    the position and rotation of 'pelvis', turned by the ground bone's 90 degrees about y."""
+    path = tmp_path / "ground.bvh"
+    path.write_text(GROUND)
+    out = bvh.retarget(bvh.read_bvh(path), skeleton, scale=0.01)
+    turn, tilt = (Rotation.from_euler("ZXY", a, degrees=True).as_matrix() for a in ([0, 0, 90], [30, 0, 0]))
+    pelvis = 0.01 * (np.array([10.0, 0.0, -20.0]) + turn @ [0.0, 100.0, 0.0])
+    np.testing.assert_allclose(out.q[0, :3] + skeleton.root_position, pelvis, atol=1e-12)
+    np.testing.assert_allclose(local_rotations(skeleton, out.q)[0, skeleton.index("root")], turn @ tilt, atol=1e-12)
+    assert out.mapping["Root"] is None and out.mapping["spine_01"] is None
