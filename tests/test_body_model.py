@@ -72,8 +72,11 @@ def test_float32_path_is_within_a_micrometre(syn):
     ident = model.identity(model.subject("s00"), dtype=np.float32)
     got = ident.pose(syn.truth.poses)
     assert got.dtype == np.float32
-    err = np.abs(got - fit.posed(syn.model, syn.truth)).max()
+    reference = fit.posed(syn.model, syn.truth)
+    err = np.abs(got - reference).max()
     assert 0 < err < 1e-5
+    single = ident.pose(syn.truth.poses[1])
+    assert single.dtype == np.float32 and np.abs(single - reference[1]).max() < 1e-5
 
 
 def test_batches_larger_than_a_block_match_single_poses(syn):
