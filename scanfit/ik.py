@@ -9,6 +9,8 @@ The energy (all residuals divided by their sigma, so the cost is a negative log-
   + |l_m - l̄_m|^2 / sigma_offset^2        offsets near the template's (two poses alone cannot
                                            separate a longer bone from a deeper marker)
   + |q_angles|^2 / sigma_pose^2 + |b_carrying|^2 / sigma_carrying^2 + quaternion norms = 1
+  + sum_{s != std} |q_s,clavicle - q_std,clavicle|^2 / sigma_clavicle_motion^2   the shoulder
+                                           girdle moves little from its standing turn
   + |b_lengths - s b̄|^2 / (sigma_rel s |b̄|)^2   bones weakly near the template's, scaled by the
                                            subject's size s (what holds b without eq. 9)
 
@@ -338,6 +340,10 @@ class IkSettings:
     # only a stiffer prior stops it from taking up the arm's rotation; anatomically it moves
     # a few tens of degrees at most.
     clavicle_sigma_rad: float = 0.2
+    # Sigma of each clavicle quaternion component's departure from the standard scan's:
+    # the shoulder girdle moves little between poses, and without it the clavicle takes up
+    # whatever the arm's skin markers (on skin the clavicle shares) disagree on.
+    clavicle_motion_sigma_rad: float = 0.05
     carrying_sigma_rad: float = 0.2
     quaternion_sigma: float = 0.01
     robust_scale: float = 3.0
@@ -482,6 +488,7 @@ class _Problem:
     bone_rows: np.ndarray         # (B',) bone DOFs with a prior (the lengths, not carrying angles)
     bone_targets: np.ndarray      # (B',) metres
     bone_sigmas: np.ndarray       # (B',) metres
+    standard: int | None = None   # the standard scan, whose clavicles the others stay near
 
     @property
     def sizes(self) -> tuple[int, int, int]:
@@ -573,6 +580,22 @@ def _terms(p: _Problem, x: np.ndarray, active: np.ndarray) -> _Terms:
     vals.append(v_s)
     res.append(r_s)
     n_rows += len(r_s)
+    if p.standard is not None and n_s > 1:
+        # Clavicles near the standard scan's: their neutral turn is the subject's (the bone
+        # direction to the shoulder is the template's), but they move little between poses,
+        # and no marker rides on them to say how much.
+        clav = np.array([k for k in angles if sk.pose_dof_names[k].startswith("clavicle")])
+        others = np.array([s for s in range(n_s) if s != p.standard])
+        inv = 1.0 / st.clavicle_motion_sigma_rad
+        r_c = ((q[others][:, clav] - q[p.standard, clav]) * inv).ravel()
+        own = (col_q + others[:, None] * n_q + clav).ravel()
+        ref = np.tile(col_q + p.standard * n_q + clav, len(others))
+        k_rows = n_rows + np.arange(len(r_c))
+        rows += [k_rows, k_rows]
+        cols += [own, ref]
+        vals += [np.full(len(r_c), inv), np.full(len(r_c), -inv)]
+        res.append(r_c)
+        n_rows += len(r_c)
     # Unit quaternions: the offset parametrisation has a free scale (a gauge) that this fixes.
     qd = _quaternion_dofs(sk)
     quat = q[:, qd] + np.array([1.0, 0.0, 0.0, 0.0])                    # (S, K, 4)
@@ -751,7 +774,7 @@ def fit_subject(skeleton: Skeleton, model: MarkerModel, rest_markers: np.ndarray
                 {skeleton.cube_names[j]: (c - t) @ rot for j, c in zip(rows, targets)})
         problem = _Problem(skeleton, np.asarray(model.marker_joint), measured, offsets, settings,
                            np.full(len(rows), standard if use_prior else 0, dtype=np.int64), rows, targets,
-                           sigmas, *bone_prior(skeleton, scale, settings.bone_sigma_rel))
+                           sigmas, *bone_prior(skeleton, scale, settings.bone_sigma_rel), standard)
         # Poses alone first, guided by the segment-wise joint centres, in plain least squares:
         # from the standing initial guess a seated leg or a raised arm is far off, and a
         # robust loss would discount exactly the markers that must pull it into place.

@@ -134,15 +134,18 @@ def test_jacobian_matches_finite_differences(skel, world):
                                                  np.ones(len(measured[0]), bool), 0.003)
     assert len(rows) == len(model.regressor.joints)
     problem = ik._Problem(skel, model.marker_joint, measured, world["rest"] * 0.1, ik.IkSettings(),
-                          np.arange(len(rows)) % 2, rows, targets, sigmas, *ik.bone_prior(skel, 1.02, 0.15))
+                          np.arange(len(rows)) % 2, rows, targets, sigmas, *ik.bone_prior(skel, 1.02, 0.15), 0)
     x = problem.join(world["b"], world["q"][:2] + rng.normal(0, 0.05, (2, skel.n_pose_dofs)),
                      rng.normal(0, 0.05, (len(model.marker_joint), 3)))
     active = np.ones(measured.shape[:2], dtype=bool)
     terms = ik._terms(problem, x, active)
     h = 1e-6
-    # Every bone DOF, every pose DOF of the standard scan, a sample of the offsets.
+    # Every bone DOF, every pose DOF of the standard scan, the other scan's clavicles (held
+    # near the standard's), a sample of the offsets.
     n_b, n_q = skel.n_bone_dofs, skel.n_pose_dofs
-    cols = np.concatenate([np.arange(n_b + n_q), rng.choice(np.arange(n_b + 2 * n_q, len(x)), 12, replace=False)])
+    clavicles = [n_b + n_q + k for k, n in enumerate(skel.pose_dof_names) if n.startswith("clavicle")]
+    cols = np.concatenate([np.arange(n_b + n_q), clavicles,
+                           rng.choice(np.arange(n_b + 2 * n_q, len(x)), 12, replace=False)])
     eye = np.eye(len(x))
     numeric = np.stack([(ik._terms(problem, x + h * eye[k], active).r - ik._terms(problem, x - h * eye[k], active).r)
                         / (2 * h) for k in cols], axis=1)
