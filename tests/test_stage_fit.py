@@ -85,6 +85,19 @@ def test_sigterm_checkpoints_and_the_rerun_gives_the_uninterrupted_result(script
     assert rerun.returncode == 0 and "complete" in out
 
 
+def test_sigint_checkpoints_too(script, tmp_path):
+    cut = tmp_path / "cut.h5"
+    proc = _run(script, cut)
+    deadline = time.monotonic() + 240
+    while not cut.exists() and time.monotonic() < deadline and proc.poll() is None:
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGINT)
+    out, err = proc.communicate(timeout=120)
+    assert proc.returncode == 75, (out, err)
+    assert "stopped by signal 2" in out
+    assert read_artifact(cut, "character").attributes["status"] == "checkpoint"
+
+
 def test_corrupted_checkpoint_is_refused_and_restart_recovers(tmp_path):
     from scanfit import fit
     from stages.fit import make_job, run_job
@@ -96,6 +109,14 @@ def test_corrupted_checkpoint_is_refused_and_restart_recovers(tmp_path):
     out = tmp_path / "bad.h5"
     out.write_bytes(b"\x89HDF\r\n\x1a\n" + b"\0" * 100)
     with pytest.raises(ScanfitError, match=r"bad\.h5.*--restart"):
+        run_job(job, out, echo=lambda _m: None)
+    assert run_job(job, out, restart=True, echo=lambda _m: None) == 0
+    assert read_artifact(out, "character").attributes["status"] == "complete"
+    # A real artifact cut short (a disk filled up, a copy interrupted): the same error, and
+    # --restart writes a whole one again.
+    whole = out.read_bytes()
+    out.write_bytes(whole[:len(whole) // 2])
+    with pytest.raises(ScanfitError, match=r"bad\.h5: cannot resume.*--restart"):
         run_job(job, out, echo=lambda _m: None)
     assert run_job(job, out, restart=True, echo=lambda _m: None) == 0
     assert read_artifact(out, "character").attributes["status"] == "complete"
