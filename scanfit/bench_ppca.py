@@ -60,7 +60,7 @@ def novel_pose_figures(body, structure, bundle, subject_ids, scan_markers_std, n
             | {f"{name}_arm": _rms_mm(v) for name, v in sq_arm.items()}}
 
 
-def ppca_section(world, iterations: int = 2) -> dict:
+def ppca_section(world, iterations: int = 3) -> dict:
     """Bench section (module docstring); skipped when an earlier section's artifact is missing."""
     import time
     from pathlib import Path

@@ -15,7 +15,6 @@ import numpy as np
 import pytest
 
 from scanfit.artifacts import load_model, read_artifact, template_datasets, write_artifact
-from scanfit.errors import ScanfitError
 
 import fit_synthetic as fs
 

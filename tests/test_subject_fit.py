@@ -48,3 +48,21 @@ def test_structure_refuses_another_template(setup):
     other = replace(body, template_hash="0" * 64)
     with pytest.raises(ValueError, match="another template"):
         fit_structure(other, bundle)
+
+
+def test_cli_refuses_a_file_that_is_not_a_model(setup, tmp_path):
+    from click.testing import CliRunner
+
+    from scanfit.artifacts import template_datasets, write_artifact
+    from stages.cli import main
+
+    bundle = setup[0]
+    template = tmp_path / "template.h5"
+    write_artifact(template, "template", template_datasets(bundle), template_hash=bundle.hash)
+    scan = tmp_path / "a.ply"
+    scan.write_text("ply\n")
+    result = CliRunner().invoke(main, ["fit-subject", str(template), str(scan), "--template", str(template),
+                                       "--out-dir", str(tmp_path / "out")])
+    assert result.exit_code == 2
+    assert str(template) in result.output and "expected 'model'" in result.output
+    assert not (tmp_path / "out").exists()
