@@ -25,6 +25,13 @@ skinning with the marker-IK pose and the initial weights, which makes the deform
 the affines locally near-constant even for a bent elbow; the *standard* one is the unposed
 template placed by a similarity fitted to the markers.
 
+Before the affine fit, the initial template is carried onto the markers by the smoothest
+displacement field that does so (least-squares bi-Laplacian, a discrete thin plate:
+:func:`marker_warp`), coarse before fine. The affine smoothness alone spreads a marker's pull
+like a membrane, in a cone that is sharp at the marker and too weak between markers, and the
+data term, which only pulls across the surface, then freezes whatever tangential offset is
+left; the thin plate spreads the 70-odd markers' offsets smoothly over the whole body first.
+
 Shapes: V template vertices, F template faces, N scan vertices, M markers. Metres throughout.
 """
 from __future__ import annotations
@@ -73,6 +80,11 @@ DEFAULT_SCHEDULE: tuple[Stage, ...] = (
 )
 
 
+# Markers against the umbrella bi-Laplacian of the warp's displacements (metres both): large
+# enough that the warp meets the markers to about their noise, small enough to stay smooth.
+WARP_MARKER_WEIGHT = 30.0
+
+
 @dataclass(frozen=True)
 class MatchSettings:
     """Matching controls.
@@ -82,6 +94,8 @@ class MatchSettings:
     with fewer present markers are refused. max_marker_gap_m: scans whose markers lie (median)
     further than this from the scan surface are refused (markers and scan do not overlap).
     tolerance_m: a stage stops early once no vertex moves more than this in an iteration.
+    warp_marker_weight: weight of the markers against the bi-Laplacian in :func:`marker_warp`
+    (0: no warp, the affine fit starts from the initial template itself).
     """
 
     schedule: tuple[Stage, ...] = DEFAULT_SCHEDULE
@@ -90,13 +104,15 @@ class MatchSettings:
     min_markers: int = 8
     max_marker_gap_m: float = 0.05
     tolerance_m: float = 2e-5
+    warp_marker_weight: float = WARP_MARKER_WEIGHT
 
     def as_dict(self) -> dict:
         """JSON-able parameters (for the artifact's ``parameters``)."""
         return {"schedule": [s.__dict__ for s in self.schedule],
                 "max_normal_angle_deg": self.max_normal_angle_deg,
                 "identity_weight": self.identity_weight, "min_markers": self.min_markers,
-                "max_marker_gap_m": self.max_marker_gap_m, "tolerance_m": self.tolerance_m}
+                "max_marker_gap_m": self.max_marker_gap_m, "tolerance_m": self.tolerance_m,
+                "warp_marker_weight": self.warp_marker_weight}
 
 
 # --- closest points on the scan ---------------------------------------------------------------
@@ -315,6 +331,26 @@ def standard_initialisation(vertices: np.ndarray, template_markers: np.ndarray,
     return vertices @ t[:3, :3].T + t[:3, 3]
 
 
+def marker_warp(vertices: np.ndarray, faces: np.ndarray, marker_face: np.ndarray, marker_bary: np.ndarray,
+                scan_markers: np.ndarray, marker_weight: float = WARP_MARKER_WEIGHT) -> np.ndarray:
+    """The template (V, 3) moved by the smoothest displacement field D (V, 3) that carries its
+    markers onto the scan's: D minimises |U D|^2 + marker_weight sum_k |beta_k D_{f_k} - r_k|^2
+    with U the umbrella Laplacian (a discrete thin plate: constant offsets cost nothing) and
+    r_k the offset from template marker k to scan marker k (M, 3), NaN where absent (left out).
+    """
+    v = np.asarray(vertices, dtype=np.float64)
+    n = len(v)
+    present = np.isfinite(scan_markers).all(axis=1)
+    corners = np.asarray(faces)[np.asarray(marker_face)[present]]                 # (P, 3)
+    k = sp.csr_matrix((np.asarray(marker_bary)[present].ravel(),
+                       (np.repeat(np.arange(len(corners)), 3), corners.ravel())), shape=(len(corners), n))
+    offsets = scan_markers[present] - k @ v
+    u = mesh.umbrella(faces, n)
+    # The tiny ridge keeps parts without markers (none on the template) definite.
+    normal = (u.T @ u + marker_weight * (k.T @ k) + 1e-12 * sp.identity(n)).tocsc()
+    return v + spla.splu(normal).solve(marker_weight * (k.T @ offsets))
+
+
 def skinned_initialisation(vertices: np.ndarray, weights: sp.csr_matrix, skeleton, q: np.ndarray,
                            b: np.ndarray) -> np.ndarray:
     """The template (V, 3) posed by LBS (eq. 1) with weights (V, J), pose q (Q,), bones b (B,)."""
@@ -379,6 +415,8 @@ def match(initial: np.ndarray, faces: np.ndarray, marker_face: np.ndarray, marke
     """
     start, cpu_start = time.perf_counter(), time.process_time()
     check_markers(surface, scan_markers, settings)
+    if settings.warp_marker_weight > 0:
+        initial = marker_warp(initial, faces, marker_face, marker_bary, scan_markers, settings.warp_marker_weight)
     system = AffineSystem(initial, faces, marker_face, marker_bary)
     present = np.isfinite(scan_markers).all(axis=1)
     marker_targets = np.where(present[:, None], scan_markers, 0.0)

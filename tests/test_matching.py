@@ -124,3 +124,36 @@ def test_rigid_similarity_is_recovered():
     t = mt.similarity(source, 1.1 * source @ rot.T + [1, 2, 3])
     np.testing.assert_allclose(t[:3, :3], 1.1 * rot, atol=1e-12)
     np.testing.assert_allclose(t[:3, 3], [1, 2, 3], atol=1e-12)
+
+
+def test_marker_warp_meets_the_markers_smoothly_and_moves_rigidly_with_them():
+    template = ellipsoid(3)
+    v, f = template.vertices, template.faces
+    rng = np.random.default_rng(3)
+    marker_face = rng.choice(len(f), NM, replace=False)
+    marker_bary = rng.dirichlet(np.ones(3), NM)
+    on_template = mesh.points_from_barycentric(v, f, marker_face, marker_bary)
+    # A translation of every marker (one absent) is a constant offset: no bending at all.
+    moved = on_template + [0.02, -0.01, 0.03]
+    moved[5] = np.nan
+    np.testing.assert_allclose(mt.marker_warp(v, f, marker_face, marker_bary, moved), v + [0.02, -0.01, 0.03],
+                               atol=1e-8)
+    # One marker pulled 2 cm: the template follows it closely there, and the offset fades
+    # smoothly (no cone: the vertices next to the marker move about as much as its corners).
+    # The other markers, kept where they are, are only those far from it.
+    pulled = on_template.copy()
+    pulled[0] += [0.0, 0.0, 0.02]
+    pulled[np.linalg.norm(on_template - on_template[0], axis=1) < 0.3] = np.nan
+    pulled[0] = on_template[0] + [0.0, 0.0, 0.02]
+    kept = np.isfinite(pulled).all(axis=1)
+    assert kept.sum() > 10
+    warped = mt.marker_warp(v, f, marker_face, marker_bary, pulled)
+    offsets = np.linalg.norm(warped - v, axis=1)
+    reached = mesh.points_from_barycentric(warped, f, marker_face, marker_bary)
+    assert np.linalg.norm(reached[kept] - pulled[kept], axis=1).max() < 0.004
+    corners = f[marker_face[0]]
+    ring = np.setdiff1d(np.flatnonzero(np.asarray(mesh.adjacency(f)[corners].sum(axis=0)).ravel()), corners)
+    assert offsets[ring].min() > 0.5 * offsets[corners].max()
+    far = np.linalg.norm(v - on_template[0], axis=1) > 0.5
+    # A thin plate fades rather than stops: far away (> 0.5 m) a little of the pull is left.
+    assert np.median(offsets[far]) < 0.002 and offsets[far].max() < 0.006
