@@ -32,10 +32,12 @@ def tiny_world(tmp_path_factory) -> Path:
     return folder
 
 
-# A decimated template and a short fit keep the whole chain at a couple of minutes on one core;
-# a checkpoint after every fit round gives the kill below a state to resume from.
+# A decimated template, a short fit and a one-component model of the tiny world's two subjects
+# keep the whole chain at a few minutes on one core; a checkpoint after every fit round gives
+# the kill below a state to resume from.
 FIT_ITERATIONS = "5,5,20,10"
-SMALL = ["template_vertices=1500", f"fit_iterations={FIT_ITERATIONS}", "checkpoint_every=0"]
+SMALL = ["template_vertices=1500", f"fit_iterations={FIT_ITERATIONS}", "checkpoint_every=0", "ppca_components=1",
+         "ppca_offset_components=1", "ppca_iterations=2"]
 
 
 def workflow_command(world: Path, out: Path, profile: str) -> list[str]:
@@ -59,6 +61,8 @@ def check_outputs(world: Path, out: Path) -> None:
     many_pose = max(project.subjects, key=lambda s: len(s.scans))
     character = read_artifact(out / "characters" / f"{many_pose.id}.h5", "character", bundle.hash)
     assert character.attributes["status"] == "complete"
+    model = read_artifact(out / "model.h5", "model", bundle.hash)
+    assert model.attributes["status"] == "complete" and model["components"].shape[1] == 1
     page = (out / "report.html").read_text()
     assert "data:image/png;base64," in page and "<img src='http" not in page
 
