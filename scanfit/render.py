@@ -29,6 +29,7 @@ VIEWS = {
     "back": (np.array([-1.0, 0, 0]), np.array([0, 1.0, 0]), np.array([0, 0, -1.0])),
 }
 MISSING_RGB = np.array([0.55, 0.62, 0.72])  # vertices without a value (holes): blue-grey
+PLAIN_RGB = np.array([0.82, 0.82, 0.82])  # a mesh drawn without values: light grey
 
 
 def aligned(vertices: np.ndarray, reference: np.ndarray) -> np.ndarray:
@@ -43,7 +44,7 @@ def draw_mesh(ax, vertices: np.ndarray, faces: np.ndarray, values: np.ndarray | 
     """Draw a mesh into matplotlib axes ``ax``.
 
     vertices (V, 3) metres; faces (F, 3) int; values (V,) per-vertex scalars (NaN: no value,
-    drawn grey) or None for a plain grey mesh; ``norm`` maps values to the colour map.
+    drawn blue-grey) or None for a plain light-grey mesh; ``norm`` maps values to the colour map.
     """
     right, up, toward = VIEWS[view]
     tri = vertices[faces]
@@ -54,7 +55,7 @@ def draw_mesh(ax, vertices: np.ndarray, faces: np.ndarray, values: np.ndarray | 
     tri, shade = tri[keep], facing[keep] / length[keep]
     order = np.argsort((tri @ toward).mean(axis=1))  # far to near
     tri, shade = tri[order], shade[order]
-    rgb = np.broadcast_to(MISSING_RGB, (len(tri), 3)).copy()
+    rgb = np.broadcast_to(PLAIN_RGB if values is None else MISSING_RGB, (len(tri), 3)).copy()
     if values is not None:
         face_values = np.asarray(values, float)[faces[keep][order]].mean(axis=1)
         known = np.isfinite(face_values)
@@ -86,7 +87,7 @@ def heat_map_row(meshes: list[np.ndarray], faces: np.ndarray, values: list[np.nd
     """One PNG of meshes side by side (each in every view of ``views``) with one colour bar.
 
     meshes: list of (V, 3) vertices sharing ``faces``; values: per mesh (V,) scalars in the
-    colour bar's unit (NaN or None: grey); vmax: top of the colour scale (bottom 0).
+    colour bar's unit (NaN: blue-grey; None: a plain light-grey mesh); vmax: top of the colour scale (bottom 0).
     """
     n = len(meshes) * len(views)
     fig, axes = plt.subplots(1, n, figsize=(panel_inches * n + 0.8, panel_inches * 2.1), dpi=90, squeeze=False)
