@@ -20,7 +20,7 @@ N offset rows, K latent dimensions, L = 3V + B + 3N, P poses. Metres and radians
 from __future__ import annotations
 
 import functools
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import scipy.sparse as sp
@@ -33,9 +33,9 @@ from .skinning import rigid_inverse
 # Poses per block of the batch path: long enough numpy calls to amortise their overhead, while
 # the block's blended dress (3V, P) stays small (7000 vertices: 5 MB in float32).
 POSE_BLOCK = 64
-# Vertices skinned per chunk of the batch path: its (chunk, P) arrays (256 KB in float32 at 64
-# poses) stay in the CPU cache between the sparse products and the elementwise combine.
-VERTEX_CHUNK = 1024
+# Vertices skinned per run of the batch path: few joints per run (the dense weights stay
+# narrow) and its (12, n, P) blended transforms (3 MB in float32 at 64 poses) in the L2 cache.
+VERTEX_CHUNK = 256
 
 
 @dataclass(frozen=True, eq=False)
@@ -167,11 +167,14 @@ class _BlendLayout:
     offsets over the keys of those joints form a dense block (3 V_g, C_g), so the blend is one
     small matrix product per group over the 3N offset values. Groups whose merging adds fewer
     than :data:`MERGE_ENTRIES` zeros to the blocks are merged (a product call costs about as
-    much as that many multiply-adds), which also makes the single-pose path cheaper.
+    much as that many multiply-adds), which also makes the single-pose path cheaper. Each block
+    has one more column, the group's dress v̄ against a constant RBF value of 1 (key index C),
+    so the products give v̄ + sum_c omega_c k_c without a pass over (3V, P) to add v̄.
     order (V,): vertices sorted by group; inverse (V,) its inverse permutation; starts (G + 1,)
-    group boundaries in ``order``; key_concat: every group's key columns one after the other,
-    group g's at key_starts[g]:key_starts[g + 1]; gathers: (G,) indices into the raveled (N, 3)
-    offsets followed by one zero, giving each group's block in (3 V_g, C_g) order.
+    group boundaries in ``order``; key_concat: every group's key columns then C, one group after
+    the other, group g's at key_starts[g]:key_starts[g + 1]; gathers: (G,) indices into the
+    raveled (N, 3) offsets followed by one zero, giving each group's offset columns in
+    (3 V_g, C_g) order.
     """
 
     order: np.ndarray
@@ -199,7 +202,7 @@ class _BlendLayout:
             cols = np.flatnonzero(joints[corr.key_joint] & has_offsets)
             rows = row_of[order[starts[g]:starts[g + 1]]][:, cols]            # (V_g, C_g), -1: none
             index = 3 * rows[:, None, :] + np.arange(3)[None, :, None]
-            keys.append(cols)
+            keys.append(np.append(cols, corr.n_keys))
             gathers.append(np.where(rows[:, None, :] >= 0, index, 3 * corr.n_offsets).reshape(-1, len(cols)))
         key_starts = np.concatenate([[0], np.cumsum([len(k) for k in keys])])
         return cls(order, np.argsort(order), starts, np.concatenate(keys), key_starts, tuple(gathers))
@@ -323,17 +326,30 @@ def _quaternions(d: np.ndarray) -> np.ndarray:
     return ((u[..., :, None] * u[..., None, :]).reshape(u.shape[:-1] + (16,)) @ _QUAT).reshape(u.shape[:-1] + (3, 3))
 
 
+@dataclass(frozen=True)
+class _SkinChunk:
+    """A run of vertices lo:hi (n = hi - lo) of the batch skinning with the joints that move
+    them: cols (k,) and their weights (n, k), dense (k is 5 to 15 of the template's 27 joints,
+    so a dense product costs little more than a sparse one and runs as BLAS)."""
+
+    lo: int
+    hi: int
+    cols: np.ndarray
+    weights: np.ndarray
+
+
 @dataclass(frozen=True, eq=False)
 class Identity:
     """One identity x made ready for posing (the real-time path).
 
     dress (V, 3) v̄; bones (B,) b; offsets (N, 3) k; blocks (G,) each vertex group's offsets
-    (3 V_g, C_g) (see :class:`_BlendLayout`); base (3V, 1) v̄ in the layout's vertex order;
-    translations (J, 3) each joint's offset from its parent (bone-dependent); carrying
-    (nb, 3, 3) the bone rotation factors; inverse_dress (J, 4, 4) M_{q̄,b}^-1; skin (V, J) the
-    model's weights in ``dtype``, and skin_chunks its rows in blocks of :data:`VERTEX_CHUNK`
-    (first row, end row, CSR); dtype of the key blend and skinning arithmetic (float32
-    roughly halves time and memory; the pose benchmark reports its error).
+    and dress (3 V_g, C_g + 1) (see :class:`_BlendLayout`); translations (J, 3) each joint's
+    offset from its parent (bone-dependent); carrying (nb, 3, 3) the bone rotation factors;
+    inverse_dress (J, 4, 4) M_{q̄,b}^-1; skin_t (J, V) the model's weights, dense and
+    transposed, for one pose; skin_chunks the weights in runs of :data:`VERTEX_CHUNK` vertices
+    for batches (:class:`_SkinChunk`); dtype of the key blend and skinning arithmetic (float32
+    roughly halves time and memory; the pose benchmark reports its error). The one-pose path
+    works in buffers kept here, so an Identity must not pose from two threads at once.
     """
 
     model: BodyModel
@@ -341,31 +357,36 @@ class Identity:
     bones: np.ndarray
     offsets: np.ndarray
     blocks: tuple[np.ndarray, ...]
-    base: np.ndarray
     translations: np.ndarray
     carrying: np.ndarray
     inverse_dress: np.ndarray
-    skin: sp.csr_matrix
-    skin_chunks: tuple[tuple[int, int, sp.csr_matrix], ...]
+    skin_t: np.ndarray
+    skin_chunks: tuple[_SkinChunk, ...]
     dtype: type
+    _scratch: dict = field(default_factory=dict, repr=False)
 
     @classmethod
     def build(cls, model: BodyModel, dress: np.ndarray, bones: np.ndarray, offsets: np.ndarray,
               dtype=np.float64) -> "Identity":
         skel, kin, blend = model.skeleton, model._kinematic_layout, model._blend_layout
         flat = np.append(offsets.astype(dtype).ravel(), dtype(0))      # a zero for merged groups' padding
-        blocks = tuple(flat[g] for g in blend.gathers)
-        base = dress.astype(dtype)[blend.order].reshape(-1, 1)
+        grouped_dress = dress.astype(dtype)[blend.order].reshape(-1, 1)
+        blocks = tuple(np.ascontiguousarray(np.hstack([flat[g], grouped_dress[3 * blend.starts[i]:3 * blend.starts[i + 1]]])
+                                            .reshape(-1, 3, len(g[0]) + 1).transpose(1, 0, 2))
+                       for i, g in enumerate(blend.gathers))
         translations = np.stack([skel.offset_axes[j].T @ bones[list(skel.offset_dofs[j])]
                                  for j in range(skel.n_joints)])
         translations[kin.root] += skel.root_position
         carrying = _rodrigues(kin.bone_skew, kin.bone_skew2, kin.bone_scale * bones[kin.bone_dof])
         dress_frames = forward_kinematics(skel, skel.zero_pose()[None], bones)[0]
-        skin = model.weights.astype(dtype)
-        chunks = tuple((lo, min(lo + VERTEX_CHUNK, model.n_vertices), skin[lo:lo + VERTEX_CHUNK])
-                       for lo in range(0, model.n_vertices, VERTEX_CHUNK))
-        return cls(model, dress, bones, offsets, blocks, base, translations, carrying,
-                   rigid_inverse(dress_frames), skin, chunks, dtype)
+        skin = model.weights.astype(dtype).tocsr()
+        chunks = []
+        for lo in range(0, model.n_vertices, VERTEX_CHUNK):
+            rows = skin[lo:lo + VERTEX_CHUNK]
+            cols = np.unique(rows.indices)
+            chunks.append(_SkinChunk(lo, lo + rows.shape[0], cols, rows[:, cols].toarray()))
+        return cls(model, dress, bones, offsets, blocks, translations, carrying, rigid_inverse(dress_frames),
+                   np.ascontiguousarray(skin.T.toarray()), tuple(chunks), dtype)
 
     def local_rotations(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Each joint's rotation relative to its parent for poses q (P, Q): with the carrying
@@ -410,50 +431,72 @@ class Identity:
         n_q = self.model.skeleton.n_pose_dofs
         if q.shape[-1:] != (n_q,) or q.ndim not in (1, 2):
             raise ScanfitError(f"pose: q must have {n_q} values per pose, got shape {q.shape}")
-        single = q.ndim == 1
-        q = np.atleast_2d(q)
+        if q.ndim == 1:
+            return self._pose_one(q[None])
         out = np.empty((len(q), self.model.n_vertices, 3), dtype=self.dtype)
         for start in range(0, len(q), POSE_BLOCK):
             self._pose_block(q[start:start + POSE_BLOCK], out[start:start + POSE_BLOCK])
-        return out[0] if single else out
+        return out
 
-    def _pose_block(self, q: np.ndarray, out: np.ndarray) -> None:
-        n_p, n_v = len(q), self.model.n_vertices
+    def _blend(self, q: np.ndarray, blended: np.ndarray) -> np.ndarray:
+        """Eq. 2 for poses q (P, Q) into blended (3, V, P), coordinate-major in the layout's
+        grouped vertex order (v̄ included); returns the skinning transforms M_{q,b} M_{q̄,b}^-1
+        (P, J, 3, 4)."""
         layout = self.model._blend_layout
         frames, rbf_rot = self.frames(q)
-        omega_t = self.rbf_weights(rbf_rot).T.astype(self.dtype)            # (C, P)
-        # Eq. 2 in the grouped vertex order, (3V, P); then coordinate-major in vertex order,
-        # (3, V, P), so that every array below is contiguous over vertices and poses.
-        blended = np.empty((3 * n_v, n_p), dtype=self.dtype)
-        omega_g = np.take(omega_t, layout.key_concat, axis=0)               # every group's keys, one gather
+        omega = np.ones((self.model.correctives.n_keys + 1, len(q)), dtype=self.dtype)
+        omega[:-1] = self.rbf_weights(rbf_rot).T                            # (C + 1, P), last row 1 for v̄
+        omega_g = np.take(omega, layout.key_concat, axis=0)                 # every group's keys, one gather
         for g, block in enumerate(self.blocks):
-            rows = slice(3 * layout.starts[g], 3 * layout.starts[g + 1])
-            if block.shape[1]:
-                np.matmul(block, omega_g[layout.key_starts[g]:layout.key_starts[g + 1]], out=blended[rows])
-            else:
-                blended[rows] = 0.0
-        blended += self.base
-        transforms = (frames @ self.inverse_dress)[:, :, :3, :].transpose(2, 3, 1, 0).astype(self.dtype)
-        if n_p == 1:
-            # One pose: one sparse product for all 12 transform entries beats 12 thin ones.
-            dress = np.take(blended.reshape(n_v, 3), layout.inverse, axis=0)
-            skin = (self.skin @ transforms.reshape(12, -1).T).reshape(n_v, 3, 4)
-            posed = out[0]
-            np.multiply(skin[:, :, 0], dress[:, :1], out=posed)
+            np.matmul(block, omega_g[layout.key_starts[g]:layout.key_starts[g + 1]],
+                      out=blended[:, layout.starts[g]:layout.starts[g + 1]])
+        return (frames @ self.inverse_dress)[:, :, :3, :]
+
+    def _pose_one(self, q: np.ndarray) -> np.ndarray:
+        """One pose q (1, Q): (V, 3). Eq. 1 as the 12 entries of every vertex's blended
+        transform sum_j s_ij M_j D_j^-1, one dense (12, J) x (J, V) product, then 12
+        multiply-adds per vertex over contiguous (V,) rows; buffers are reused between calls."""
+        n_v, layout = self.model.n_vertices, self.model._blend_layout
+        buf = self._scratch
+        if not buf:
+            buf |= {"blended": np.empty((3, n_v, 1), self.dtype), "dress": np.empty((3, n_v), self.dtype),
+                    "transforms": np.empty((12, len(self.inverse_dress)), self.dtype),
+                    "blended_t": np.empty((12, n_v), self.dtype), "term": np.empty(n_v, self.dtype),
+                    "posed": np.empty((3, n_v), self.dtype)}
+        transforms = self._blend(q, buf["blended"])
+        np.copyto(buf["transforms"], transforms[0].reshape(-1, 12).T)
+        t = np.matmul(buf["transforms"], self.skin_t, out=buf["blended_t"])
+        dress, term, posed = buf["dress"], buf["term"], buf["posed"]
+        np.take(buf["blended"].reshape(3, n_v), layout.inverse, axis=1, out=dress)
+        for a in range(3):
+            np.multiply(t[4 * a], dress[0], out=posed[a])
             for b in (1, 2):
-                posed += skin[:, :, b] * dress[:, b:b + 1]
-            posed += skin[:, :, 3]
-            return
-        # Eq. 1 over chunks of vertices small enough for the CPU cache: entry (a, b) of the
-        # blended transforms sum_j s_ij M_j D_j^-1 is one sparse product of the chunk's weights
-        # with that entry of every joint's transform, (n, P), contiguous over poses.
-        grouped = blended.reshape(n_v, 3, n_p)
-        for lo, hi, skin in self.skin_chunks:
-            dress = np.take(grouped, layout.inverse[lo:hi], axis=0)         # (n, 3, P)
-            term = np.empty((hi - lo, n_p), dtype=self.dtype)
+                posed[a] += np.multiply(t[4 * a + b], dress[b], out=term)
+            posed[a] += t[4 * a + 3]
+        return posed.T.copy()
+
+    def _pose_block(self, q: np.ndarray, out: np.ndarray) -> None:
+        """Poses q (P, Q) into out (P, V, 3). Eq. 1 over runs of vertices small enough for the
+        CPU cache: the run's blended transforms (12, n, P) are one batched dense product of its
+        weights with its joints' transform entries, then 12 multiply-adds per vertex and pose
+        over (n, P) arrays contiguous over poses."""
+        n_p, n_v, layout = len(q), self.model.n_vertices, self.model._blend_layout
+        blended = np.empty((3, n_v, n_p), dtype=self.dtype)
+        transforms = self._blend(q, blended)
+        entries = np.ascontiguousarray(transforms.transpose(2, 3, 1, 0), dtype=self.dtype).reshape(12, -1, n_p)
+        n = min(VERTEX_CHUNK, n_v)
+        dress_buf, blended_buf = np.empty((3, n, n_p), self.dtype), np.empty((12, n, n_p), self.dtype)
+        term_buf, posed_buf = np.empty((n, n_p), self.dtype), np.empty((3, n, n_p), self.dtype)
+        for c in self.skin_chunks:
+            m = c.hi - c.lo
+            full = m == n
+            dress = np.take(blended, layout.inverse[c.lo:c.hi], axis=1, out=dress_buf if full else None)
+            t = np.matmul(c.weights, entries[:, c.cols], out=blended_buf if full else None)
+            term, posed = (term_buf, posed_buf) if full else (np.empty((m, n_p), self.dtype), np.empty((3, m, n_p), self.dtype))
             for a in range(3):
-                posed = skin @ transforms[a, 3]
-                for b in range(3):
-                    np.multiply(skin @ transforms[a, b], dress[:, b], out=term)
-                    posed += term
-                out[:, lo:hi, a] = posed.T
+                pa = posed[a]
+                np.multiply(t[4 * a], dress[0], out=pa)
+                for b in (1, 2):
+                    pa += np.multiply(t[4 * a + b], dress[b], out=term)
+                pa += t[4 * a + 3]
+            out[:, c.lo:c.hi] = posed.transpose(2, 1, 0)
