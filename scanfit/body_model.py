@@ -30,9 +30,11 @@ from .errors import ScanfitError
 from .skeleton import Skeleton, _quaternion_offset, forward_kinematics
 from .skinning import rigid_inverse
 
-# Poses per block of the batch path: long enough numpy calls to amortise their overhead, while
-# the block's blended dress (3V, P) stays small (7000 vertices: 5 MB in float32).
-POSE_BLOCK = 64
+# Poses whose kinematics and RBF values are computed together (numpy overhead amortised, the
+# (P, C, 3, 3) key rotations still small), and poses per block of the key blend and skinning:
+# the block's (3, V, P) blended dress (2.7 MB in float32) stays in the CPU cache with its work.
+KINEMATICS_BLOCK = 256
+POSE_BLOCK = 32
 # Vertices skinned per run of the batch path: few joints per run (the dense weights stay
 # narrow) and its (12, n, P) blended transforms (3 MB in float32 at 64 poses) in the L2 cache.
 VERTEX_CHUNK = 256
@@ -434,23 +436,32 @@ class Identity:
         if q.ndim == 1:
             return self._pose_one(q[None])
         out = np.empty((len(q), self.model.n_vertices, 3), dtype=self.dtype)
-        for start in range(0, len(q), POSE_BLOCK):
-            self._pose_block(q[start:start + POSE_BLOCK], out[start:start + POSE_BLOCK])
+        buffers: dict = {}
+        for start in range(0, len(q), KINEMATICS_BLOCK):
+            omega, entries = self._pose_terms(q[start:start + KINEMATICS_BLOCK])
+            for lo in range(0, len(omega[0]), POSE_BLOCK):
+                hi = lo + POSE_BLOCK
+                self._pose_block(omega[:, lo:hi], entries[:, :, lo:hi], out[start + lo:start + hi], buffers)
         return out
 
-    def _blend(self, q: np.ndarray, blended: np.ndarray) -> np.ndarray:
-        """Eq. 2 for poses q (P, Q) into blended (3, V, P), coordinate-major in the layout's
-        grouped vertex order (v̄ included); returns the skinning transforms M_{q,b} M_{q̄,b}^-1
-        (P, J, 3, 4)."""
-        layout = self.model._blend_layout
+    def _pose_terms(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """For poses q (P, Q): the RBF values (C + 1, P) with a last row of ones for v̄ (see
+        :class:`_BlendLayout`), and the entries (12, J, P) of the skinning transforms
+        M_{q,b} M_{q̄,b}^-1 (rows of the top 3 x 4), both in ``dtype``."""
         frames, rbf_rot = self.frames(q)
         omega = np.ones((self.model.correctives.n_keys + 1, len(q)), dtype=self.dtype)
-        omega[:-1] = self.rbf_weights(rbf_rot).T                            # (C + 1, P), last row 1 for v̄
+        omega[:-1] = self.rbf_weights(rbf_rot).T
+        transforms = (frames @ self.inverse_dress)[:, :, :3, :]             # (P, J, 3, 4)
+        return omega, np.ascontiguousarray(transforms.transpose(2, 3, 1, 0), dtype=self.dtype).reshape(12, -1, len(q))
+
+    def _blend(self, omega: np.ndarray, blended: np.ndarray) -> None:
+        """Eq. 2 for RBF values omega (C + 1, P) into blended (3, V, P), coordinate-major in
+        the layout's grouped vertex order, v̄ included."""
+        layout = self.model._blend_layout
         omega_g = np.take(omega, layout.key_concat, axis=0)                 # every group's keys, one gather
         for g, block in enumerate(self.blocks):
             np.matmul(block, omega_g[layout.key_starts[g]:layout.key_starts[g + 1]],
                       out=blended[:, layout.starts[g]:layout.starts[g + 1]])
-        return (frames @ self.inverse_dress)[:, :, :3, :]
 
     def _pose_one(self, q: np.ndarray) -> np.ndarray:
         """One pose q (1, Q): (V, 3). Eq. 1 as the 12 entries of every vertex's blended
@@ -460,12 +471,11 @@ class Identity:
         buf = self._scratch
         if not buf:
             buf |= {"blended": np.empty((3, n_v, 1), self.dtype), "dress": np.empty((3, n_v), self.dtype),
-                    "transforms": np.empty((12, len(self.inverse_dress)), self.dtype),
                     "blended_t": np.empty((12, n_v), self.dtype), "term": np.empty(n_v, self.dtype),
                     "posed": np.empty((3, n_v), self.dtype)}
-        transforms = self._blend(q, buf["blended"])
-        np.copyto(buf["transforms"], transforms[0].reshape(-1, 12).T)
-        t = np.matmul(buf["transforms"], self.skin_t, out=buf["blended_t"])
+        omega, entries = self._pose_terms(q)
+        self._blend(omega, buf["blended"])
+        t = np.matmul(entries[:, :, 0], self.skin_t, out=buf["blended_t"])
         dress, term, posed = buf["dress"], buf["term"], buf["posed"]
         np.take(buf["blended"].reshape(3, n_v), layout.inverse, axis=1, out=dress)
         for a in range(3):
@@ -475,28 +485,31 @@ class Identity:
             posed[a] += t[4 * a + 3]
         return posed.T.copy()
 
-    def _pose_block(self, q: np.ndarray, out: np.ndarray) -> None:
-        """Poses q (P, Q) into out (P, V, 3). Eq. 1 over runs of vertices small enough for the
-        CPU cache: the run's blended transforms (12, n, P) are one batched dense product of its
-        weights with its joints' transform entries, then 12 multiply-adds per vertex and pose
-        over (n, P) arrays contiguous over poses."""
-        n_p, n_v, layout = len(q), self.model.n_vertices, self.model._blend_layout
-        blended = np.empty((3, n_v, n_p), dtype=self.dtype)
-        transforms = self._blend(q, blended)
-        entries = np.ascontiguousarray(transforms.transpose(2, 3, 1, 0), dtype=self.dtype).reshape(12, -1, n_p)
-        n = min(VERTEX_CHUNK, n_v)
-        dress_buf, blended_buf = np.empty((3, n, n_p), self.dtype), np.empty((12, n, n_p), self.dtype)
-        term_buf, posed_buf = np.empty((n, n_p), self.dtype), np.empty((3, n, n_p), self.dtype)
+    def _pose_block(self, omega: np.ndarray, entries: np.ndarray, out: np.ndarray, buffers: dict) -> None:
+        """Poses with RBF values omega (C + 1, P) and transform entries (12, J, P) (see
+        :meth:`_pose_terms`) into out (P, V, 3). Eq. 1 over runs of vertices small enough for
+        the CPU cache: the run's blended transforms (12, n, P) are one batched dense product of
+        its weights with its joints' transform entries, then 12 multiply-adds per vertex and
+        pose over arrays contiguous over the run and the poses. buffers: work arrays by size,
+        reused between calls."""
+        n_p, n_v, layout = omega.shape[1], self.model.n_vertices, self.model._blend_layout
+
+        def work(n: int) -> tuple[np.ndarray, ...]:
+            if (n, n_p) not in buffers:
+                buffers[n, n_p] = tuple(np.empty(shape, self.dtype) for shape in
+                                        ((3, n, n_p), (12, n, n_p), (3, n, n_p), (3, n, n_p)))
+            return buffers[n, n_p]
+
+        blended = work(n_v)[0]
+        self._blend(omega, blended)
         for c in self.skin_chunks:
-            m = c.hi - c.lo
-            full = m == n
-            dress = np.take(blended, layout.inverse[c.lo:c.hi], axis=1, out=dress_buf if full else None)
-            t = np.matmul(c.weights, entries[:, c.cols], out=blended_buf if full else None)
-            term, posed = (term_buf, posed_buf) if full else (np.empty((m, n_p), self.dtype), np.empty((3, m, n_p), self.dtype))
+            dress, t, term, posed = work(c.hi - c.lo)
+            np.take(blended, layout.inverse[c.lo:c.hi], axis=1, out=dress)
+            t4 = np.matmul(c.weights, entries[:, c.cols], out=t).reshape(3, 4, -1, n_p)
+            np.multiply(t4[:, 0], dress[0], out=posed)
+            for b in (1, 2):
+                posed += np.multiply(t4[:, b], dress[b], out=term)
+            posed += t4[:, 3]
+            # Written one coordinate at a time: numpy's transposing copy is 2-3x slower whole.
             for a in range(3):
-                pa = posed[a]
-                np.multiply(t[4 * a], dress[0], out=pa)
-                for b in (1, 2):
-                    pa += np.multiply(t[4 * a + b], dress[b], out=term)
-                pa += t[4 * a + 3]
-            out[:, c.lo:c.hi] = posed.transpose(2, 1, 0)
+                out[:, c.lo:c.hi, a] = posed[a].T
