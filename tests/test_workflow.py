@@ -142,3 +142,21 @@ def test_slurm_profile_runs_through_the_batch_system(tiny_world: Path, tmp_path:
     assert result.returncode == 0, result.stderr[-3000:]
     assert "has been submitted with SLURM jobid" in result.stdout + result.stderr
     check_outputs(tiny_world, out)
+
+
+def test_scanfit_run_is_the_snakemake_command(tiny_world: Path, tmp_path: Path):
+    scanfit = str(SNAKEMAKE.with_name("scanfit"))
+    out = tmp_path / "work"
+    dry = subprocess.run([scanfit, "run", str(tiny_world), "--out", str(out), "--config", "template_vertices=1500",
+                          "--", "--dry-run"], capture_output=True, text=True, timeout=300)
+    assert dry.returncode == 0, dry.stderr[-3000:]
+    first = dry.stdout.splitlines()[0].split()
+    assert first[:3] == [str(SNAKEMAKE), "-s", str(SNAKEFILE)]
+    assert str(REPO / "workflows" / "profiles" / "local") in first and f"out={out}" in first
+    assert "template_vertices=1500" in first and first[-1] == "--dry-run"
+    assert "rule fit:" in dry.stdout + dry.stderr and "rule ppca:" in dry.stdout + dry.stderr
+    assert not out.exists() or not any(out.iterdir())
+    bad = subprocess.run([scanfit, "run", str(tiny_world), "--profile", str(tmp_path / "nowhere")],
+                         capture_output=True, text=True, timeout=300)
+    assert bad.returncode == 2 and str(tmp_path / "nowhere") in bad.stderr
+    assert len(bad.stderr.strip().splitlines()) == 1
