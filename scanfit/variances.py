@@ -3,9 +3,10 @@
 For a term made of n Gaussians of dimension d with residuals e_i, the sigma^2 that minimises
 eq. 8 is sum_i |e_i|^2 / (n d). The data term's Gaussians are weighted by the matching
 confidence, so its n is the sum of the weights (a weight-c observation counts c times). The
-weight prior (eq. 10) counts only the entries of U^2 s that the weights can make non-zero
-(within two rings of a joint's influence region, about a tenth of V x J on the template):
-the others are zero whatever s is and would shrink sigma_s^2 by that factor.
+weight prior (eq. 10) has one Gaussian per vertex of dimension J, as the paper counts it,
+although only about a tenth of the V x J entries of U^2 s can be non-zero (counting only
+those was measured: held-out arm RMS 9.9 mm instead of 9.6 on the small world's s01, train
+RMS unchanged, so the paper's count is kept).
 """
 from __future__ import annotations
 
@@ -28,10 +29,10 @@ def estimate(res: Residuals, model: Model, previous: Variances = Variances()) ->
     of weight rows and joints); previous: kept for a term without data.
     """
     weighted = np.sqrt(res.data_weights)[..., None] * res.data
-    support = (abs(model.umbrella2) @ abs(model.pattern)).nnz
+    n_v, n_j = model.pattern.shape
     return Variances(
         v=_sigma2(weighted, float(res.data_weights.sum()), 3, previous.v),
         b=_sigma2(res.prior, len(res.prior), 3, previous.b),
-        s=_sigma2(res.weights, support, 1, previous.s),
+        s=_sigma2(res.weights, n_v, n_j, previous.s),
         k=_sigma2(res.offsets, len(res.offsets), 3, previous.k),
     )

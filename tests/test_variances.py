@@ -20,10 +20,8 @@ def test_eq_12_recovers_the_noise_and_minimises_eq_8():
     total, count = float((res.offsets ** 2).sum()), res.offsets.size
     nll = lambda s2: 0.5 * count * np.log(s2) + total / (2 * s2)
     assert nll(var.k) < min(nll(var.k * 1.01), nll(var.k / 1.01))
-    # Eq. 10 counts the entries of U^2 s that the weights can reach, not all V x J.
-    reach = (abs(syn.model.umbrella2) @ abs(syn.model.pattern)).toarray() > 0
-    assert 0 < reach.sum() < 0.5 * reach.size and np.all(res.weights[~reach] == 0)
-    np.testing.assert_allclose(var.s, (res.weights ** 2).sum() / reach.sum())
+    # Eq. 10 as the paper counts it: V Gaussians of dimension J.
+    np.testing.assert_allclose(var.s, (res.weights ** 2).sum() / res.weights.size)
     assert var.b == fit.Variances().b  # no prior joints: the previous value is kept
 
 
