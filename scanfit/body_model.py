@@ -141,6 +141,10 @@ class BodyModel:
     def _kinematic_layout(self) -> "_Kinematics":
         return _Kinematics.of(self.skeleton)
 
+    @functools.cached_property
+    def _rbf_keys(self) -> "_RbfKeys":
+        return _RbfKeys.of(self.correctives)
+
     # --- construction ----------------------------------------------------------------------
     @classmethod
     def from_character(cls, fit_model, char, faces: np.ndarray, joint_names: tuple[str, ...],
@@ -234,6 +238,25 @@ def _merge_groups(sets: np.ndarray, group: np.ndarray, used: np.ndarray, keys: n
         label[label > b] -= 1
         sets, sizes = np.delete(sets, b, axis=0), np.delete(sizes, b)
     return sets, label[group]
+
+
+@dataclass(frozen=True)
+class _RbfKeys:
+    """The correctives' keys for the RBF values as one product: matrix (9D, C) key c's
+    rotation (raveled) in the rows of its joint, zeros elsewhere; squares (C,) ||K_c||^2;
+    scale (C,) -1 / (2 w^2) of the key's joint."""
+
+    matrix: np.ndarray
+    squares: np.ndarray
+    scale: np.ndarray
+
+    @classmethod
+    def of(cls, corr: cv.Correctives) -> "_RbfKeys":
+        flat = corr.key_rotations.reshape(-1, 9)
+        matrix = np.zeros((len(corr.joints), 9, corr.n_keys))
+        matrix[corr.key_joint, :, np.arange(corr.n_keys)] = flat
+        return cls(matrix.reshape(-1, corr.n_keys), (flat * flat).sum(axis=1),
+                   -1.0 / (2.0 * corr.width[corr.key_joint] ** 2))
 
 
 @dataclass(frozen=True)
@@ -422,10 +445,14 @@ class Identity:
 
     def rbf_weights(self, rbf_rot: np.ndarray) -> np.ndarray:
         """omega (P, C) of eq. 2 from the joints' RBF rotations (P, J, 3, 3)."""
-        corr = self.model.correctives
-        rot = np.take(rbf_rot, corr.joint_index[corr.key_joint], axis=1)    # (P, C, 3, 3)
-        sq = ((rot - corr.key_rotations) ** 2).sum(axis=(-2, -1))
-        return np.exp(-sq / (2.0 * corr.width[corr.key_joint] ** 2)) @ corr.interpolation
+        corr, keys = self.model.correctives, self.model._rbf_keys
+        rot = np.take(rbf_rot, corr.joint_index, axis=1).reshape(len(rbf_rot), -1)     # (P, 9D)
+        # ||R - K||^2 = ||R||^2 + ||K||^2 - 2 <R, K>: the inner products of every key with its
+        # joint's rotation are one (P, 9D) x (9D, C) product instead of (P, C, 3, 3) arrays.
+        sq = np.take((rot * rot).reshape(len(rot), -1, 9).sum(axis=-1), corr.key_joint, axis=1)
+        sq += keys.squares
+        sq -= 2.0 * (rot @ keys.matrix)
+        return np.exp(sq * keys.scale) @ corr.interpolation
 
     def pose(self, q: np.ndarray) -> np.ndarray:
         """Posed vertices (V, 3) for q (Q,), (P, V, 3) for q (P, Q), metres, in ``dtype``."""
