@@ -6,11 +6,15 @@ character vector is c_beta = W x_beta + c̄ = (v̄, b, k), the enveloping weight
 every scan a has its own pose q_a. The energy is eq. 8 with c replaced by W x + c̄, summed over
 subjects, plus the latent prior::
 
-    E = sum_beta [ data_beta / (2 sigma_v^2) + eq. 9_beta / (2 sigma_b^2) + eq. 11_beta / (2 sigma_k^2)
-                   + |x_beta|^2 / 2 ] + |W|^2 / (2 tau^2)
+    E = sum_beta [ data_beta / (2 sigma_v^2) + eq. 9_beta / (2 sigma_b^2) + |x_beta|^2 / 2 ]
+        + sum_m eq. 11(k_m) / (2 sigma_k^2) + |W|^2 / (2 tau^2)
 
-(the last a weak Gaussian prior on the components, one tau per part of c so that no unit
-dominates: with fewer subjects than components the MAP W is otherwise not unique).
+Eq. 11 is a prior on the mean offsets and on each offset component k_m (a smooth basis gives
+smooth offsets to everyone), not on each subject's k(x): on k(x) it would pull the latents
+towards whatever x makes the components cancel the mean's roughness, against the data (eq. 12
+gives it far more Gaussians than the data has). The last term is a weak Gaussian prior on the
+components, one tau per part of c so that no unit dominates: with fewer subjects than
+components the MAP W is otherwise not unique.
 
 The EM alternates blocks (§4.2.1), each kept only if it lowers E:
 
@@ -139,8 +143,8 @@ def poser(model: fit.Model, weights: np.ndarray) -> BodyModel:
 
 def subject_energy(model: fit.Model, shell: BodyModel, subject: Subject, char: fit.Character,
                    var: fit.Variances, x: np.ndarray) -> tuple[float, np.ndarray]:
-    """The subject's share of E (data, eq. 9, eq. 11 and the latent prior) and its posed
-    scans (T_beta, V, 3); shell: :func:`poser` of the weights."""
+    """The subject's share of E (data, eq. 9 and the latent prior) and its posed scans
+    (T_beta, V, 3); shell: :func:`poser` of the weights."""
     ident = Identity.build(shell, char.dress, char.bones, char.offsets)
     posed = ident.pose(char.poses).reshape(len(char.poses), -1, 3)
     conf = subject.data.data_weights(True)
@@ -150,12 +154,15 @@ def subject_energy(model: fit.Model, shell: BodyModel, subject: Subject, char: f
     if data.standard is not None and len(data.prior_joints):
         frames = ident.frames(char.poses[data.standard:data.standard + 1])[0][0]
         e += 0.5 * float(((frames[data.prior_joints, :3, 3] - data.prior_centres) ** 2).sum()) / var.b
-    e += 0.5 * float(((model.smoothness @ char.offsets) ** 2).sum()) / var.k + 0.5 * float(x @ x)
+    e += 0.5 * float(x @ x)
     return e, posed
 
 
-def _basis_prior(basis: Basis) -> float:
-    return 0.5 * sum(float((getattr(basis, part)[1:] ** 2).sum()) / tau ** 2 for part, tau in TAU.items())
+def _basis_prior(model: fit.Model, basis: Basis, var: fit.Variances) -> float:
+    """Eq. 11 on k̄ and every offset component, and the components' Gaussian prior."""
+    smooth = sum(float(((model.smoothness @ o) ** 2).sum()) for o in basis.offsets)
+    return 0.5 * smooth / var.k + 0.5 * sum(float((getattr(basis, part)[1:] ** 2).sum()) / tau ** 2
+                                          for part, tau in TAU.items())
 
 
 def _segments(subjects: list[Subject]) -> list[slice]:
@@ -166,7 +173,7 @@ def _segments(subjects: list[Subject]) -> list[slice]:
 def total_energy(model: fit.Model, subjects: list[Subject], state: PpcaState) -> tuple[float, float]:
     """E at ``state`` and the RMS (mm) of the model against the matched scans over the
     observed vertices (confidence > 0)."""
-    e, sq, n = _basis_prior(state.basis), 0.0, 0
+    e, sq, n = _basis_prior(model, state.basis, state.var), 0.0, 0
     shell = poser(model, state.weights)
     for s, seg, x in zip(subjects, _segments(subjects), state.latents):
         char = subject_character(state.basis, x, state.poses[seg], state.weights)
@@ -263,18 +270,13 @@ def _subject_system(model: fit.Model, basis: Basis, subject: Subject, x: np.ndar
 def fit_latent(model: fit.Model, basis: Basis, subject: Subject, x: np.ndarray, poses: np.ndarray,
                weights: np.ndarray, var: fit.Variances, iterations: int = 3) -> tuple[np.ndarray, np.ndarray]:
     """Levenberg-Marquardt on one subject's latent x (K,) and its poses (T_beta, Q) together,
-    W, c̄ and s fixed: data, eq. 9 and eq. 11 through c = W x + c̄, and the prior |x|^2 / 2.
-    x and q are strongly coupled (a shape change is partly a pose change), so they are solved
-    jointly rather than in turn. Exact Jacobians (q's from :func:`scanfit.fit.solve_poses`'s
-    system; eq. 11 is quadratic in x and enters exactly); a step is kept only if it lowers the
-    subject's energy. Returns x and the poses."""
+    W, c̄ and s fixed: data and eq. 9 through c = W x + c̄, and the prior |x|^2 / 2. x and q
+    are strongly coupled (a shape change is partly a pose change), so they are solved jointly
+    rather than in turn. Exact Jacobians (q's from :func:`scanfit.fit.solve_poses`'s system);
+    a step is kept only if it lowers the subject's energy. Returns x and the poses."""
     x = np.asarray(x, dtype=np.float64).copy()
     poses = np.asarray(poses, dtype=np.float64).copy()
-    n_k, n_o, n_q = basis.n_latent, basis.offset_components, poses.shape[1]
-    # Eq. 11 of k(x) = k̄ + sum_m x_m k_m: residual D k̄ + sum_m x_m D k_m.
-    d_k = np.stack([model.smoothness @ basis.offsets[m] for m in range(n_o + 1)])   # (Ko+1, E', 3)
-    k_jac = np.zeros((d_k[0].size, n_k))
-    k_jac[:, :n_o] = d_k[1:].reshape(n_o, -1).T
+    n_k, n_q = basis.n_latent, poses.shape[1]
     shell = poser(model, weights)
     conf = subject.data.data_weights(True)
 
@@ -287,9 +289,8 @@ def fit_latent(model: fit.Model, basis: Basis, subject: Subject, x: np.ndarray, 
         rs, jxs = _subject_system(model, basis, subject, x, poses, weights, var, "latents")
         char = subject_character(basis, x, poses, weights)
         h, g = np.zeros((n, n)), np.zeros(n)
-        r_k = np.tensordot(_z(x)[:n_o + 1], d_k, 1).ravel() / np.sqrt(var.k)
-        h[:n_k, :n_k] = k_jac.T @ k_jac / var.k + np.eye(n_k)
-        g[:n_k] = k_jac.T @ r_k / np.sqrt(var.k) + x
+        h[:n_k, :n_k] = np.eye(n_k)
+        g[:n_k] = x
         for p, (r, jx) in enumerate(zip(rs, jxs)):
             jq = fit._scan_system(model, subject.data, char, var, p, conf)[1]
             qs = slice(n_k + p * n_q, n_k + (p + 1) * n_q)
@@ -356,7 +357,7 @@ def solve_basis(model: fit.Model, subjects: list[Subject], state: PpcaState, chu
     The dress rows first, exactly: each vertex's mean and components (3 (K+1) unknowns) from
     every scan of every subject. Then the offsets one corrective joint at a time (Gauss-Seidel
     over joints): each vertex of the joint's region solves all its keys' mean and offset
-    components together, A^T A taken as a multiple of I and eq. 11 summed over subjects and
+    components together, A^T A taken as a multiple of I and eq. 11 on each of k̄, k_m
     linearised around the neighbours (as :func:`scanfit.fit.solve_offsets` does for one
     character).
     """
@@ -403,8 +404,6 @@ def solve_basis(model: fit.Model, subjects: list[Subject], state: PpcaState, chu
     dress_t = np.einsum("tm,mva->tva", zs, new_dress)
     target = np.einsum("tvba,tvb->tva", a_all, rhs) / np.where(alpha > 0, alpha, 1.0)[..., None] - dress_t
     zo = zs[:, :n_e]
-    z_subjects = np.stack([_z(x)[:n_e] for x in state.latents])
-    gram_z = z_subjects.T @ z_subjects                                            # eq. 11 summed over subjects
     gram = model.smoothness.T @ model.smoothness
     diag = gram.diagonal()
     new_offsets = basis.offsets.copy()
@@ -435,9 +434,9 @@ def solve_basis(model: fit.Model, subjects: list[Subject], state: PpcaState, chu
             d_r = diag[tb] / state.var.k                                          # (v, n)
             h = h.reshape(len(vs), len(keys), n_e, len(keys), n_e)
             idx = np.arange(len(keys))
-            h[:, idx, :, idx, :] += d_r.T[:, :, None, None] * gram_z
+            h[:, idx, :, idx, :] += d_r.T[:, :, None, None] * np.eye(n_e)
             g = g.reshape(len(vs), len(keys), n_e, 3)
-            g -= np.einsum("ef,fvna->vnea", gram_z, neighbours[:, tb]) / state.var.k
+            g -= neighbours[:, tb].transpose(1, 2, 0, 3) / state.var.k
             h = h.reshape(len(vs), size, size)
             h[:, np.arange(size), np.arange(size)] += ridge + 1e-12
             sol = np.linalg.solve(h, g.reshape(len(vs), size, 3)).reshape(len(vs), len(keys), n_e, 3)
@@ -592,10 +591,10 @@ def fit_subjects(model: fit.Model, basis: Basis, subjects: list[Subject], weight
 
 
 def pooled_residuals(model: fit.Model, subjects: list[Subject], state: PpcaState) -> fit.Residuals:
-    """Every subject's :class:`fit.Residuals` at ``state`` stacked into one (for eq. 12 over the
-    whole training set; the weight terms, shared, are taken once)."""
+    """Every subject's :class:`fit.Residuals` at ``state`` stacked into one, for eq. 12 over the
+    whole training set: the weight terms (shared) once, eq. 11 that of k̄ and the components."""
     parts = [fit.residuals(model, s.data, subject_character(state.basis, x, state.poses[seg], state.weights))
              for s, seg, x in zip(subjects, _segments(subjects), state.latents)]
     return fit.Residuals(np.concatenate([p.data for p in parts]), np.concatenate([p.data_weights for p in parts]),
                          np.concatenate([p.prior for p in parts]), parts[0].weights,
-                         np.concatenate([p.offsets for p in parts]), parts[0].sums)
+                         np.concatenate([model.smoothness @ o for o in state.basis.offsets]), parts[0].sums)

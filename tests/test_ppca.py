@@ -66,7 +66,7 @@ def test_fast_energy_matches_fit_residuals(pop):
     var = fit.Variances()
     e, _ = ppca.subject_energy(model, ppca.poser(model, weights), s, char, var, x[0])
     terms, _ = fit.energy(model, data, char, var)
-    expected = terms["data"] + terms["skeleton"] + terms["offsets"] + 0.5 * x[0] @ x[0]
+    expected = terms["data"] + terms["skeleton"] + 0.5 * x[0] @ x[0]
     assert e == pytest.approx(expected, rel=1e-9)
 
 
