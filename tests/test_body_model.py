@@ -90,6 +90,25 @@ def test_batches_larger_than_a_block_match_single_poses(syn):
     np.testing.assert_allclose(batch[-1], ident.pose(q[-1]), rtol=0, atol=1e-14)
 
 
+def test_every_block_and_vertex_run_boundary(syn, monkeypatch):
+    """Small kinematics blocks, pose blocks and vertex runs, none dividing its total: every
+    pose of the batch is still the fit's posing, in float64 and float32."""
+    from scanfit import body_model
+
+    monkeypatch.setattr(body_model, "KINEMATICS_BLOCK", 7)
+    monkeypatch.setattr(body_model, "POSE_BLOCK", 3)
+    monkeypatch.setattr(body_model, "VERTEX_CHUNK", 37)
+    model = _model(syn)
+    assert model.n_vertices % 37 and len(syn.truth.poses) == 5
+    q = np.concatenate([syn.truth.poses] * 3)                               # 15 poses: blocks 7, 7, 1
+    reference = np.concatenate([fit.posed(syn.model, syn.truth)] * 3)
+    exact = model.identity(model.subject("s00"))
+    assert len(exact.skin_chunks) == -(-model.n_vertices // 37)
+    np.testing.assert_allclose(exact.pose(q), reference, rtol=0, atol=1e-12)
+    fast = model.identity(model.subject("s00"), dtype=np.float32)
+    assert np.abs(fast.pose(q) - reference).max() < 1e-5
+
+
 def test_round_trip_through_the_model_artifact(syn, tmp_path):
     model = _model(syn)
     path = write_artifact(tmp_path / "model.h5", "model", model_datasets(model), template_hash=model.template_hash,
