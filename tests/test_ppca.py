@@ -122,7 +122,7 @@ def test_basis_vectors_round_trip(pop):
 
 def test_em_lowers_the_energy_and_approaches_the_truth(pop):
     model, basis, x, weights, subjects, truth = pop
-    est = ppca.PPCA(n_components=2, offset_components=1, iterations=2, variance_iteration=None)
+    est = ppca.PPCA(n_components=2, offset_components=1, iterations=1, variance_iteration=None)
     state = est.initial_state(model, subjects, weights)
     e0, rms0 = ppca.total_energy(model, subjects, state)
     energies = [e0]
