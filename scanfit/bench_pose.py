@@ -9,7 +9,8 @@ count; the ``*_wall`` figures are wall-clock, and ``load_average`` says how busy
 - ``ms_per_mesh``: one pose per call (median over the world's IK poses, repeated; ``_least``
   the fastest call, nearer what an idle machine gives); ``ms_per_mesh_float64`` the same in
   float64;
-- ``meshes_per_s_batch``: :data:`BATCH` poses in one call; ``meshes_per_s_batch_float64``;
+- ``meshes_per_s_batch``: :data:`BATCH` poses in one call (median over :data:`BATCH_REPEATS`
+  calls; ``_best`` the fastest); ``meshes_per_s_batch_float64`` the same in float64;
 - ``identity_ms``: precomputing one identity (character(x) and its posing structure);
 - ``peak_rss_mb``: the process's peak resident memory after the batches (with ``--only pose``
   that is this section alone).
@@ -30,6 +31,7 @@ import numpy as np
 from .body_model import BodyModel
 
 BATCH = 1000
+BATCH_REPEATS = 3
 SINGLE_REPEATS = 5
 CHECKED = 100      # batch poses whose float32 meshes are compared with float64
 
@@ -91,11 +93,17 @@ def _per_mesh_ms(ident, poses: np.ndarray) -> tuple[float, float, float]:
     return 1e3 * float(np.median(cpu)), 1e3 * float(np.median(wall)), 1e3 * float(np.min(cpu))
 
 
-def _batch_rate(ident, poses: np.ndarray) -> tuple[float, float, np.ndarray]:
-    """(CPU meshes/s, wall meshes/s, the meshes) of posing ``poses`` in one call."""
-    c, w = time.process_time(), time.perf_counter()
-    out = ident.pose(poses)
-    return len(poses) / (time.process_time() - c), len(poses) / (time.perf_counter() - w), out
+def _batch_rate(ident, poses: np.ndarray) -> tuple[float, float, float, np.ndarray]:
+    """(median CPU meshes/s, median wall meshes/s, best CPU meshes/s, the meshes) of posing
+    ``poses`` in one call, repeated :data:`BATCH_REPEATS` times."""
+    cpu, wall = [], []
+    for _ in range(BATCH_REPEATS):
+        out = None                                  # the previous batch's meshes freed first
+        c, w = time.process_time(), time.perf_counter()
+        out = ident.pose(poses)
+        cpu.append(time.process_time() - c)
+        wall.append(time.perf_counter() - w)
+    return len(poses) / np.median(cpu), len(poses) / np.median(wall), len(poses) / np.min(cpu), out
 
 
 def pose_section(world) -> dict:
@@ -118,8 +126,8 @@ def pose_section(world) -> dict:
     for suffix, ident in (("", fast), ("_float64", exact)):
         (figures[f"ms_per_mesh{suffix}"], figures[f"ms_per_mesh{suffix}_wall"],
          figures[f"ms_per_mesh{suffix}_least"]) = _per_mesh_ms(ident, poses)
-        cpu, wall, out = _batch_rate(ident, batch)
-        figures[f"meshes_per_s_batch{suffix}"], figures[f"meshes_per_s_batch{suffix}_wall"] = cpu, wall
+        (figures[f"meshes_per_s_batch{suffix}"], figures[f"meshes_per_s_batch{suffix}_wall"],
+         figures[f"meshes_per_s_batch{suffix}_best"], out) = _batch_rate(ident, batch)
         if not suffix:
             sample = out[:CHECKED].astype(np.float64)
         del out

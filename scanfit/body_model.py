@@ -6,13 +6,16 @@ the correctives' keys are shared by everyone. Posing an identity x at a pose q i
 key blend of the offsets) followed by eq. 1 (linear blend skinning).
 
 The real-time path (:class:`Identity`) precomputes everything that depends only on x: the dress
-shape, the offsets rearranged as dense per-vertex-group blocks (:class:`_BlendLayout`), the
-dress frames' inverses, the joints' bone-dependent translations and carrying rotations. Per
-pose it then computes every joint's local rotation at once, forward kinematics one tree level
-at a time, the RBF values of the keys, the key blend (one small dense product per vertex
-group) and the skinning (sparse (V, J) products with the joints' transforms), vectorised over
-a block of poses and, for the skinning, over cache-sized chunks of vertices. float32 arithmetic
-(``dtype``) roughly halves the time at a sub-micrometre cost (see :mod:`scanfit.bench_pose`).
+shape and the offsets rearranged as dense per-vertex-group blocks (:class:`_BlendLayout`), the
+dress frames' inverses, the joints' bone-dependent translations and carrying rotations, and the
+weights as dense runs of vertices over the few joints that move them (:class:`_SkinChunk`). Per
+block of poses it then computes every joint's local rotation at once, forward kinematics one
+tree level at a time, the RBF values of the keys (one product with the keys' rotations), the key
+blend (one small dense product per vertex group, v̄ included) and the skinning: per run of
+vertices, every vertex's blended transform sum_j s_ij M_j D_j^-1 as one batched dense product
+and 12 multiply-adds per vertex and pose over arrays contiguous over the run and the poses.
+float32 arithmetic (``dtype``) roughly halves the time at a sub-micrometre cost (see
+:mod:`scanfit.bench_pose`).
 
 Shapes: V vertices, J skinning frames (= skeleton joints), Q pose DOFs, B bone DOFs, C keys,
 N offset rows, K latent dimensions, L = 3V + B + 3N, P poses. Metres and radians.
