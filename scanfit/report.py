@@ -100,8 +100,7 @@ def model_section(fit_model: fit.Model, body_model, subjects: list[tuple[str, li
     if not subjects:
         section.missing = "no matched scans of the model's subjects"
         return section
-    rows = np.repeat(np.arange(fit_model.pattern.shape[0]), np.diff(fit_model.pattern.indptr))
-    weights = np.asarray(body_model.weights[rows, fit_model.pattern.indices]).ravel()
+    weights = pattern_weights(fit_model, body_model)
     ids, meshes, errors = [], [], []
     for subject, scan_ids, targets, confidence, poses in subjects:
         dress, bones, offsets = body_model.character(body_model.subject(subject))
@@ -125,6 +124,41 @@ def model_section(fit_model: fit.Model, body_model, subjects: list[tuple[str, li
     section.text = (f"Each training subject's identity x in the {body_model.n_latent}-dimensional model, posed "
                     "to each of its matched scans (poses solved, everything else from the model) and "
                     "coloured by its distance to the matched scan.")
+    return section
+
+
+def pattern_weights(fit_model: fit.Model, body_model) -> np.ndarray:
+    """(Z,) the model's shared weights s on the fit structure's influence pattern."""
+    rows = np.repeat(np.arange(fit_model.pattern.shape[0]), np.diff(fit_model.pattern.indptr))
+    return np.asarray(body_model.weights[rows, fit_model.pattern.indices]).ravel()
+
+
+def novel_pose_comparison_section(fit_model: fit.Model, body_model, subject: str, pose_ids: list[str],
+                                  poses: np.ndarray, reference: np.ndarray, count: int = 2) -> Section:
+    """Fig. 5: a subject of the model in poses it was never scanned in (poses (P, Q) of other
+    scans), with SSD alone, with the average person's correctives (the offsets of c̄) and with
+    its own correlated correctives (the offsets of W x + c̄); coloured by the move from SSD (mm).
+    The ``count`` poses where its own correctives move the surface most are shown."""
+    section = Section(f"Model subject {subject} in novel poses: SSD, average correctives, its own (Fig. 5)")
+    if len(pose_ids) == 0:
+        section.missing = "no poses of other subjects' scans in the skeletons artifact"
+        return section
+    dress, bones, offsets = body_model.character(body_model.subject(subject))
+    average = body_model.split(body_model.mean)[2]
+    char = fit.Character(dress, bones, np.asarray(poses, float), pattern_weights(fit_model, body_model), offsets)
+    order, ssd, ours, shift = novel_pose_meshes(fit_model, char, poses, count)
+    mean_k = fit.posed(fit_model, replace(char, poses=np.asarray(poses, float)[order], offsets=average))
+    for k, index in enumerate(order):
+        moved_mean = 1e3 * np.linalg.norm(mean_k[k] - ssd[k], axis=1)
+        meshes = [render.aligned(m, reference) for m in (ssd[k], mean_k[k], ours[k])]
+        top = max(float(shift[k].max()), float(moved_mean.max()), 1e-3)
+        png = render.heat_map_row(meshes, np.asarray(body_model.faces), [None, moved_mean, shift[k]],
+                                  ["SSD alone", "average person's correctives", f"{subject}'s own correctives"],
+                                  top, "move from SSD (mm)", views=("front", "side"))
+        section.figures.append(Figure(png, f"{subject} in the pose of {pose_ids[index]}: SSD alone, the mean "
+                                           "model's correctives, and the subject's correlated correctives."))
+    section.text = ("As the paper's Fig. 5: pose-dependent correctives of a subject scanned in few poses come "
+                    "from the correlated model (its x), not from one average person.")
     return section
 
 

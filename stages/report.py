@@ -90,8 +90,14 @@ def _model(bundle, path: Path, project, matched: dict, skeletons: Path) -> list[
             subjects.append((subject.id, ids, np.stack([matched[i][0] for i in ids]),
                              np.stack([matched[i][1] for i in ids]), np.stack([poses[i].q for i in ids])))
     fit_model = report.character_model(bundle, body_model.correctives, body_model.skeleton)
-    return [report.model_section(fit_model, body_model, subjects, bundle.template.vertices),
-            report.weight_series_section(body_model)]
+    sections = [report.model_section(fit_model, body_model, subjects, bundle.template.vertices)]
+    if subjects:  # Fig. 5 for the subject scanned in the fewest poses, in the other subjects' poses
+        few = min(subjects, key=lambda s: len(s[1]))
+        novel = [i for i in poses if i not in few[1]]
+        sections.append(report.novel_pose_comparison_section(
+            fit_model, body_model, few[0], novel, np.stack([poses[i].q for i in novel]) if novel else np.zeros((0, 0)),
+            bundle.template.vertices))
+    return sections + [report.weight_series_section(body_model)]
 
 
 def run(project_path: str | Path, work: str | Path, out: str | Path, bench: str | Path | None = None,

@@ -119,6 +119,18 @@ def test_model_section_reconstructs_the_scans_of_its_subjects(synthetic):
     assert report.model_section(fit_model, body, [], t.vertices).missing
 
 
+def test_novel_pose_comparison_shows_ssd_average_and_own_correctives(trend_model):
+    bundle = fs.template_bundle()
+    fit_model = report.character_model(bundle, trend_model.correctives, trend_model.skeleton)
+    poses = fit.normalised_quaternions(bundle.skeleton, np.random.default_rng(2).normal(
+        scale=0.3, size=(3, bundle.skeleton.n_pose_dofs)))
+    section = report.novel_pose_comparison_section(fit_model, trend_model, "s01", ["p0", "p1", "p2"], poses,
+                                                   bundle.template.vertices, count=2)
+    assert not section.missing and len(section.figures) == 2
+    assert report.novel_pose_comparison_section(fit_model, trend_model, "s01", [], np.zeros((0, 0)),
+                                                bundle.template.vertices).missing
+
+
 def test_weight_series_edits_along_the_trend(trend_model):
     section = report.weight_series_section(trend_model, changes_kg=(-10.0, 0.0, 10.0))
     assert not section.missing and len(section.figures) == 1
