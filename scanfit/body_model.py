@@ -371,7 +371,7 @@ class Identity:
     """One identity x made ready for posing (the real-time path).
 
     dress (V, 3) v̄; bones (B,) b; offsets (N, 3) k; blocks (G,) each vertex group's offsets
-    and dress (3 V_g, C_g + 1) (see :class:`_BlendLayout`); translations (J, 3) each joint's
+    and dress, coordinate-major (3, V_g, C_g + 1) (see :class:`_BlendLayout`); translations (J, 3) each joint's
     offset from its parent (bone-dependent); carrying (nb, 3, 3) the bone rotation factors;
     inverse_dress (J, 4, 4) M_{q̄,b}^-1; skin_t (J, V) the model's weights, dense and
     transposed, for one pose; skin_chunks the weights in runs of :data:`VERTEX_CHUNK` vertices
@@ -398,10 +398,12 @@ class Identity:
               dtype=np.float64) -> "Identity":
         skel, kin, blend = model.skeleton, model._kinematic_layout, model._blend_layout
         flat = np.append(offsets.astype(dtype).ravel(), dtype(0))      # a zero for merged groups' padding
-        grouped_dress = dress.astype(dtype)[blend.order].reshape(-1, 1)
-        blocks = tuple(np.ascontiguousarray(np.hstack([flat[g], grouped_dress[3 * blend.starts[i]:3 * blend.starts[i + 1]]])
-                                            .reshape(-1, 3, len(g[0]) + 1).transpose(1, 0, 2))
-                       for i, g in enumerate(blend.gathers))
+        grouped_dress = dress.astype(dtype)[blend.order]
+        blocks = []
+        for g, gather in enumerate(blend.gathers):                           # (3 V_g, C_g) -> (3, V_g, C_g + 1)
+            block = np.concatenate([flat[gather].reshape(-1, 3, gather.shape[1]),
+                                    grouped_dress[blend.starts[g]:blend.starts[g + 1], :, None]], axis=2)
+            blocks.append(np.ascontiguousarray(block.transpose(1, 0, 2)))
         translations = np.stack([skel.offset_axes[j].T @ bones[list(skel.offset_dofs[j])]
                                  for j in range(skel.n_joints)])
         translations[kin.root] += skel.root_position
@@ -413,7 +415,7 @@ class Identity:
             rows = skin[lo:lo + VERTEX_CHUNK]
             cols = np.unique(rows.indices)
             chunks.append(_SkinChunk(lo, lo + rows.shape[0], cols, rows[:, cols].toarray()))
-        return cls(model, dress, bones, offsets, blocks, translations, carrying, rigid_inverse(dress_frames),
+        return cls(model, dress, bones, offsets, tuple(blocks), translations, carrying, rigid_inverse(dress_frames),
                    np.ascontiguousarray(skin.T.toarray()), tuple(chunks), dtype)
 
     def local_rotations(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
