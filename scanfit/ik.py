@@ -37,8 +37,8 @@ import scipy.sparse as sp
 from scipy.spatial.transform import Rotation
 
 from .errors import ScanfitError
-from .skeleton import Skeleton, forward_kinematics, joint_centres
-from .skinning import kinematics, rigid_points_jacobian
+from .skeleton import Skeleton, forward_kinematics, forward_kinematics_jacobian, joint_centres
+from .skinning import Kinematics, rigid_points, rigid_points_jacobian
 
 if TYPE_CHECKING:
     from .assets import MakeHumanAssets
@@ -49,6 +49,11 @@ if TYPE_CHECKING:
 _NO_MARKERS = ("shoulder_l", "shoulder_r", "elbow_l", "elbow_r")
 # Joints whose markers define the subject's rigid placement (the torso).
 _TORSO = ("root", "waist", "back")
+# Landmarks on the shoulder girdle, which this skeleton's clavicle stands for: the acromion is
+# a point of the scapula, but MakeHuman's upper-arm weights cover it, and riding on the
+# humerus it swings with a raised arm that the scapula does not follow, is rejected as
+# mislabelled and leaves the shoulder unconstrained (measured: 45-70 mm shoulder errors).
+_ON_CLAVICLE = {"Lt. Acromion": "clavicle_l", "Rt. Acromion": "clavicle_r"}
 
 
 # --- marker attachment ------------------------------------------------------------------------
@@ -58,7 +63,8 @@ def marker_joints(template: Template, skeleton: Skeleton, assets: MakeHumanAsset
 
     The joint with the largest MakeHuman game_engine weight at the marker (barycentric blend of
     its face's corners), with the upper arm and forearm split into their 50 % / 100 % twist
-    halves as the influence regions are (:mod:`scanfit.regions`).
+    halves as the influence regions are (:mod:`scanfit.regions`); the acromions ride on the
+    clavicles (:data:`_ON_CLAVICLE`).
     """
     from .regions import split_joint_weights
 
@@ -66,7 +72,11 @@ def marker_joints(template: Template, skeleton: Skeleton, assets: MakeHumanAsset
     weights[:, [skeleton.index(n) for n in _NO_MARKERS]] = 0.0
     m = template.markers
     at_marker = np.einsum("mk,mkj->mj", m.bary, weights[template.faces[m.face]])
-    return np.argmax(at_marker, axis=1).astype(np.int64)
+    joint = np.argmax(at_marker, axis=1).astype(np.int64)
+    for name, clavicle in _ON_CLAVICLE.items():
+        if name in m.names:
+            joint[m.names.index(name)] = skeleton.index(clavicle)
+    return joint
 
 
 def rest_offsets(skeleton: Skeleton, marker_joint: np.ndarray, rest_markers: np.ndarray) -> np.ndarray:
@@ -336,13 +346,13 @@ class IkSettings:
     prior_sigma_m: float = 0.003
     offset_sigma_m: float = 0.030
     pose_sigma_rad: float = 1.0
-    # The clavicle carries no marker of its own (the acromion rides on the upper arm), so
-    # only a stiffer prior stops it from taking up the arm's rotation; anatomically it moves
-    # a few tens of degrees at most.
+    # The clavicle carries one marker (the acromion), on skin that a raised arm drags along,
+    # so only a stiffer prior stops it from taking up the arm's rotation; anatomically it
+    # moves a few tens of degrees at most.
     clavicle_sigma_rad: float = 0.2
     # Sigma of each clavicle quaternion component's departure from the standard scan's:
     # the shoulder girdle moves little between poses, and without it the clavicle takes up
-    # whatever the arm's skin markers (on skin the clavicle shares) disagree on.
+    # whatever the arm's skin markers disagree on (the acromion, when it is rejected).
     clavicle_motion_sigma_rad: float = 0.05
     carrying_sigma_rad: float = 0.2
     quaternion_sigma: float = 0.01
@@ -509,29 +519,37 @@ class _Terms:
     n_robust 3-row groups are the markers, whose loss is robust."""
 
     r: np.ndarray
-    jac: sp.csr_matrix
+    jac: sp.csr_matrix | None    # None when only the residuals were asked for
     n_robust: int
     markers: np.ndarray           # (S, M, 3) fitted marker positions
 
 
-def _terms(p: _Problem, x: np.ndarray, active: np.ndarray) -> _Terms:
-    """All residuals and their analytic Jacobian; active (S, M) bool: markers in the fit."""
+def _terms(p: _Problem, x: np.ndarray, active: np.ndarray, jacobian: bool = True) -> _Terms:
+    """All residuals and their analytic Jacobian (None unless ``jacobian``: a trial step
+    needs only its energy); active (S, M) bool: markers in the fit."""
     sk, st = p.skeleton, p.settings
     n_b, n_s, n_m = p.sizes
     n_q = sk.n_pose_dofs
     b, q, l = p.split(x)
-    kin = kinematics(sk, q, b)
-    pos, d_q, d_b, d_l = rigid_points_jacobian(kin, p.marker_joint, l)
+    # Markers ride rigidly on their joints, so the dress frames (half of what
+    # :func:`scanfit.skinning.kinematics` computes) are not needed.
+    if jacobian:
+        kin = Kinematics(*forward_kinematics_jacobian(sk, q, b), dress_frames=None, ddress_db=None)
+        pos, d_q, d_b, d_l = rigid_points_jacobian(kin, p.marker_joint, l)
+    else:
+        kin = Kinematics(forward_kinematics(sk, q, b), None, None, None, None)
+        pos = rigid_points(kin.frames, p.marker_joint, l)
     col_q, col_l = n_b, n_b + n_s * n_q
     rows, cols, vals, res = [], [], [], []
     n_rows = 0
 
-    def block(r: np.ndarray, parts: list[tuple[np.ndarray, np.ndarray]]) -> None:
-        """Append residual groups r (G, 3) with Jacobian parts [(values (G, 3, K), cols (G, K))]."""
+    def block(r: np.ndarray, parts) -> None:
+        """Append residual groups r (G, 3) with Jacobian parts, a callable returning
+        [(values (G, 3, K), cols (G, K))] (called only when the Jacobian is wanted)."""
         nonlocal n_rows
         g = len(r)
         row = n_rows + np.arange(3 * g).reshape(g, 3)
-        for v, c in parts:
+        for v, c in (parts() if jacobian else ()):
             rows.append(np.broadcast_to(row[:, :, None], v.shape).ravel())
             cols.append(np.broadcast_to(c[:, None, :], v.shape).ravel())
             vals.append(v.ravel())
@@ -541,22 +559,22 @@ def _terms(p: _Problem, x: np.ndarray, active: np.ndarray) -> _Terms:
     s_idx, m_idx = np.nonzero(active)
     inv = 1.0 / st.marker_sigma_m
     block((pos[s_idx, m_idx] - p.measured[s_idx, m_idx]) * inv,
-          [(d_b[s_idx, m_idx] * inv, np.broadcast_to(np.arange(n_b), (len(s_idx), n_b))),
-           (d_q[s_idx, m_idx] * inv, col_q + s_idx[:, None] * n_q + np.arange(n_q)),
-           (d_l[s_idx, m_idx] * inv, col_l + 3 * m_idx[:, None] + np.arange(3))])
+          lambda: [(d_b[s_idx, m_idx] * inv, np.broadcast_to(np.arange(n_b), (len(s_idx), n_b))),
+                   (d_q[s_idx, m_idx] * inv, col_q + s_idx[:, None] * n_q + np.arange(n_q)),
+                   (d_l[s_idx, m_idx] * inv, col_l + 3 * m_idx[:, None] + np.arange(3))])
     n_robust = len(s_idx)
     if len(p.prior_rows):
         s0, jr, inv = p.prior_scans, p.prior_rows, 1.0 / p.prior_sigmas[:, None]
         g = len(jr)
         block((kin.frames[s0, jr, :3, 3] - p.prior_targets) * inv,
-              [(kin.dframes_db[s0, jr, :, :3, 3].transpose(0, 2, 1) * inv[..., None],
-                np.broadcast_to(np.arange(n_b), (g, n_b))),
-               (kin.dframes_dq[s0, jr, :, :3, 3].transpose(0, 2, 1) * inv[..., None],
-                col_q + s0[:, None] * n_q + np.arange(n_q))])
+              lambda: [(kin.dframes_db[s0, jr, :, :3, 3].transpose(0, 2, 1) * inv[..., None],
+                        np.broadcast_to(np.arange(n_b), (g, n_b))),
+                       (kin.dframes_dq[s0, jr, :, :3, 3].transpose(0, 2, 1) * inv[..., None],
+                        col_q + s0[:, None] * n_q + np.arange(n_q))])
     # Offsets near the template's: identity Jacobian blocks.
     inv = 1.0 / st.offset_sigma_m
     block((l - p.offsets_prior) * inv,
-          [(np.broadcast_to(np.eye(3) * inv, (n_m, 3, 3)), col_l + 3 * np.arange(n_m)[:, None] + np.arange(3))])
+          lambda: [(np.broadcast_to(np.eye(3) * inv, (n_m, 3, 3)), col_l + 3 * np.arange(n_m)[:, None] + np.arange(3))])
     # Scalar priors, padded to 3-row groups by stacking them as (G, 3): pose angles and
     # carrying angles towards zero.
     scalar_r, scalar_c, scalar_v = [], [], []
@@ -607,8 +625,8 @@ def _terms(p: _Problem, x: np.ndarray, active: np.ndarray) -> _Terms:
     vals.append((quat / norm[..., None] * inv).ravel())
     res.append(((norm - 1.0) * inv).ravel())
     n_rows += n_k
-    jac = sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
-                        shape=(n_rows, len(x)))
+    jac = (sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+                         shape=(n_rows, len(x))) if jacobian else None)
     return _Terms(np.concatenate(res), jac, n_robust, pos)
 
 
@@ -651,7 +669,7 @@ def _levenberg_marquardt(p: _Problem, x: np.ndarray, active: np.ndarray, free: n
             if step is not None:
                 trial = x.copy()
                 trial[free] += step
-                t_new = _terms(p, trial, active)
+                t_new = _terms(p, trial, active, jacobian=False)
                 c_new, w_new = _robust(t_new, kappa)
                 if c_new < cost:
                     break
@@ -659,7 +677,7 @@ def _levenberg_marquardt(p: _Problem, x: np.ndarray, active: np.ndarray, free: n
             if lam > 1e12:
                 return x, cost, it, True  # no step lowers the energy: a minimum to precision
         decrease = cost - c_new
-        x, terms, cost, w = trial, t_new, c_new, w_new
+        x, terms, cost, w = trial, _terms(p, trial, active), c_new, w_new
         lam = max(lam / 3.0, 1e-9)
         if decrease <= st.tolerance * max(cost, 1.0):
             return x, cost, it, True
@@ -787,7 +805,7 @@ def fit_subject(skeleton: Skeleton, model: MarkerModel, rest_markers: np.ndarray
         x, cost, its_all, converged = _levenberg_marquardt(problem, x, active, np.ones_like(poses_only),
                                                            settings.robust_scale)
         iterations += its + its_all
-        residuals = _terms(problem, x, active).markers - measured
+        residuals = _terms(problem, x, active, jacobian=False).markers - measured
         error = np.where(active, np.linalg.norm(np.nan_to_num(residuals), axis=2), 0.0)
         # Only the worst offenders: a mislabelled marker drags its neighbours (and, in the
         # standard scan, the prior) along, and those must not be rejected with it.

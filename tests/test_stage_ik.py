@@ -50,6 +50,10 @@ def test_ik_writes_skeletons_and_skips_sparse_scan(tmp_path: Path, template_arti
     assert art.attributes["skipped"] == '["s00_sparse"]'
     assert art["scans/standard"].tolist() == [True, False]
     assert np.nanmax(np.linalg.norm(art["scans/marker_residuals"], axis=2)) < 0.02
+    # The acromion is the shoulder girdle's, not the upper arm's (whose skin weights cover it).
+    names, joints = list(art["marker_names"]), list(art["joint_names"])
+    assert [joints[art["marker_joint"][names.index(f"{side}. Acromion")]] for side in ("Lt", "Rt")] == \
+        ["clavicle_l", "clavicle_r"]
 
 
 def test_ik_refuses_unknown_subject(tmp_path: Path, template_artifact: Path):
