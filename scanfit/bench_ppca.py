@@ -65,18 +65,10 @@ def ppca_section(world, iterations: int = 3) -> dict:
     import time
     from pathlib import Path
 
-    import h5py
-
-    from stages.fit_subject import run as fit_new_subject
-    from stages.match import scan_markers
     from stages.ppca import load_ppca_job, run_job
 
-    from .artifacts import load_model, load_template
     from .inputs import read_project
-    from .landmarks import CAESAR_LANDMARKS
     from .ppca import PPCA
-    from .subject_fit import fit_structure
-    from .world.novel import novel_poses
 
     folder = Path(world.folder) / "work" / "bench"
     proj = read_project(world.project)
@@ -85,39 +77,61 @@ def ppca_section(world, iterations: int = 3) -> dict:
     missing = [str(p) for p in needed if not p.is_file()]
     if missing:
         return {"skipped": f"missing inputs: {', '.join(missing[:3])}{' ...' if len(missing) > 3 else ''}"}
-    two_pose = [s for s in proj.subjects if len(s.scans) <= 2]
-    held = two_pose[-HOLDOUT:]
+    held = [s for s in proj.subjects if len(s.scans) <= 2][-HOLDOUT:]
     start = time.perf_counter()
     est = PPCA(iterations=iterations)
     job = load_ppca_job(world.project, *needed[:3], folder / "matched", est,
                         holdout_subjects=tuple(s.id for s in held))
-    out = folder / "model.h5"
-    run_job(job, out, restart=True, echo=lambda _m: None)
-    train_seconds = time.perf_counter() - start
-    bundle = load_template(needed[0])
-    body = load_model(out, bundle.hash)
+    run_job(job, folder / "model.h5", restart=True, echo=lambda _m: None)
+    figures = model_figures(world, folder / "model.h5")
+    return figures | {"train_seconds": time.perf_counter() - start - figures["evaluation_seconds"],
+                      "n_components": est.n_components, "offset_components": est.offset_components,
+                      "iterations": iterations}
+
+
+def model_figures(world, model_path) -> dict:
+    """Every figure but the training time of the model in ``model_path`` (trained on the world's
+    subjects but the :data:`HOLDOUT` last two-pose ones)."""
+    import time
+    from pathlib import Path
+
+    import h5py
+
+    from stages.fit_subject import run as fit_new_subject
+    from stages.match import scan_markers
+
+    from .artifacts import load_model, load_template
+    from .inputs import read_project
+    from .landmarks import CAESAR_LANDMARKS
+    from .subject_fit import fit_structure
+    from .world.novel import novel_poses
+
+    start = time.perf_counter()
+    folder = Path(world.folder) / "work" / "bench"
+    proj = read_project(world.project)
+    bundle = load_template(folder / "template.h5")
+    body = load_model(model_path, bundle.hash)
     structure = fit_structure(body, bundle)
-    with h5py.File(out, "r") as h5:
-        train_rms = float(h5.attrs["rms_mm"])
+    with h5py.File(model_path, "r") as h5:
+        train_rms, status = float(h5.attrs["rms_mm"]), str(h5.attrs["status"])
+    held = [s for s in proj.subjects if s.id not in body.subject_ids]
 
     def truth_of(scan_id):
         with h5py.File(Path(world.truth) / "scans" / f"{scan_id}.h5", "r") as h5:
             return h5["correspondence"][()]
 
-    start = time.perf_counter()
     sq_match, sq_truth = [], []
     for s in held:
         entries = list(s.scans)
         standard = [e.id for e in entries].index(s.standard_scan)
-        result, ids, matched = fit_new_subject(out, tuple(e.mesh for e in entries), needed[0], standard,
-                                               progress=False)
+        result, ids, matched = fit_new_subject(model_path, tuple(e.mesh for e in entries), folder / "template.h5",
+                                               standard, progress=False)
         seen = matched["confidence"] > 0
         sq_match.append(((result.posed - matched["targets"]) ** 2).sum(axis=-1)[seen])
         truth = np.stack([truth_of(e.id) for e in entries])
         sq_truth.append(((result.posed - truth) ** 2).sum(axis=-1))
-    novel_subject_seconds = time.perf_counter() - start
 
-    trained = [s for s in two_pose if s not in held][:NOVEL_SUBJECTS]
+    trained = [s for s in proj.subjects if len(s.scans) <= 2 and s.id in body.subject_ids][:NOVEL_SUBJECTS]
     many = max(proj.subjects, key=lambda s: len(s.scans))
     index = {s.id: k for k, s in enumerate(proj.subjects)}
     std_markers = [scan_markers(s.scan(s.standard_scan), tuple(CAESAR_LANDMARKS), bundle.template.markers.names)
@@ -127,10 +141,8 @@ def ppca_section(world, iterations: int = 3) -> dict:
                "novel_subject_truth_rms_mm": _rms_mm(sq_truth)}
     figures |= novel_pose_figures(body, structure, bundle, [s.id for s in trained], std_markers, novel, many.id)
     pose = figures["novel_pose_rms_mm"]
-    figures |= {"novel_pose_ours_below_ssd_pct": 100.0 * (1.0 - pose["ours"] / pose["ssd"]),
-                "train_seconds": train_seconds, "novel_subject_seconds": novel_subject_seconds,
-                "n_components": est.n_components, "offset_components": est.offset_components,
-                "iterations": iterations, "train_subjects": list(body.subject_ids),
-                "heldout_subjects": [s.id for s in held], "novel_pose_subjects": [s.id for s in trained],
-                "novel_pose_kinds": list(NOVEL_KINDS), "many_pose_subject": many.id}
-    return figures
+    return figures | {"novel_pose_ours_below_ssd_pct": 100.0 * (1.0 - pose["ours"] / pose["ssd"]),
+                      "model_status": status, "evaluation_seconds": time.perf_counter() - start,
+                      "train_subjects": list(body.subject_ids), "heldout_subjects": [s.id for s in held],
+                      "novel_pose_subjects": [s.id for s in trained], "novel_pose_kinds": list(NOVEL_KINDS),
+                      "many_pose_subject": many.id}
