@@ -59,11 +59,14 @@ def train_figures(model: fit.Model, data: fit.FitData, char: fit.Character,
 HELDOUT = ("pose05-bent-elbows", "pose09-any")  # pose names of the many-pose subject kept out
 
 
-def fit_section(world, iterations: tuple[int, ...] = (10, 20, 40, 20), subject: str | None = None) -> dict:
+def fit_section(world, iterations: tuple[int, ...] = (10, 20, 80, 40), subject: str | None = None) -> dict:
     """Bench section: fit the world's first many-pose subject (or ``subject``) from the
     artifacts the earlier sections left under ``world.folder/work/bench`` (template, weights,
     skeletons, matched/), holding out the scans named in :data:`HELDOUT`; skipped when an
-    input is missing. Settings are tuned on another many-pose subject than the reported one."""
+    input is missing. Settings are tuned on another many-pose subject than the reported one:
+    on s01 of the small world, 80 + 40 iterations in the k stages instead of 40 + 20 gave train
+    RMS 3.05 instead of 3.29 mm (held-out arm 9.7 vs 9.6 mm) in 1.7 times the time; rounds of
+    10 instead of 25 L-BFGS-B iterations were worse (3.11 vs 2.66 mm after the k stage)."""
     import resource
     import time
     from pathlib import Path
