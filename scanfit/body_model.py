@@ -473,8 +473,8 @@ class Identity:
             omega, entries = self._pose_terms(q[start:start + KINEMATICS_BLOCK])
             for lo in range(0, len(omega[0]), POSE_BLOCK):
                 hi = lo + POSE_BLOCK
-                self._pose_block(omega[:, lo:hi], np.ascontiguousarray(entries[:, :, lo:hi]), out[start + lo:start + hi],
-                                 buffers)
+                self._pose_block(omega[:, lo:hi], np.ascontiguousarray(entries[:, :, lo:hi]),
+                                 out[start + lo:start + hi], buffers)
         return out
 
     def _pose_terms(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
