@@ -523,8 +523,8 @@ class Identity:
         :meth:`_pose_terms`) into out (P, V, 3). Eq. 1 over runs of vertices small enough for
         the CPU cache: the run's blended transforms (12, n, P) are one batched dense product of
         its weights with its joints' transform entries, then 12 multiply-adds per vertex and
-        pose over arrays contiguous over the run and the poses. buffers: work arrays by size,
-        reused between calls."""
+        pose over arrays contiguous over the run and the poses. buffers: work arrays by pose
+        count (the blended dress) and by run length and pose count, reused between calls."""
         n_p, n_v, layout = omega.shape[1], self.model.n_vertices, self.model._blend_layout
 
         def work(n: int) -> tuple[np.ndarray, ...]:
@@ -533,7 +533,9 @@ class Identity:
                                         ((3, n, n_p), (12, n, n_p), (3, n, n_p), (3, n, n_p)))
             return buffers[n, n_p]
 
-        blended = work(n_v)[0]
+        if n_p not in buffers:
+            buffers[n_p] = np.empty((3, n_v, n_p), self.dtype)
+        blended = buffers[n_p]
         self._blend(omega, blended)
         for c in self.skin_chunks:
             dress, t, term, posed = work(c.hi - c.lo)
