@@ -78,21 +78,28 @@ def test_missing_markers_are_allowed(skel, world):
     np.testing.assert_allclose(result.bones, world["b"], atol=5e-4)
 
 
+SWAP_SETTINGS = ik.IkSettings(min_markers=10)
+
+
+@pytest.fixture(scope="module")
+def clean_fit(skel, world):
+    """The unaltered subject fitted with the prior (shared by the swap cases: fits are slow)."""
+    return fit(skel, world, world["measured"], SWAP_SETTINGS, standard=0)
+
+
 @pytest.mark.parametrize("scan", [0, 2], ids=["standard", "other"])
-def test_swapped_marker_pair_is_rejected(skel, world, scan):
+def test_swapped_marker_pair_is_rejected(skel, world, clean_fit, scan):
     """Two far-apart markers with their names swapped in one scan, the standard one (whose
     landmarks also make the eq. 9 prior) or another, move no joint centre by more than 10 mm,
     and both are flagged as rejected."""
-    settings = ik.IkSettings(min_markers=10)
-    clean = fit(skel, world, world["measured"], settings, standard=0)
     left, right = (skel.index(n) for n in ("wrist_l", "ankle_r"))
     a = int(np.flatnonzero(world["model"].marker_joint == left)[0])
     c = int(np.flatnonzero(world["model"].marker_joint == right)[0])
     swapped = world["measured"].copy()
     swapped[scan, [a, c]] = swapped[scan, [c, a]]
-    result = fit(skel, world, swapped, settings, standard=0)
+    result = fit(skel, world, swapped, SWAP_SETTINGS, standard=0)
     assert (result.status[scan, [a, c]] == ik.REJECTED).all()
-    assert np.linalg.norm(result.joint_centres - clean.joint_centres, axis=2).max() < 0.010
+    assert np.linalg.norm(result.joint_centres - clean_fit.joint_centres, axis=2).max() < 0.010
 
 
 def test_inconsistent_landmarks_flags_a_swapped_pair_only(skel, world):
