@@ -510,7 +510,9 @@ class Identity:
         self._blend(omega, buf["blended"])
         t = np.matmul(entries[:, :, 0], self.skin_t, out=buf["blended_t"])
         dress, term, posed = buf["dress"], buf["term"], buf["posed"]
-        np.take(buf["blended"].reshape(3, n_v), layout.inverse, axis=1, out=dress)
+        # mode="clip" (the indices are a permutation, always in range): with the default
+        # "raise", numpy gathers into a temporary and copies it into ``out``.
+        np.take(buf["blended"].reshape(3, n_v), layout.inverse, axis=1, out=dress, mode="clip")
         for a in range(3):
             np.multiply(t[4 * a], dress[0], out=posed[a])
             for b in (1, 2):
@@ -539,7 +541,7 @@ class Identity:
         self._blend(omega, blended)
         for c in self.skin_chunks:
             dress, t, term, posed = work(c.hi - c.lo)
-            np.take(blended, layout.inverse[c.lo:c.hi], axis=1, out=dress)
+            np.take(blended, layout.inverse[c.lo:c.hi], axis=1, out=dress, mode="clip")   # see _pose_one
             t4 = np.matmul(c.weights, entries[:, c.cols], out=t).reshape(3, 4, -1, n_p)
             np.multiply(t4[:, 0], dress[0], out=posed)
             for b in (1, 2):
