@@ -3,8 +3,9 @@
 ``ik.joint_rms_mm`` is the RMS 3-D distance, over every scan and every joint centre of the
 skeleton (one per MakeHuman joint cube), between the fitted M_{q,b,j} origin and the
 simulator's true joint centre; ``_many_pose`` and ``_two_pose`` split it by subjects with
-more than two or exactly two scans, and ``_no_prior`` is the two-pose figure of a fit without
-the eq. 9 prior (what the prior buys). ``ik.bone_length_rms_mm`` compares, per subject, the
+more than two or exactly two scans (``_many_pose`` is the figure the issue's 10 mm target is
+about; ``_many_pose_by_subject`` gives it per subject), and ``_no_prior`` is the two-pose
+figure of a fit without the eq. 9 prior (what the prior buys). ``ik.bone_length_rms_mm`` compares, per subject, the
 distance of each joint centre to its parent's at the fitted bones with the same distance
 between the true rest joint centres. ``ik.swap_*_max_move_mm``: how far a swapped marker pair
 in one scan of a two-pose subject moves its joint centres (:func:`swap_figures`). Reads
@@ -57,7 +58,7 @@ def _rms_mm(errors: list[np.ndarray]) -> float:
 
 
 def bench_figures(template_path: str | Path, skeletons_path: str | Path, world_dir: str | Path,
-                  no_prior_path: str | Path | None = None) -> dict[str, float]:
+                  no_prior_path: str | Path | None = None) -> dict:
     """The ``ik`` figures (see the module) of a skeletons artifact made on the world in
     ``world_dir``; ``no_prior_path``: a ``--no-prior`` fit of (at least) its two-pose subjects."""
     world_dir = Path(world_dir)
@@ -71,8 +72,11 @@ def bench_figures(template_path: str | Path, skeletons_path: str | Path, world_d
     def split(errs: dict[str, np.ndarray], two: bool) -> list[np.ndarray]:
         return [e for s, e in errs.items() if (n_scans[subject_of[s]] == 2) == two]
 
+    many = [sid for sid, n in n_scans.items() if n > 2]
     figures = {"joint_rms_mm": _rms_mm(list(errors.values())),
                "joint_rms_mm_many_pose": _rms_mm(split(errors, False)),
+               "joint_rms_mm_many_pose_by_subject": {
+                   str(sid): _rms_mm([e for s, e in errors.items() if subject_of[s] == sid]) for sid in many},
                "joint_rms_mm_two_pose": _rms_mm(split(errors, True))}
     if no_prior_path is not None:
         no_prior = read_artifact(no_prior_path, "skeletons", template_hash=bundle.hash)
@@ -129,7 +133,7 @@ def swap_figures(project_path: str | Path, template_path: str | Path, subject_id
     return out
 
 
-def ik_section(world) -> dict[str, float]:
+def ik_section(world) -> dict:
     """Bench section: fit the world's project with and (two-pose subjects) without the prior
     under ``world.folder/work/bench``, reusing the template there when it is current."""
     from stages import ik, template
