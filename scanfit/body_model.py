@@ -499,12 +499,12 @@ class Identity:
     def _pose_one(self, q: np.ndarray) -> np.ndarray:
         """One pose q (1, Q): (V, 3). Eq. 1 as the 12 entries of every vertex's blended
         transform sum_j s_ij M_j D_j^-1, one dense (12, J) x (J, V) product, then 12
-        multiply-adds per vertex over contiguous (V,) rows; buffers are reused between calls."""
+        multiply-adds per vertex over contiguous (3, V) arrays; buffers are reused between calls."""
         n_v, layout = self.model.n_vertices, self.model._blend_layout
         buf = self._scratch
         if not buf:
             buf |= {"blended": np.empty((3, n_v, 1), self.dtype), "dress": np.empty((3, n_v), self.dtype),
-                    "blended_t": np.empty((12, n_v), self.dtype), "term": np.empty(n_v, self.dtype),
+                    "blended_t": np.empty((12, n_v), self.dtype), "term": np.empty((3, n_v), self.dtype),
                     "posed": np.empty((3, n_v), self.dtype)}
         omega, entries = self._pose_terms(q)
         self._blend(omega, buf["blended"])
@@ -513,12 +513,13 @@ class Identity:
         # mode="clip" (the indices are a permutation, always in range): with the default
         # "raise", numpy gathers into a temporary and copies it into ``out``.
         np.take(buf["blended"].reshape(3, n_v), layout.inverse, axis=1, out=dress, mode="clip")
-        for a in range(3):
-            np.multiply(t[4 * a], dress[0], out=posed[a])
-            for b in (1, 2):
-                posed[a] += np.multiply(t[4 * a + b], dress[b], out=term)
-            posed[a] += t[4 * a + 3]
-        return posed.T.copy()
+        t4 = t.reshape(3, 4, n_v)
+        np.multiply(t4[:, 0], dress[0], out=posed)
+        for b in (1, 2):
+            posed += np.multiply(t4[:, b], dress[b], out=term)
+        out = np.empty((n_v, 3), dtype=self.dtype)
+        np.add(posed, t4[:, 3], out=out.T)                                  # the last pass writes (V, 3)
+        return out
 
     def _pose_block(self, omega: np.ndarray, entries: np.ndarray, out: np.ndarray, buffers: dict) -> None:
         """Poses with RBF values omega (C + 1, P) and transform entries (12, J, P) (see
