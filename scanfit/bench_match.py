@@ -14,9 +14,10 @@ with the same markers):
 Every method's per-scan results are cached under the work folder (``matched/``,
 ``matched-standard/``: the stage's own artifacts, skipped when up to date; ``matched-nricp/``),
 so a rerun only computes what is missing. nricp takes minutes per scan, so by default it runs
-on an evenly spread subset of at most :data:`NRICP_SCANS` scans: ``match.nricp.n_scans`` says
-how many, ``match.nricp.scans`` which, and ``match.nricp.ours`` gives our figures on the same
-scans for the comparison.
+on an evenly spread subset of at most :data:`NRICP_SCANS` scans, and standard initialisation
+(a baseline too) on at most :data:`STANDARD_SCANS`: ``match.<method>.n_scans`` says how many,
+``match.<method>.scans`` which, and ``match.<method>.ours`` gives our figures on the same scans
+for the comparison.
 
 The true correspondence of a template vertex is the true body's vertex it was made from
 (``hm08_body[template.source_vertex]``), so a decimated template is benchmarked as well.
@@ -34,6 +35,7 @@ from .artifacts import atomic_output, file_hash, load_template, read_artifact
 
 POSED_DEG = 60.0
 NRICP_SCANS = 6
+STANDARD_SCANS = 8
 # nricp_amberg's data cut-off in metres (converted to its normalised units where it is called);
 # its default schedule of smoothness, landmark and normal weights is kept.
 NRICP_DISTANCE_M = 0.05
@@ -142,11 +144,11 @@ def spread(ids: tuple[str, ...], n: int | None) -> tuple[str, ...]:
 
 def bench_figures(template_path: str | Path, weights_path: str | Path, skeletons_path: str | Path,
                   world_dir: str | Path, work: str | Path, scan_ids: tuple[str, ...] = (),
-                  nricp_scans: int | None = NRICP_SCANS, progress: bool = False,
-                  settings: matching.MatchSettings = matching.MatchSettings()) -> dict:
-    """Run ``scanfit match`` (skinned and standard) on the world's scans (or the named ones) and
-    nricp on ``nricp_scans`` of them (0: none, None: all) into ``work`` and return the nested
-    ``match`` figures (see the module)."""
+                  nricp_scans: int | None = NRICP_SCANS, standard_scans: int | None = STANDARD_SCANS,
+                  progress: bool = False, settings: matching.MatchSettings = matching.MatchSettings()) -> dict:
+    """Run ``scanfit match`` (skinned) on the world's scans (or the named ones), standard
+    initialisation on ``standard_scans`` and nricp on ``nricp_scans`` of them (0: none, None:
+    all) into ``work`` and return the nested ``match`` figures (see the module)."""
     from stages import match as stage
 
     from .assets import default_assets
@@ -159,25 +161,31 @@ def bench_figures(template_path: str | Path, weights_path: str | Path, skeletons
     entries = [e for e in entries if not scan_ids or e.id in scan_ids]
     ids = tuple(e.id for e in entries)
     triangles = _triangles(default_assets())
-    out: dict = {}
-    ours: dict = {}
-    for init, key in (("skinned", None), ("standard", "standard")):
-        folder = work / ("matched" if init == "skinned" else "matched-standard")
+
+    def ours_on(subset: tuple[str, ...]) -> dict:
+        same = _figures({k: v for k, v in ours.items() if k in subset}, world_dir, triangles, source_vertex)
+        return {"scans": " ".join(subset),
+                "ours": {k: same[k] for k in ("surface_rms_mm", "corr_rms_mm", "corr_rms_mm_posed", "n_scans")}}
+
+    def matched(init: str, folder: Path, subset: tuple[str, ...]) -> tuple[dict, int]:
         summary = stage.run(world_dir / "project.yaml", template_path, folder, init, weights_path, skeletons_path,
-                            ids, settings=settings, progress=progress)
+                            subset, settings=settings, progress=progress)
         results = {}
-        for scan_id in ids:
+        for scan_id in subset:
             if scan_id in summary["failed"]:
                 continue
             art = read_artifact(folder / f"{scan_id}.h5", "matched", template_hash=bundle.hash)
             results[scan_id] = (art["vertices"], art["confidence"], float(art.attributes["seconds"]),
                                 float(art.attributes["cpu_seconds"]))
-        figures = _figures(results, world_dir, triangles, source_vertex) | {"n_failed": len(summary["failed"])}
-        if key is None:
-            out |= figures
-            ours = results
-        else:
-            out[key] = figures
+        return results, len(summary["failed"])
+
+    ours, failed = matched("skinned", work / "matched", ids)
+    out: dict = _figures(ours, world_dir, triangles, source_vertex) | {"n_failed": failed}
+    subset = spread(ids, standard_scans)
+    if subset:
+        results, failed = matched("standard", work / "matched-standard", subset)
+        out["standard"] = (_figures(results, world_dir, triangles, source_vertex) | {"n_failed": failed}
+                           | ours_on(subset))
     subset = spread(ids, nricp_scans)
     if subset:
         results = {}
@@ -185,10 +193,7 @@ def bench_figures(template_path: str | Path, weights_path: str | Path, skeletons
             vertices, seconds, cpu_seconds = _nricp_cached(work / "matched-nricp", bundle, entry, known)
             results[entry.id] = (vertices, _compatible_confidence(vertices, bundle.template.faces, entry, settings),
                                  seconds, cpu_seconds)
-        same = _figures({k: v for k, v in ours.items() if k in subset}, world_dir, triangles, source_vertex)
-        out["nricp"] = _figures(results, world_dir, triangles, source_vertex) | {
-            "scans": " ".join(subset),
-            "ours": {k: same[k] for k in ("surface_rms_mm", "corr_rms_mm", "corr_rms_mm_posed", "n_scans")}}
+        out["nricp"] = _figures(results, world_dir, triangles, source_vertex) | ours_on(subset)
     return out
 
 

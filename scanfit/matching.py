@@ -406,7 +406,8 @@ def match(initial: np.ndarray, faces: np.ndarray, marker_face: np.ndarray, marke
           surface: ScanSurface, scan_markers: np.ndarray, settings: MatchSettings = MatchSettings(),
           progress: Callable[[int], None] | None = None,
           interrupt: Callable[[], bool] | None = None) -> MatchResult:
-    """Fit the template with initial vertices (V, 3) and faces (F, 3) to a scan.
+    """Fit the template with initial vertices (V, 3) and faces (F, 3) to a scan: first
+    :func:`marker_warp` (unless ``settings.warp_marker_weight`` is 0), then the schedule.
 
     marker_face (M,), marker_bary (M, 3): the template markers; scan_markers (M, 3) in the same
     order, NaN where absent. progress(n) is called after every closest-point round, and

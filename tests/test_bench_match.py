@@ -36,7 +36,7 @@ def bench(tmp_path_factory) -> dict:
     skin_init.run(paths["template"], paths["weights"])
     ik.run(world / "project.yaml", paths["template"], paths["skeletons"], progress=False)
     run = lambda: bench_match.bench_figures(paths["template"], paths["weights"], paths["skeletons"],  # noqa: E731
-                                            world, work, nricp_scans=1, settings=SHORT)
+                                            world, work, nricp_scans=1, standard_scans=None, settings=SHORT)
     return {"world": world, "work": work, "paths": paths, "run": run, "figures": run()}
 
 
@@ -82,6 +82,10 @@ def test_nricp_runs_on_the_announced_subset_beside_ours(bench):
     assert nricp["n_scans"] == 1 and nricp["ours"]["n_scans"] == 1
     assert sorted(p.stem for p in (bench["work"] / "matched-nricp").glob("*.npz")) == [nricp["scans"]]
     assert np.isfinite(nricp["corr_rms_mm"]) and np.isfinite(nricp["surface_rms_mm"])
+    # Standard initialisation ran on every scan here (standard_scans=None), ours beside it.
+    standard = bench["figures"]["standard"]
+    assert standard["n_scans"] == 2 and standard["ours"]["n_scans"] == 2
+    assert standard["ours"]["corr_rms_mm"] == bench["figures"]["corr_rms_mm"]
     assert bench_match.spread(tuple("abcdefg"), 3) == ("a", "d", "g")
     assert bench_match.spread(tuple("ab"), 3) == ("a", "b")
 
