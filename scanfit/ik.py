@@ -38,7 +38,7 @@ from scipy.spatial.transform import Rotation
 
 from .errors import ScanfitError
 from .skeleton import Skeleton, forward_kinematics, forward_kinematics_jacobian, joint_centres
-from .skinning import Kinematics, rigid_points, rigid_points_jacobian
+from .skinning import Kinematics, rigid_points_jacobian
 
 if TYPE_CHECKING:
     from .assets import MakeHumanAssets
@@ -519,37 +519,31 @@ class _Terms:
     n_robust 3-row groups are the markers, whose loss is robust."""
 
     r: np.ndarray
-    jac: sp.csr_matrix | None    # None when only the residuals were asked for
+    jac: sp.csr_matrix
     n_robust: int
     markers: np.ndarray           # (S, M, 3) fitted marker positions
 
 
-def _terms(p: _Problem, x: np.ndarray, active: np.ndarray, jacobian: bool = True) -> _Terms:
-    """All residuals and their analytic Jacobian (None unless ``jacobian``: a trial step
-    needs only its energy); active (S, M) bool: markers in the fit."""
+def _terms(p: _Problem, x: np.ndarray, active: np.ndarray) -> _Terms:
+    """All residuals and their analytic Jacobian; active (S, M) bool: markers in the fit."""
     sk, st = p.skeleton, p.settings
     n_b, n_s, n_m = p.sizes
     n_q = sk.n_pose_dofs
     b, q, l = p.split(x)
     # Markers ride rigidly on their joints, so the dress frames (half of what
     # :func:`scanfit.skinning.kinematics` computes) are not needed.
-    if jacobian:
-        kin = Kinematics(*forward_kinematics_jacobian(sk, q, b), dress_frames=None, ddress_db=None)
-        pos, d_q, d_b, d_l = rigid_points_jacobian(kin, p.marker_joint, l)
-    else:
-        kin = Kinematics(forward_kinematics(sk, q, b), None, None, None, None)
-        pos = rigid_points(kin.frames, p.marker_joint, l)
+    kin = Kinematics(*forward_kinematics_jacobian(sk, q, b), dress_frames=None, ddress_db=None)
+    pos, d_q, d_b, d_l = rigid_points_jacobian(kin, p.marker_joint, l)
     col_q, col_l = n_b, n_b + n_s * n_q
     rows, cols, vals, res = [], [], [], []
     n_rows = 0
 
-    def block(r: np.ndarray, parts) -> None:
-        """Append residual groups r (G, 3) with Jacobian parts, a callable returning
-        [(values (G, 3, K), cols (G, K))] (called only when the Jacobian is wanted)."""
+    def block(r: np.ndarray, parts: list[tuple[np.ndarray, np.ndarray]]) -> None:
+        """Append residual groups r (G, 3) with Jacobian parts [(values (G, 3, K), cols (G, K))]."""
         nonlocal n_rows
         g = len(r)
         row = n_rows + np.arange(3 * g).reshape(g, 3)
-        for v, c in (parts() if jacobian else ()):
+        for v, c in parts:
             rows.append(np.broadcast_to(row[:, :, None], v.shape).ravel())
             cols.append(np.broadcast_to(c[:, None, :], v.shape).ravel())
             vals.append(v.ravel())
@@ -559,22 +553,22 @@ def _terms(p: _Problem, x: np.ndarray, active: np.ndarray, jacobian: bool = True
     s_idx, m_idx = np.nonzero(active)
     inv = 1.0 / st.marker_sigma_m
     block((pos[s_idx, m_idx] - p.measured[s_idx, m_idx]) * inv,
-          lambda: [(d_b[s_idx, m_idx] * inv, np.broadcast_to(np.arange(n_b), (len(s_idx), n_b))),
-                   (d_q[s_idx, m_idx] * inv, col_q + s_idx[:, None] * n_q + np.arange(n_q)),
-                   (d_l[s_idx, m_idx] * inv, col_l + 3 * m_idx[:, None] + np.arange(3))])
+          [(d_b[s_idx, m_idx] * inv, np.broadcast_to(np.arange(n_b), (len(s_idx), n_b))),
+           (d_q[s_idx, m_idx] * inv, col_q + s_idx[:, None] * n_q + np.arange(n_q)),
+           (d_l[s_idx, m_idx] * inv, col_l + 3 * m_idx[:, None] + np.arange(3))])
     n_robust = len(s_idx)
     if len(p.prior_rows):
         s0, jr, inv = p.prior_scans, p.prior_rows, 1.0 / p.prior_sigmas[:, None]
         g = len(jr)
         block((kin.frames[s0, jr, :3, 3] - p.prior_targets) * inv,
-              lambda: [(kin.dframes_db[s0, jr, :, :3, 3].transpose(0, 2, 1) * inv[..., None],
-                        np.broadcast_to(np.arange(n_b), (g, n_b))),
-                       (kin.dframes_dq[s0, jr, :, :3, 3].transpose(0, 2, 1) * inv[..., None],
-                        col_q + s0[:, None] * n_q + np.arange(n_q))])
+              [(kin.dframes_db[s0, jr, :, :3, 3].transpose(0, 2, 1) * inv[..., None],
+                np.broadcast_to(np.arange(n_b), (g, n_b))),
+               (kin.dframes_dq[s0, jr, :, :3, 3].transpose(0, 2, 1) * inv[..., None],
+                col_q + s0[:, None] * n_q + np.arange(n_q))])
     # Offsets near the template's: identity Jacobian blocks.
     inv = 1.0 / st.offset_sigma_m
     block((l - p.offsets_prior) * inv,
-          lambda: [(np.broadcast_to(np.eye(3) * inv, (n_m, 3, 3)), col_l + 3 * np.arange(n_m)[:, None] + np.arange(3))])
+          [(np.broadcast_to(np.eye(3) * inv, (n_m, 3, 3)), col_l + 3 * np.arange(n_m)[:, None] + np.arange(3))])
     # Scalar priors, padded to 3-row groups by stacking them as (G, 3): pose angles and
     # carrying angles towards zero.
     scalar_r, scalar_c, scalar_v = [], [], []
@@ -625,8 +619,8 @@ def _terms(p: _Problem, x: np.ndarray, active: np.ndarray, jacobian: bool = True
     vals.append((quat / norm[..., None] * inv).ravel())
     res.append(((norm - 1.0) * inv).ravel())
     n_rows += n_k
-    jac = (sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
-                         shape=(n_rows, len(x))) if jacobian else None)
+    jac = sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+                        shape=(n_rows, len(x)))
     return _Terms(np.concatenate(res), jac, n_robust, pos)
 
 
@@ -669,7 +663,7 @@ def _levenberg_marquardt(p: _Problem, x: np.ndarray, active: np.ndarray, free: n
             if step is not None:
                 trial = x.copy()
                 trial[free] += step
-                t_new = _terms(p, trial, active, jacobian=False)
+                t_new = _terms(p, trial, active)
                 c_new, w_new = _robust(t_new, kappa)
                 if c_new < cost:
                     break
@@ -677,7 +671,7 @@ def _levenberg_marquardt(p: _Problem, x: np.ndarray, active: np.ndarray, free: n
             if lam > 1e12:
                 return x, cost, it, True  # no step lowers the energy: a minimum to precision
         decrease = cost - c_new
-        x, terms, cost, w = trial, _terms(p, trial, active), c_new, w_new
+        x, terms, cost, w = trial, t_new, c_new, w_new
         lam = max(lam / 3.0, 1e-9)
         if decrease <= st.tolerance * max(cost, 1.0):
             return x, cost, it, True
@@ -805,7 +799,7 @@ def fit_subject(skeleton: Skeleton, model: MarkerModel, rest_markers: np.ndarray
         x, cost, its_all, converged = _levenberg_marquardt(problem, x, active, np.ones_like(poses_only),
                                                            settings.robust_scale)
         iterations += its + its_all
-        residuals = _terms(problem, x, active, jacobian=False).markers - measured
+        residuals = _terms(problem, x, active).markers - measured
         error = np.where(active, np.linalg.norm(np.nan_to_num(residuals), axis=2), 0.0)
         # Only the worst offenders: a mislabelled marker drags its neighbours (and, in the
         # standard scan, the prior) along, and those must not be rejected with it.
