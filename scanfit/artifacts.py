@@ -45,7 +45,7 @@ SCHEMAS: dict[str, Schema] = {
     for s in (
         Schema(
             "template",
-            2,
+            3,  # 3: the acromions ride on the clavicles in ik/marker_joint (5fe51b7)
             {
                 "mesh/vertices": "(V, 3) float64, metres: dress-pose template vertices",
                 "mesh/faces": "(F, 3) int64: triangles",

@@ -114,7 +114,7 @@ def test_schemas_command_lists_the_template_schema():
 
     result = CliRunner().invoke(main, ["schemas"])
     assert result.exit_code == 0
-    assert "template (version 2)" in result.output and "mesh/vertices" in result.output
+    assert "template (version 3)" in result.output and "mesh/vertices" in result.output
 
 
 def test_atomic_output_gets_ordinary_permissions(tmp_path: Path):
