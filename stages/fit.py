@@ -11,8 +11,6 @@ uninterrupted run; ``--restart`` ignores it. Progress goes to the terminal and t
 from __future__ import annotations
 
 import json
-import signal
-import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Callable
@@ -25,8 +23,8 @@ from scanfit import fit
 from scanfit.artifacts import (TemplateBundle, character_datasets, file_hash, load_character, load_template,
                                load_weights, read_artifact, write_artifact)
 from scanfit.errors import ScanfitError
+from stages._long_run import INTERRUPTED, LongRun
 
-INTERRUPTED = 75  # EX_TEMPFAIL: stopped by a signal, checkpoint written, rerun to continue
 
 
 @dataclass(frozen=True, eq=False)
@@ -111,50 +109,31 @@ def run_job(job: FitJob, out: str | Path, checkpoint_every: float = 60.0, restar
         return 0
     state = resumed[0] if resumed else fit.FitState(0, 0, job.start, fit.Variances())
     fitter = fit.Fitter(job.model, job.data, state, job.settings)
-    stop = {"signal": None}
-
-    def handler(signum, _frame):
-        stop["signal"] = signum
-
-    previous = {s: signal.signal(s, handler) for s in (signal.SIGTERM, signal.SIGINT)}
-    log = open(out.with_name(out.name + ".log"), "a")
-
-    def say(message: str) -> None:
-        echo(message)
-        log.write(message + "\n")
-        log.flush()
-
-    say(f"fit: {len(job.scan_ids)} scans, {job.model.correctives.n_keys} keys, "
-        f"{job.model.correctives.n_offsets} offset rows"
-        + (f", resuming at stage {state.stage} iteration {state.spent}" if resumed else ""))
-    last = time.monotonic()
-    try:
+    with LongRun(out, echo, checkpoint_every) as run:
+        run.say(f"fit: {len(job.scan_ids)} scans, {job.model.correctives.n_keys} keys, "
+                f"{job.model.correctives.n_offsets} offset rows"
+                + (f", resuming at stage {state.stage} iteration {state.spent}" if resumed else ""))
         while not fitter.state.done:
             try:
-                fitter.step(interrupt=lambda: stop["signal"] is not None)
+                fitter.step(interrupt=lambda: run.stopped_by is not None)
             except fit.Interrupted:
                 pass
-            if stop["signal"] is not None:
+            if run.stopped_by is not None:
                 write_character(job, out, fitter.state, "checkpoint")
-                say(f"fit: stopped by signal {stop['signal']}; checkpoint at stage {fitter.state.stage} "
-                    f"iteration {fitter.state.spent} in {out}; rerun to continue")
+                run.say(f"fit: stopped by signal {run.stopped_by}; checkpoint at stage {fitter.state.stage} "
+                        f"iteration {fitter.state.spent} in {out}; rerun to continue")
                 return INTERRUPTED
             stage, spent, energy, rms = fitter.state.log[-1]
             terms = ", ".join(f"{k} {v:.4g}" for k, v in fitter.terms.items() if k != "total")
-            say(f"stage {stage} ({'+'.join(fit.SCHEDULE[stage])}) iteration {spent}: energy {energy:.6g} "
-                f"({terms}), rms {rms:.3f} mm")
-            if not fitter.state.done and time.monotonic() - last >= checkpoint_every:
+            run.say(f"stage {stage} ({'+'.join(fit.SCHEDULE[stage])}) iteration {spent}: energy {energy:.6g} "
+                    f"({terms}), rms {rms:.3f} mm")
+            if not fitter.state.done and run.checkpoint_due():
                 write_character(job, out, fitter.state, "checkpoint")
-                last = time.monotonic()
         write_character(job, out, fitter.state, "complete")
         v = fitter.state.var
-        say(f"fit: complete -> {out}; sigma_v {1e3 * np.sqrt(v.v):.3f} mm, sigma_b {1e3 * np.sqrt(v.b):.3f} mm, "
-            f"sigma_s {np.sqrt(v.s):.4g}, sigma_k {1e3 * np.sqrt(v.k):.3f} mm")
+        run.say(f"fit: complete -> {out}; sigma_v {1e3 * np.sqrt(v.v):.3f} mm, sigma_b {1e3 * np.sqrt(v.b):.3f} mm, "
+                f"sigma_s {np.sqrt(v.s):.4g}, sigma_k {1e3 * np.sqrt(v.k):.3f} mm")
         return 0
-    finally:
-        log.close()
-        for s, h in previous.items():
-            signal.signal(s, h)
 
 
 # --- reading a project's artifacts --------------------------------------------------------------

@@ -26,9 +26,9 @@ from scanfit.artifacts import TemplateBundle, file_hash, load_template, load_wei
 from scanfit.errors import ScanfitError
 from scanfit.inputs import ScanEntry, read_markers, read_project, read_scan
 from scanfit.landmarks import CAESAR_LANDMARKS
+from stages._long_run import INTERRUPTED
 
 INITS = ("skinned", "standard")
-INTERRUPTED = 75  # EX_TEMPFAIL, as scanfit fit: stopped by a signal, rerun to continue
 MESH_SUFFIXES = (".ply", ".obj", ".off", ".stl")
 
 

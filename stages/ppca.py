@@ -11,8 +11,6 @@ the terminal and to ``<out>.log``.
 from __future__ import annotations
 
 import json
-import signal
-import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
@@ -26,7 +24,8 @@ from scanfit.artifacts import (TemplateBundle, file_hash, load_character, load_m
                                read_artifact, write_artifact)
 from scanfit.body_model import BodyModel
 from scanfit.errors import ScanfitError
-from stages.fit import INTERRUPTED, load_job
+from stages._long_run import INTERRUPTED, LongRun
+from stages.fit import load_job
 
 
 @dataclass(frozen=True, eq=False)
@@ -135,7 +134,7 @@ def _resume_state(job: PpcaJob, out: Path) -> tuple[ppca.PpcaState, str] | None:
 
 def run_job(job: PpcaJob, out: str | Path, checkpoint_every: float = 60.0, restart: bool = False,
             echo: Callable[[str], None] = print) -> int:
-    """Run the EM of ``job`` into ``out``; 0 when complete, :data:`stages.fit.INTERRUPTED`
+    """Run the EM of ``job`` into ``out``; 0 when complete, :data:`stages._long_run.INTERRUPTED`
     after a signal (checkpoint written). Checkpoints between blocks every ``checkpoint_every``
     seconds (0: after every block)."""
     out = Path(out)
@@ -144,50 +143,31 @@ def run_job(job: PpcaJob, out: str | Path, checkpoint_every: float = 60.0, resta
         echo(f"ppca: {out} is complete (rerun with --restart to learn again)")
         return 0
     est = job.estimator
-    stop = {"signal": None}
-
-    def handler(signum, _frame):
-        stop["signal"] = signum
-
-    previous = {s: signal.signal(s, handler) for s in (signal.SIGTERM, signal.SIGINT)}
-    log = open(out.with_name(out.name + ".log"), "a")
-
-    def say(message: str) -> None:
-        echo(message)
-        log.write(message + "\n")
-        log.flush()
-
-    try:
-        say(f"ppca: {len(job.subjects)} subjects, {len(job.scan_ids)} scans, K = {est.n_components} "
-            f"({est.offset_components} with offsets), {job.model.correctives.n_keys} keys"
-            + (f", resuming at iteration {resumed[0].iteration} step {resumed[0].step}" if resumed else ""))
+    with LongRun(out, echo, checkpoint_every) as run:
+        run.say(f"ppca: {len(job.subjects)} subjects, {len(job.scan_ids)} scans, K = {est.n_components} "
+                f"({est.offset_components} with offsets), {job.model.correctives.n_keys} keys"
+                + (f", resuming at iteration {resumed[0].iteration} step {resumed[0].step}" if resumed else ""))
         if resumed:
             state = resumed[0]
         else:
             state = est.initial_state(job.model, job.subjects, job.weights, job.offsets)
-            say(f"initial: rms {ppca.total_energy(job.model, job.subjects, state)[1]:.3f} mm")
-        last = time.monotonic()
+            run.say(f"initial: rms {ppca.total_energy(job.model, job.subjects, state)[1]:.3f} mm")
         while not est.done(state):
-            if stop["signal"] is not None:
+            if run.stopped_by is not None:
                 write_model(job, out, state, "checkpoint")
-                say(f"ppca: stopped by signal {stop['signal']}; checkpoint at iteration {state.iteration} "
-                    f"step {state.step} in {out}; rerun to continue")
+                run.say(f"ppca: stopped by signal {run.stopped_by}; checkpoint at iteration {state.iteration} "
+                        f"step {state.step} in {out}; rerun to continue")
                 return INTERRUPTED
             state = est.step(job.model, job.subjects, state)
             it, step, energy, rms = state.log[-1]
-            say(f"iteration {it} {ppca.STEPS[step]}: energy {energy:.6g}, rms {rms:.3f} mm")
-            if not est.done(state) and time.monotonic() - last >= checkpoint_every:
+            run.say(f"iteration {it} {ppca.STEPS[step]}: energy {energy:.6g}, rms {rms:.3f} mm")
+            if not est.done(state) and run.checkpoint_due():
                 write_model(job, out, state, "checkpoint")
-                last = time.monotonic()
         write_model(job, out, state, "complete")
         v = state.var
-        say(f"ppca: complete -> {out}; sigma_v {1e3 * np.sqrt(v.v):.3f} mm, sigma_b {1e3 * np.sqrt(v.b):.3f} mm, "
-            f"sigma_k {1e3 * np.sqrt(v.k):.3f} mm")
+        run.say(f"ppca: complete -> {out}; sigma_v {1e3 * np.sqrt(v.v):.3f} mm, sigma_b {1e3 * np.sqrt(v.b):.3f} mm, "
+                f"sigma_k {1e3 * np.sqrt(v.k):.3f} mm")
         return 0
-    finally:
-        log.close()
-        for s, h in previous.items():
-            signal.signal(s, h)
 
 
 @click.command("ppca")
