@@ -40,6 +40,19 @@ class Schema:
     description: str = ""
 
 
+# The corrective keys, RBF interpolation and offset layout (scanfit.correctives.Correctives), as
+# stored by both the character and the model artifacts.
+_CORRECTIVE_LAYOUT = {
+    "correctives/joints": "(D,) str: corrective joints (the template's deformation_names)",
+    "correctives/width": "(D,) float64, rad: RBF widths",
+    "correctives/key_joint": "(C,) int64: corrective joint of each key, zero key first",
+    "correctives/key_rotations": "(C, 3, 3) float64: key rotations relative to the parent",
+    "correctives/interpolation": "(C, C) float64: inverse RBF kernel matrices (block diagonal)",
+    "correctives/offset_vertex": "(N,) int64: vertex of each offset row",
+    "correctives/offset_key": "(N,) int64: key of each offset row (never a zero key)",
+    "correctives/offset_mirror": "(N,) int64: row holding each row's mirror image",
+}
+
 SCHEMAS: dict[str, Schema] = {
     s.name: s
     for s in (
@@ -132,14 +145,7 @@ SCHEMAS: dict[str, Schema] = {
                 "weights/data": "(Z,) float64: enveloping weights s on the influence pattern (zeros kept)",
                 "weights/indices": "(Z,) int64", "weights/indptr": "(V + 1,) int64",
                 "weights/joint_names": "(J,) str: skinning frames, the template's influence_names",
-                "correctives/joints": "(D,) str: corrective joints (the template's deformation_names)",
-                "correctives/width": "(D,) float64, rad: RBF widths",
-                "correctives/key_joint": "(C,) int64: corrective joint of each key, zero key first",
-                "correctives/key_rotations": "(C, 3, 3) float64: key rotations relative to the parent",
-                "correctives/interpolation": "(C, C) float64: inverse RBF kernel matrices (block diagonal)",
-                "correctives/offset_vertex": "(N,) int64: vertex of each offset row",
-                "correctives/offset_key": "(N,) int64: key of each offset row (never a zero key)",
-                "correctives/offset_mirror": "(N,) int64: row holding each row's mirror image",
+                **_CORRECTIVE_LAYOUT,
                 "correctives/offsets": "(N, 3) float64, metres: corrective offsets k",
                 "variances": "(4,) float64: sigma_v^2 (m^2), sigma_b^2 (m^2), sigma_s^2, sigma_k^2 (m^2)",
                 "fit/stage": "() int64: schedule stages completed (4 when complete)",
@@ -161,14 +167,7 @@ SCHEMAS: dict[str, Schema] = {
                 "weights/data": "(Z,) float64: enveloping weights s shared by every identity, CSR values",
                 "weights/indices": "(Z,) int64", "weights/indptr": "(V + 1,) int64",
                 "weights/joint_names": "(J,) str: skinning frames, the template's influence_names",
-                "correctives/joints": "(D,) str: corrective joints (the template's deformation_names)",
-                "correctives/width": "(D,) float64, rad: RBF widths",
-                "correctives/key_joint": "(C,) int64: corrective joint of each key, zero key first",
-                "correctives/key_rotations": "(C, 3, 3) float64: key rotations relative to the parent",
-                "correctives/interpolation": "(C, C) float64: inverse RBF kernel matrices (block diagonal)",
-                "correctives/offset_vertex": "(N,) int64: vertex of each offset row",
-                "correctives/offset_key": "(N,) int64: key of each offset row (never a zero key)",
-                "correctives/offset_mirror": "(N,) int64: row holding each row's mirror image",
+                **_CORRECTIVE_LAYOUT,
                 "mean": "(L,) float64, metres / radians: c̄ = [dress v̄ (V, 3) raveled | bones b (B,) | "
                         "offsets k (N, 3) raveled], L = 3V + B + 3N",
                 "components": "(L, K) float64: W in the units of c̄ (K = 0 allowed)",
