@@ -107,11 +107,14 @@ def test_local_workflow_killed_during_fit_resumes_to_the_same_character(tiny_wor
         [str(SNAKEMAKE.with_name("scanfit")), "fit", str(tiny_world / "project.yaml"), "--subject", subject,
          "--template", str(out / "template.h5"), "--weights", str(out / "weights.h5"),
          "--skeletons", str(out / "skeletons.h5"), "--matched", str(out / "matched"), "--out", str(reference),
-         "--iterations", FIT_ITERATIONS], capture_output=True, text=True, timeout=600)
+         "--iterations", FIT_ITERATIONS], capture_output=True, text=True, timeout=600,
+        env=os.environ | {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"})
     assert by_hand.returncode == 0, by_hand.stderr[-3000:]
     resumed, uninterrupted = character_arrays(out / "characters" / f"{subject}.h5"), character_arrays(reference)
+    # Equal to the 1e-10: the by-hand fit runs in another process, where BLAS may still
+    # order its sums differently (seen: 4e-14 m apart).
     for name, value in uninterrupted.items():
-        np.testing.assert_array_equal(resumed[name], value, err_msg=name)
+        np.testing.assert_allclose(resumed[name], value, rtol=1e-10, atol=1e-12, err_msg=name)
 
     stamp = (out / "skeletons.h5").stat().st_mtime_ns
     idle = run_workflow(tiny_world, out, "local")
