@@ -40,6 +40,10 @@ AccountingStorageType=accounting_storage/none
 JobAcctGatherType=jobacct_gather/none
 JobCompType=jobcomp/none
 MpiDefault=none
+# At a time limit Slurm sends SIGTERM and, KillWait seconds later, SIGKILL: fit and ppca need
+# those seconds to finish their current step and write a checkpoint.
+KillWait=30
+OverTimeLimit=0
 ReturnToService=2
 StateSaveLocation=$state/ctld
 SlurmdSpoolDir=$state/spool
