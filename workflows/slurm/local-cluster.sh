@@ -16,6 +16,11 @@ env_lines() {
 
 case "$action" in
 start)
+    # Checked before any daemon starts, so that a refusal leaves nothing running.
+    if [ -e "$SYSTEM_CONF" ] && [ "$(readlink "$SYSTEM_CONF")" != "$state/slurm.conf" ]; then
+        echo "local-cluster: $SYSTEM_CONF exists and is not ours; refusing to replace it" >&2
+        exit 1
+    fi
     mkdir -p "$state"/{ctld,spool,munge}
     chmod 700 "$state/munge"
     [ -f "$state/munge/munge.key" ] || { dd if=/dev/urandom of="$state/munge/munge.key" bs=1024 count=1 status=none; chmod 400 "$state/munge/munge.key"; }
@@ -60,10 +65,6 @@ CONF
     export SLURM_CONF="$state/slurm.conf"
     # Snakemake's jobstep executor strips SLURM_* (SLURM_CONF too) before its nested srun, so
     # jobs find the config only at the default path: link it there, never over someone else's.
-    if [ -e "$SYSTEM_CONF" ] && [ "$(readlink "$SYSTEM_CONF")" != "$state/slurm.conf" ]; then
-        echo "local-cluster: $SYSTEM_CONF exists and is not ours; refusing to replace it" >&2
-        exit 1
-    fi
     mkdir -p "$(dirname "$SYSTEM_CONF")"
     ln -sfn "$state/slurm.conf" "$SYSTEM_CONF"
     slurmctld
