@@ -375,14 +375,6 @@ def _skew(axis: np.ndarray) -> np.ndarray:
     return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
 
 
-def _axis_rotation(axis, angle: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Rotation about a unit axis (3,) by angle (P,) rad: R (P,3,3) and dR/dangle (P,3,3)."""
-    k = _skew(np.asarray(axis, dtype=np.float64))
-    s, c = np.sin(angle)[:, None, None], np.cos(angle)[:, None, None]
-    r = np.eye(3) + s * k + (1.0 - c) * (k @ k)
-    return r, k @ r
-
-
 def _quaternion_offset(d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Rotation of the normalised quaternion (1 + d0, d1, d2, d3).
 
@@ -408,32 +400,173 @@ def _quaternion_offset(d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return r, np.einsum("pkab,pkl->plab", dr_du, du_dd)
 
 
-def _local_rotation(factors: tuple[RotationFactor, ...], q: np.ndarray, b: np.ndarray,
-                    derivatives: bool):
-    """A joint's local rotation R (P,3,3) and [(is_bone, dof, dR (P,3,3))] if ``derivatives``."""
-    mats, parts = [], []
-    for f in factors:
-        if f.axis is None:
-            r, dr = _quaternion_offset(q[:, list(f.dofs)])
-            parts.append([(False, k, dr[:, i]) for i, k in enumerate(f.dofs)])
-        else:
-            value = np.broadcast_to(b[f.dofs[0]], q.shape[:1]) if f.bone else q[:, f.dofs[0]]
-            r, dr = _axis_rotation(f.axis, f.scale * value)
-            parts.append([(f.bone, f.dofs[0], f.scale * dr)])
-        mats.append(r)
-    eye = np.broadcast_to(np.eye(3), (len(q), 3, 3))
-    prefix = [eye]
-    for r in mats:
-        prefix.append(prefix[-1] @ r)
+@dataclass(frozen=True, eq=False)
+class _Layout:
+    """A skeleton's rotation factors and DOFs gathered into index tables, so that FK runs as a
+    few array operations over all poses and joints instead of a Python loop per joint.
+
+    DOFs are columns of x = [q (Q) | b (B)]. Factors: K quaternions over ``quat_dofs`` (K, 4)
+    and A axis rotations by ``axis_scale`` (A,) times x[:, ``axis_column``] (A,) about axes
+    with skew matrices ``axis_skew`` (A, 3, 3) (and their squares ``axis_skew2``). Factor i of
+    joint j is row ``factor_source[j, i]`` (J, F) of the stack [identity, quaternions,
+    axis rotations]; the identity pads joints with fewer than F factors.
+
+    The local rotations' derivatives, E of them, one per (joint, DOF): ``entry_joint``,
+    ``entry_factor`` (its position in the joint's product), ``entry_source`` (a row of the
+    stack [dR/dd_i of each quaternion (4K, i fastest), dR/dangle of each axis factor (A)])
+    and ``entry_column``. Translations, T of them: ``shift_joint``, ``shift_column`` and the
+    unit ``shift_axis`` (T, 3) along which the DOF moves the joint in its parent's frame
+    (bone offsets, and the root's translation in the world).
+
+    offsets (J, 3, B): offset_j = offsets[j] @ b. levels: (joints, parents) by tree depth,
+    the root's level left out. Every motion g (the E entries, then the T shifts) moves the
+    world frames of its joint's subtree: ``pair_motion`` and ``pair_joint`` list those
+    (motion, joint) pairs, pose DOFs first (the first ``n_pose_pairs``), and ``pair_flat`` is
+    joint * n_columns + column of the derivative each pair is, in dq (pose DOF pairs) or db.
+    """
+
+    quat_dofs: np.ndarray
+    axis_column: np.ndarray
+    axis_scale: np.ndarray
+    axis_skew: np.ndarray
+    axis_skew2: np.ndarray
+    factor_source: np.ndarray
+    entry_joint: np.ndarray
+    entry_factor: np.ndarray
+    entry_source: np.ndarray
+    entry_column: np.ndarray
+    shift_joint: np.ndarray
+    shift_column: np.ndarray
+    shift_axis: np.ndarray
+    offsets: np.ndarray
+    root: int
+    parents: np.ndarray
+    levels: tuple[tuple[np.ndarray, np.ndarray], ...]
+    pair_motion: np.ndarray
+    pair_joint: np.ndarray
+    pair_flat: np.ndarray
+    n_pose_pairs: int
+
+    @classmethod
+    def of(cls, sk: Skeleton) -> "_Layout":
+        n_j, n_q, n_b = sk.n_joints, sk.n_pose_dofs, sk.n_bone_dofs
+        quats, axes, sources, entries = [], [], [], []
+        for j, factors in enumerate(sk.rotations):
+            row = []
+            for i, f in enumerate(factors):
+                if f.axis is None:
+                    row.append(1 + len(quats))
+                    entries += [(j, i, 4 * len(quats) + c, d) for c, d in enumerate(f.dofs)]
+                    quats.append(f.dofs)
+                else:
+                    column = n_q + f.dofs[0] if f.bone else f.dofs[0]
+                    row.append(-1 - len(axes))       # made a stack row once K is known
+                    entries.append((j, i, -1 - len(axes), column))
+                    axes.append((column, f.scale, _skew(np.asarray(f.axis, dtype=np.float64))))
+            sources.append(row)
+        n_k, n_f = len(quats), max(len(r) for r in sources)
+        factor_source = np.zeros((n_j, n_f), dtype=np.int64)
+        for j, row in enumerate(sources):
+            factor_source[j, :len(row)] = [s if s > 0 else 1 + n_k + (-1 - s) for s in row]
+        entry = np.array(entries, dtype=np.int64).reshape(-1, 4)
+        entry[:, 2] = np.where(entry[:, 2] < 0, 4 * n_k + (-1 - entry[:, 2]), entry[:, 2])
+
+        root = sk.kinds.index("root")
+        shifts = [(root, a, np.eye(3)[a]) for a in range(3)]    # the root's translation DOFs come first
+        offsets = np.zeros((n_j, 3, n_b))
+        for j in range(n_j):
+            for axis, k in zip(sk.offset_axes[j], sk.offset_dofs[j]):
+                offsets[j, :, k] = axis
+                shifts.append((j, n_q + k, axis))
+        parents = np.asarray(sk.parents, dtype=np.int64)
+
+        # Each motion moves its joint and every descendant: (motion, joint) pairs.
+        subtree = np.eye(n_j, dtype=bool)                       # subtree[a, j]: a is j or an ancestor
+        for j in range(n_j):                                    # parents come first
+            if parents[j] >= 0:
+                subtree[:, j] |= subtree[:, parents[j]]
+        motion_joint = np.concatenate([entry[:, 0], [s[0] for s in shifts]])
+        motion_column = np.concatenate([entry[:, 3], [s[1] for s in shifts]])
+        pm, pj = np.nonzero(subtree[motion_joint])
+        pc = motion_column[pm]
+        order = np.argsort(pc >= n_q, kind="stable")
+        pm, pj, pc = pm[order], pj[order], pc[order]
+        is_pose = pc < n_q
+        flat = np.where(is_pose, pj * n_q + pc, pj * n_b + (pc - n_q))
+        # One derivative per (joint, DOF): a DOF shared by several joints (left and right
+        # bones, sibling twist frames) moves disjoint subtrees, so no pair adds to another.
+        if len(np.unique(flat[is_pose])) != is_pose.sum() or len(np.unique(flat[~is_pose])) != (~is_pose).sum():
+            raise ScanfitError("skeleton: a DOF moves a joint through two of its ancestors")
+
+        depth = np.zeros(n_j, dtype=np.int64)
+        for j in range(n_j):
+            depth[j] = depth[parents[j]] + 1 if parents[j] >= 0 else 0
+        levels = tuple((np.flatnonzero(depth == d), parents[depth == d]) for d in range(1, depth.max() + 1))
+        return cls(
+            quat_dofs=np.array(quats, dtype=np.int64).reshape(-1, 4),
+            axis_column=np.array([a[0] for a in axes], dtype=np.int64),
+            axis_scale=np.array([a[1] for a in axes], dtype=np.float64),
+            axis_skew=np.array([a[2] for a in axes]).reshape(-1, 3, 3),
+            axis_skew2=np.array([a[2] @ a[2] for a in axes]).reshape(-1, 3, 3),
+            factor_source=factor_source, entry_joint=entry[:, 0], entry_factor=entry[:, 1],
+            entry_source=entry[:, 2], entry_column=entry[:, 3],
+            shift_joint=np.array([s[0] for s in shifts], dtype=np.int64),
+            shift_column=np.array([s[1] for s in shifts], dtype=np.int64),
+            shift_axis=np.array([s[2] for s in shifts], dtype=np.float64).reshape(-1, 3),
+            offsets=offsets, root=root, parents=parents, levels=levels,
+            pair_motion=pm, pair_joint=pj, pair_flat=flat, n_pose_pairs=int(is_pose.sum()))
+
+
+def _layout(skeleton: Skeleton) -> _Layout:
+    """The skeleton's :class:`_Layout`, built once (kept on the frozen instance)."""
+    layout = skeleton.__dict__.get("_fk_layout")
+    if layout is None:
+        layout = _Layout.of(skeleton)
+        object.__setattr__(skeleton, "_fk_layout", layout)
+    return layout
+
+
+def _local_rotations(skeleton: Skeleton, x: np.ndarray, joints: np.ndarray | None, derivatives: bool):
+    """Local rotations of ``joints`` (n,) (all if None) for DOFs x (P, Q + B) = [q | b].
+
+    Returns R (P, n, 3, 3) and, if ``derivatives``, the derivatives dR (P, E', 3, 3) of the
+    joints' layout entries (``entries`` (E',), indices into the layout's), else None, None.
+    """
+    lay = _layout(skeleton)
+    n_p = len(x)
+    quat, d_quat = _quaternion_offset(x[:, lay.quat_dofs].reshape(-1, 4))
+    angle = lay.axis_scale * x[:, lay.axis_column]                          # (P, A)
+    s, c = np.sin(angle)[..., None, None], np.cos(angle)[..., None, None]
+    axis_rot = np.eye(3) + s * lay.axis_skew + (1.0 - c) * lay.axis_skew2
+    stack = np.concatenate([np.broadcast_to(np.eye(3), (n_p, 1, 3, 3)),
+                            quat.reshape(n_p, -1, 3, 3), axis_rot], axis=1)
+    source = lay.factor_source if joints is None else lay.factor_source[joints]
+    factors = stack[:, source]                                             # (P, n, F, 3, 3)
+    n_f = source.shape[1]
+    # Products of the factors before and after each one: R = before_i F_i after_i.
+    before = [factors[:, :, 0]]
+    for i in range(1, n_f):
+        before.append(before[-1] @ factors[:, :, i])
+    rot = before[-1]
     if not derivatives:
-        return prefix[-1], []
-    suffix = [eye]
-    for r in reversed(mats):
-        suffix.append(r @ suffix[-1])
-    suffix = suffix[::-1]
-    derivs = [(bone, k, prefix[i] @ dr @ suffix[i + 1])
-              for i, group in enumerate(parts) for bone, k, dr in group]
-    return prefix[-1], derivs
+        return rot, None, None
+    after = [np.broadcast_to(np.eye(3), factors.shape[:2] + (3, 3))]
+    for i in range(n_f - 1, 0, -1):
+        after.append(factors[:, :, i] @ after[-1])
+    before = np.stack([after[0]] + before[:-1], axis=2)                      # (P, n, F, 3, 3)
+    after = np.stack(after[::-1], axis=2)
+    d_stack = np.concatenate([d_quat.reshape(n_p, -1, 3, 3),
+                              lay.axis_scale[:, None, None] * (lay.axis_skew @ axis_rot)], axis=1)
+    if joints is None:
+        entries, local = np.arange(len(lay.entry_joint)), lay.entry_joint
+    else:
+        position = np.full(skeleton.n_joints, -1)
+        position[joints] = np.arange(len(joints))
+        entries = np.flatnonzero(position[lay.entry_joint] >= 0)
+        local = position[lay.entry_joint[entries]]
+    f = lay.entry_factor[entries]
+    d_rot = before[:, local, f] @ d_stack[:, lay.entry_source[entries]] @ after[:, local, f]
+    return rot, d_rot, entries
 
 
 # --- forward kinematics -----------------------------------------------------------------------
@@ -443,35 +576,40 @@ def _fk(skeleton: Skeleton, q: np.ndarray, b: np.ndarray, derivatives: bool):
     if q.ndim != 2 or q.shape[1] != skeleton.n_pose_dofs or b.shape != (skeleton.n_bone_dofs,):
         raise ScanfitError(f"forward kinematics: want q (P, {skeleton.n_pose_dofs}) and "
                            f"b ({skeleton.n_bone_dofs},), got {q.shape} and {b.shape}")
+    lay = _layout(skeleton)
     n_p, n_j, n_q, n_b = len(q), skeleton.n_joints, skeleton.n_pose_dofs, skeleton.n_bone_dofs
+    x = np.concatenate([q, np.broadcast_to(b, (n_p, n_b))], axis=1)
+    rot, d_rot, _ = _local_rotations(skeleton, x, None, derivatives)
     frames = np.zeros((n_p, n_j, 4, 4))
-    dq = np.zeros((n_p, n_j, n_q, 4, 4)) if derivatives else None
-    db = np.zeros((n_p, n_j, n_b, 4, 4)) if derivatives else None
-    for j in range(n_j):
-        rot, drot = _local_rotation(skeleton.rotations[j], q, b, derivatives)
-        local = np.zeros((n_p, 4, 4))
-        local[:, :3, :3] = rot
-        local[:, :3, 3] = skeleton.offset_axes[j].T @ b[list(skeleton.offset_dofs[j])]
-        local[:, 3, 3] = 1.0
-        if skeleton.kinds[j] == "root":
-            local[:, :3, 3] += skeleton.root_position + q[:, :3]
-        p = skeleton.parents[j]
-        parent = frames[:, p] if p >= 0 else np.broadcast_to(np.eye(4), (n_p, 4, 4))
-        frames[:, j] = parent @ local
-        if not derivatives:
-            continue
-        if p >= 0:
-            dq[:, j] = dq[:, p] @ local[:, None]
-            db[:, j] = db[:, p] @ local[:, None]
-        for bone, k, dr in drot:
-            (db if bone else dq)[:, j, k, :3, :3] += parent[:, :3, :3] @ dr
-        # A translation in the local frame moves the joint along the parent's rotated axis.
-        for axis, k in zip(skeleton.offset_axes[j], skeleton.offset_dofs[j]):
-            db[:, j, k, :3, 3] += parent[:, :3, :3] @ axis
-        if skeleton.kinds[j] == "root":
-            for a in range(3):
-                dq[:, j, a, a, 3] += 1.0
-    return frames, dq, db
+    frames[..., :3, :3] = rot
+    frames[..., :3, 3] = lay.offsets @ b
+    frames[:, lay.root, :3, 3] += skeleton.root_position + q[:, :3]
+    frames[..., 3, 3] = 1.0
+    parent_rot = rot.copy() if derivatives else None     # the parents' world rotations, below
+    # Local frames made world frames in place, level by level (parents are done first).
+    for joints, parents in lay.levels:
+        frames[:, joints] = frames[:, parents] @ frames[:, joints]
+    if not derivatives:
+        return frames, None, None
+    parent_rot[:] = np.eye(3)
+    non_root = lay.parents >= 0
+    parent_rot[:, non_root] = frames[:, lay.parents[non_root], :3, :3]
+    # Every DOF moves its joint's subtree rigidly: dM_j = G M_j with G = dM_a M_a^-1 (a 4x4
+    # with a zero last row) the motion of the joint a it acts on. A rotation factor gives
+    # dM_a = [R_p dR, 0]; a translation along the parent's axis u gives dM_a = [0, R_p u].
+    e_j = lay.entry_joint
+    omega = parent_rot[:, e_j] @ d_rot @ np.swapaxes(frames[:, e_j, :3, :3], -1, -2)
+    motion = np.zeros((n_p, len(e_j) + len(lay.shift_joint), 4, 4))
+    motion[:, :len(e_j), :3, :3] = omega
+    motion[:, :len(e_j), :3, 3] = -(omega @ frames[:, :, :3, 3:][:, e_j])[..., 0]
+    motion[:, len(e_j):, :3, 3] = (parent_rot[:, lay.shift_joint] @ lay.shift_axis[..., None])[..., 0]
+    moved = motion[:, lay.pair_motion] @ frames[:, lay.pair_joint]        # (P, pairs, 4, 4)
+    dq = np.zeros((n_p, n_j * n_q, 4, 4))
+    db = np.zeros((n_p, n_j * n_b, 4, 4))
+    split = lay.n_pose_pairs
+    dq[:, lay.pair_flat[:split]] = moved[:, :split]
+    db[:, lay.pair_flat[split:]] = moved[:, split:]
+    return frames, dq.reshape(n_p, n_j, n_q, 4, 4), db.reshape(n_p, n_j, n_b, 4, 4)
 
 
 def forward_kinematics(skeleton: Skeleton, q: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -497,6 +635,11 @@ def joint_centres(frames: np.ndarray) -> np.ndarray:
     return frames[..., :3, 3]
 
 
+def _pose_only(skeleton: Skeleton, q: np.ndarray) -> np.ndarray:
+    """x = [q | 0] (P, Q + B): a pose with the bone DOFs (the carrying angles) at zero."""
+    return np.concatenate([q, np.zeros((len(q), skeleton.n_bone_dofs))], axis=1)
+
+
 def local_rotations(skeleton: Skeleton, q: np.ndarray) -> np.ndarray:
     """Each joint's rotation relative to its parent, (..., J, 3, 3), for poses q (..., Q).
 
@@ -505,8 +648,7 @@ def local_rotations(skeleton: Skeleton, q: np.ndarray) -> np.ndarray:
     """
     q = np.asarray(q, dtype=np.float64)
     flat = q.reshape(-1, q.shape[-1])
-    b = np.zeros(skeleton.n_bone_dofs)
-    rots = np.stack([_local_rotation(f, flat, b, False)[0] for f in skeleton.rotations], axis=1)
+    rots = _local_rotations(skeleton, _pose_only(skeleton, flat), None, False)[0]
     return rots.reshape(q.shape[:-1] + (skeleton.n_joints, 3, 3))
 
 
@@ -531,9 +673,10 @@ def local_rotation_jacobian(skeleton: Skeleton, q: np.ndarray, joint: int) -> tu
     (carrying angles at zero), and dR/dq (P, Q, 3, 3), zero outside the joint's pose DOFs.
     """
     q = np.asarray(q, dtype=np.float64)
-    rot, parts = _local_rotation(skeleton.rotations[joint], q, np.zeros(skeleton.n_bone_dofs), True)
-    d_rot = np.zeros((len(q), skeleton.n_pose_dofs, 3, 3))
-    for bone, k, dr in parts:
-        if not bone:
-            d_rot[:, k] += dr
-    return rot, d_rot
+    n_q = skeleton.n_pose_dofs
+    rot, d_entries, entries = _local_rotations(skeleton, _pose_only(skeleton, q), np.array([joint]), True)
+    column = _layout(skeleton).entry_column[entries]
+    d_rot = np.zeros((len(q), n_q, 3, 3))
+    pose = column < n_q
+    d_rot[:, column[pose]] = d_entries[:, pose]
+    return rot[:, 0], d_rot

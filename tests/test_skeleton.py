@@ -1,5 +1,6 @@
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 
 from scanfit import skeleton as sk
 from scanfit.assets import MakeHumanAssets
@@ -68,6 +69,72 @@ def test_jacobian_matches_central_differences(skel):
         num_b[:, :, k] = (sk.forward_kinematics(skel, q, b + e) - sk.forward_kinematics(skel, q, b - e)) / (2 * h)
     assert relative_error(dq, num_q) < 1e-6
     assert relative_error(db, num_b) < 1e-6
+
+
+def reference_fk(skel, q, b):
+    """The textbook recursion, one pose, joint and factor at a time: local frames L_j with
+    dL_j/dx from the product rule over the rotation factors (scipy's rotations), then
+    M_j = M_p L_j and dM_j = dM_p L_j + M_p dL_j. x = [q | b]; returns frames (P, J, 4, 4),
+    dframes/dx (P, J, Q + B, 4, 4), local rotations (P, J, 3, 3) and dR/dx (P, J, Q + B, 3, 3)."""
+    n_q, n_b = skel.n_pose_dofs, skel.n_bone_dofs
+    frames = np.zeros((len(q), skel.n_joints, 4, 4))
+    d_frames = np.zeros((len(q), skel.n_joints, n_q + n_b, 4, 4))
+    rotations = np.zeros((len(q), skel.n_joints, 3, 3))
+    d_rotations = np.zeros((len(q), skel.n_joints, n_q + n_b, 3, 3))
+    for p, x in enumerate(np.concatenate([q, np.broadcast_to(b, (len(q), n_b))], axis=1)):
+        for j, factors in enumerate(skel.rotations):
+            mats, derivs = [], []                            # derivs: [(column, dR_factor)]
+            for f in factors:
+                if f.axis is None:
+                    r, dr = sk._quaternion_offset(x[None, list(f.dofs)])
+                    mats.append(r[0])
+                    derivs.append([(k, dr[0, i]) for i, k in enumerate(f.dofs)])
+                else:
+                    column = n_q + f.dofs[0] if f.bone else f.dofs[0]
+                    axis = np.asarray(f.axis)
+                    r = Rotation.from_rotvec(axis * f.scale * x[column]).as_matrix()
+                    mats.append(r)
+                    derivs.append([(column, f.scale * np.cross(axis, r, axisb=0, axisc=0))])   # K R
+            local, d_local = np.eye(4), np.zeros((n_q + n_b, 4, 4))
+            for i, group in enumerate(derivs):
+                for column, dr in group:
+                    d_local[column, :3, :3] += np.linalg.multi_dot([np.eye(3), *mats[:i], dr, *mats[i + 1:], np.eye(3)])
+            local[:3, :3] = np.linalg.multi_dot([np.eye(3), *mats, np.eye(3)])
+            for axis, k in zip(skel.offset_axes[j], skel.offset_dofs[j]):
+                local[:3, 3] += axis * x[n_q + k]
+                d_local[n_q + k, :3, 3] += axis
+            if skel.kinds[j] == "root":
+                local[:3, 3] += skel.root_position + x[:3]
+                d_local[[0, 1, 2], [0, 1, 2], 3] += 1.0
+            parent = skel.parents[j]
+            m_p = frames[p, parent] if parent >= 0 else np.eye(4)
+            d_p = d_frames[p, parent] if parent >= 0 else np.zeros_like(d_local)
+            frames[p, j] = m_p @ local
+            d_frames[p, j] = d_p @ local + m_p @ d_local
+            rotations[p, j], d_rotations[p, j] = local[:3, :3], d_local[:, :3, :3]
+    return frames, d_frames, rotations, d_rotations
+
+
+def test_vectorised_fk_equals_the_reference(skel):
+    """Frames, derivatives and local rotations of the batched FK equal the one-at-a-time
+    recursion to 1e-12 on random poses and bones (carrying angles included)."""
+    q, b = random_state(skel, 3, seed=5)
+    frames, dq, db = sk.forward_kinematics_jacobian(skel, q, b)
+    ref, d_ref, _, _ = reference_fk(skel, q, b)
+    n_q = skel.n_pose_dofs
+    np.testing.assert_allclose(frames, ref, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(dq, d_ref[:, :, :n_q], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(db, d_ref[:, :, n_q:], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(sk.forward_kinematics(skel, q, b), ref, rtol=0, atol=1e-12)
+    # The local rotations read the pose alone (carrying angles at zero).
+    carrying = np.char.endswith(skel.bone_dof_names, ".carrying")
+    _, _, rot, d_rot = reference_fk(skel, q, np.where(carrying, 0.0, b))
+    np.testing.assert_allclose(sk.local_rotations(skel, q), rot, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(sk.local_rotations(skel, q.reshape(3, 1, -1))[:, 0], rot, rtol=0, atol=1e-12)
+    for j in range(skel.n_joints):
+        r, d_r = sk.local_rotation_jacobian(skel, q, j)
+        np.testing.assert_allclose(r, rot[:, j], rtol=0, atol=1e-12)
+        np.testing.assert_allclose(d_r, d_rot[:, j, :n_q], rtol=0, atol=1e-12)
 
 
 def test_batch_equals_one_by_one(skel):
