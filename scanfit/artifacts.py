@@ -184,6 +184,23 @@ SCHEMAS: dict[str, Schema] = {
             "in progress, whose optional datasets under 'ppca/' hold the EM state needed to resume.",
         ),
         Schema(
+            "subject_fit",
+            1,
+            {
+                "x": "(K,) float64: the new subject's latent x",
+                "bones": "(B,) float64, metres / radians: its bone DOFs b = W_b x + b̄",
+                "scans/ids": "(S,) str: the subject's scans",
+                "scans/standard": "() int64: row of the standard standing scan (eq. 9's)",
+                "scans/poses": "(S, Q) float64: pose DOFs q of each scan",
+                "scans/vertices": "(S, V, 3) float64, metres: the model at x and each scan's pose",
+                "scans/rms": "(S,) float64, metres: RMS distance to the matched scan over its observed vertices",
+                "faces": "(F, 3) int64: template triangles",
+            },
+            "A new subject fitted by 'scanfit fit-subject' (paper §5): x and a pose per scan "
+            "optimised against its matched scans with the model's W, c̄, s and keys fixed, with "
+            "the eq. 9 prior on the standard scan; root attribute 'model' the model file's sha256.",
+        ),
+        Schema(
             "posed_sequence",
             1,
             {
