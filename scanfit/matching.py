@@ -23,7 +23,8 @@ data-dominated with a loose smoothness (Allen 2003 §4.2).
 Initialisation (2006 §3, Fig. 4): the *skinned* template is the template posed by linear blend
 skinning with the marker-IK pose and the initial weights, which makes the deformation left to
 the affines locally near-constant even for a bent elbow; the *standard* one is the unposed
-template placed by a similarity fitted to the markers.
+template placed by a similarity fitted to the markers. A second pass (2006 §4.2.3) starts
+instead from a fitted character posed at the scan's pose (:func:`character_initialisation`).
 
 Before the affine fit, the initial template is carried onto the markers by the smoothest
 displacement field that does so (least-squares bi-Laplacian, a discrete thin plate:
@@ -360,6 +361,19 @@ def skinned_initialisation(vertices: np.ndarray, weights: sp.csr_matrix, skeleto
     frames = forward_kinematics(skeleton, np.asarray(q, dtype=np.float64)[None], b)
     dress = forward_kinematics(skeleton, skeleton.zero_pose()[None], b)[0]
     return lbs(vertices, weights, frames, dress)[0]
+
+
+def character_initialisation(fit_model, char, q: np.ndarray) -> np.ndarray:
+    """A fitted character (V, 3) posed at q (Q,): its dress shape with the correctives at q
+    (eq. 2), skinned with its own weights and bones (eq. 1): the learned skinning model that
+    initialises the second matching pass (2006 §4.2.3).
+
+    fit_model: :class:`scanfit.fit.Model` of the character's correctives; char:
+    :class:`scanfit.fit.Character` (its own poses are ignored).
+    """
+    from .fit import posed, replace
+
+    return posed(fit_model, replace(char, poses=np.asarray(q, dtype=np.float64)[None]))[0]
 
 
 # --- matching ---------------------------------------------------------------------------------

@@ -7,6 +7,10 @@ atomic. A scan that cannot be matched (no markers, markers off the scan, no IK p
 mesh) is reported and the others go on; the command then fails listing them. SIGTERM or SIGINT
 drops the scan being matched (nothing of it is written), keeps the finished ones and exits with
 status 75 (EX_TEMPFAIL); a rerun goes on from the first scan not yet matched.
+
+``--character CHAR.h5`` is the paper's second pass (§4.2.3: the learned skinning model
+initialises the surface matching): the fitted character (dress, weights, bones, correctives)
+posed at the scan's IK pose replaces the template skinned with the initial weights.
 """
 from __future__ import annotations
 
@@ -22,7 +26,9 @@ import click
 import numpy as np
 
 from scanfit import matching
-from scanfit.artifacts import TemplateBundle, file_hash, load_template, load_weights, read_artifact, write_artifact
+from scanfit import fit
+from scanfit.artifacts import (TemplateBundle, file_hash, load_character, load_template, load_weights, read_artifact,
+                               write_artifact)
 from scanfit.errors import ScanfitError
 from scanfit.inputs import ScanEntry, read_markers, read_project, read_scan
 from scanfit.landmarks import CAESAR_LANDMARKS
@@ -77,6 +83,24 @@ def scan_markers(entry: ScanEntry, known: tuple[str, ...], template_names: tuple
     return values
 
 
+@dataclass(frozen=True)
+class CharacterInit:
+    """A fitted character to pose as the initial template: its fit model and parameters."""
+
+    model: fit.Model
+    char: fit.Character
+
+
+def read_character(path: str | Path, bundle: TemplateBundle) -> CharacterInit:
+    """The complete character artifact at ``path``, made for ``bundle``'s template."""
+    correctives, state, _, status = load_character(path, bundle)
+    if status != "complete":
+        raise ScanfitError(f"{path}: character fit is not complete (status {status!r}); finish 'scanfit fit' first")
+    t = bundle.template
+    return CharacterInit(fit.build_model(bundle.skeleton, t.faces, t.mirror, bundle.influence, t.umbrella, correctives),
+                         state.char)
+
+
 def _inputs(entry: ScanEntry, template_path: Path, weights_path: Path | None, skeletons_path: Path | None,
             pose: Pose | None) -> dict[str, str]:
     files = [entry.mesh, entry.markers, entry.confidence, template_path, weights_path]
@@ -104,9 +128,10 @@ def _up_to_date(out: Path, bundle: TemplateBundle, inputs: dict[str, str], param
 def match_scan(entry: ScanEntry, known: tuple[str, ...], bundle: TemplateBundle, init: str,
                weights=None, pose: Pose | None = None,
                settings: matching.MatchSettings = matching.MatchSettings(),
-               interrupt=None) -> tuple[matching.MatchResult, np.ndarray]:
+               interrupt=None, character: CharacterInit | None = None) -> tuple[matching.MatchResult, np.ndarray]:
     """Match one scan; returns the result and the initial vertices (V, 3). ``interrupt`` as in
-    :func:`scanfit.matching.match`."""
+    :func:`scanfit.matching.match`; with ``character`` (skinned init), the character posed at
+    the scan's pose is the initial template instead of the template skinned with ``weights``."""
     template = bundle.template
     scan = read_scan(entry.mesh, entry.confidence)
     markers = scan_markers(entry, known, template.markers.names)
@@ -118,7 +143,10 @@ def match_scan(entry: ScanEntry, known: tuple[str, ...], bundle: TemplateBundle,
     if init == "skinned":
         if pose is None:
             raise ScanfitError(f"scan {entry.id}: no IK pose in the skeletons artifact (was it skipped by ik?)")
-        initial = matching.skinned_initialisation(template.vertices, weights, bundle.skeleton, pose.q, pose.b)
+        if character is not None:
+            initial = matching.character_initialisation(character.model, character.char, pose.q)
+        else:
+            initial = matching.skinned_initialisation(template.vertices, weights, bundle.skeleton, pose.q, pose.b)
     else:
         initial = matching.standard_initialisation(
             template.vertices, template.markers.positions(template.vertices), markers)
@@ -151,8 +179,10 @@ def stop_on_signals():
 def run(project_or_scan: str | Path, template_path: str | Path, out_dir: str | Path, init: str = "skinned",
         weights_path: str | Path | None = None, skeletons_path: str | Path | None = None,
         scan_ids: tuple[str, ...] = (), markers: str | Path | None = None,
-        settings: matching.MatchSettings = matching.MatchSettings(), progress: bool = True) -> dict:
-    """Match every (or the named) scan into ``out_dir``; return a summary.
+        settings: matching.MatchSettings = matching.MatchSettings(), progress: bool = True,
+        character_path: str | Path | None = None) -> dict:
+    """Match every (or the named) scan into ``out_dir``; return a summary. ``character_path``:
+    a fitted character to start from (skinned init only; then no weights are needed).
 
     Summary: matched / skipped (up to date) scan ids, failed (scan id -> message), seconds
     (scan id -> matching time of the scans matched now); after SIGTERM or SIGINT, ``interrupted``
@@ -165,13 +195,22 @@ def run(project_or_scan: str | Path, template_path: str | Path, out_dir: str | P
         raise ScanfitError(f"--init must be one of {', '.join(INITS)}, not {init!r}")
     template_path, out_dir = Path(template_path), Path(out_dir)
     bundle = load_template(template_path)
-    weights = poses = None
-    if init == "skinned":
+    weights = poses = character = None
+    if init == "skinned" and character_path is not None:
+        if skeletons_path is None:
+            raise ScanfitError("--character needs --skeletons (scanfit ik) for the scans' poses")
+        # The character's file stands in for the weights among the inputs of every scan.
+        weights_path, skeletons_path = Path(character_path), Path(skeletons_path)
+        character = read_character(weights_path, bundle)
+        poses = read_poses(skeletons_path, bundle)
+    elif init == "skinned":
         if weights_path is None or skeletons_path is None:
             raise ScanfitError("--init skinned needs --weights (scanfit skin-init) and --skeletons (scanfit ik)")
         weights_path, skeletons_path = Path(weights_path), Path(skeletons_path)
         weights = load_weights(weights_path, bundle)
         poses = read_poses(skeletons_path, bundle)
+    elif character_path is not None:
+        raise ScanfitError("--character goes with --init skinned, not standard")
     else:
         weights_path = skeletons_path = None
     entries, known = scan_entries(project_or_scan, markers)
@@ -179,10 +218,11 @@ def run(project_or_scan: str | Path, template_path: str | Path, out_dir: str | P
     if unknown:
         raise ScanfitError(f"{project_or_scan}: no scan {', '.join(unknown)}")
     entries = [e for e in entries if not scan_ids or e.id in scan_ids]
-    parameters = {"init": init} | settings.as_dict()
+    label = "character" if character is not None else init
+    parameters = {"init": label} | settings.as_dict()
     summary: dict = {"matched": [], "skipped": [], "failed": {}, "seconds": {}, "interrupted": None,
                      "pending": []}
-    bar = tqdm(entries, desc=f"match ({init})", unit="scan", disable=not progress)
+    bar = tqdm(entries, desc=f"match ({label})", unit="scan", disable=not progress)
     with stop_on_signals() as stop:
         def interrupt() -> bool:
             return stop["signal"] is not None
@@ -198,7 +238,7 @@ def run(project_or_scan: str | Path, template_path: str | Path, out_dir: str | P
                 if _up_to_date(out, bundle, inputs, parameters):
                     summary["skipped"].append(entry.id)
                     continue
-                result, initial = match_scan(entry, known, bundle, init, weights, pose, settings, interrupt)
+                result, initial = match_scan(entry, known, bundle, init, weights, pose, settings, interrupt, character)
             except ScanfitError as exc:
                 summary["failed"][entry.id] = str(exc)
                 continue
@@ -210,7 +250,7 @@ def run(project_or_scan: str | Path, template_path: str | Path, out_dir: str | P
                            {"vertices": result.vertices, "confidence": result.confidence,
                             "initial_vertices": initial},
                            template_hash=bundle.hash, parameters=parameters, inputs=inputs,
-                           attributes={"scan_id": entry.id, "init": init, "iterations": result.iterations,
+                           attributes={"scan_id": entry.id, "init": label, "iterations": result.iterations,
                                        "seconds": result.seconds, "cpu_seconds": result.cpu_seconds}
                            | {f"energy_{k}": v for k, v in result.energies.items()})
             summary["matched"].append(entry.id)
@@ -231,16 +271,20 @@ def run(project_or_scan: str | Path, template_path: str | Path, out_dir: str | P
 @click.option("--init", type=click.Choice(INITS), default="skinned", show_default=True,
               help="skinned: the template posed by LBS with the IK pose (§3); standard: the unposed "
                    "template placed by the markers (Allen 2003).")
+@click.option("--character", "character_path", type=click.Path(dir_okay=False),
+              help="A fitted character (scanfit fit) posed at each scan's IK pose as the initial template "
+                   "(the paper's second pass, §4.2.3); replaces --weights.")
 @click.option("--scan", "scan_ids", multiple=True, help="Match only this scan (repeatable).")
 @click.option("--markers", type=click.Path(dir_okay=False),
               help="Marker CSV of a single scan file (default: <scan>.markers.csv beside it).")
 def command(project_or_scan: str, template_path: str, weights_path: str | None, skeletons_path: str | None,
-            out_dir: str, init: str, scan_ids: tuple[str, ...], markers: str | None) -> None:
+            out_dir: str, init: str, character_path: str | None, scan_ids: tuple[str, ...], markers: str | None) -> None:
     """Match the template to every scan: data + smoothness + marker terms (Allen 2003)."""
-    s = run(project_or_scan, template_path, out_dir, init, weights_path, skeletons_path, scan_ids, markers)
+    s = run(project_or_scan, template_path, out_dir, init, weights_path, skeletons_path, scan_ids, markers,
+            character_path=character_path)
     times = list(s["seconds"].values())
     mean = f", {np.mean(times):.1f} s per scan" if times else ""
-    click.echo(f"match ({init}): {len(s['matched'])} matched, {len(s['skipped'])} up to date, "
+    click.echo(f"match ({'character' if character_path else init}): {len(s['matched'])} matched, {len(s['skipped'])} up to date, "
                f"{len(s['failed'])} failed{mean} -> {out_dir}")
     for scan_id, message in s["failed"].items():
         click.echo(f"scanfit match: scan {scan_id} failed: {message}", err=True)

@@ -13,7 +13,7 @@ import yaml
 from click.testing import CliRunner
 from scipy.spatial.transform import Rotation
 
-from scanfit import matching
+from scanfit import fit, matching
 from scanfit.artifacts import load_template, load_weights, read_artifact
 from scanfit.errors import ScanfitError
 from stages import match as stage
@@ -185,3 +185,74 @@ def test_skinned_initialisation_at_the_rest_pose_is_the_template(built):
 def test_skinned_needs_weights_and_skeletons(built, tmp_path: Path):
     with pytest.raises(ScanfitError, match="needs --weights"):
         stage.run(built["project"], built["template"], tmp_path, "skinned", progress=False)
+
+
+@pytest.fixture(scope="module")
+def character(built, tmp_path_factory) -> dict:
+    """A character made by ``scanfit fit``'s job builder from three poses of the template (the
+    bent ones give it correctives), written complete and as a checkpoint; its dress replaced by
+    the template itself."""
+    from stages import fit as fit_stage
+
+    bundle = built["bundle"]
+    skeleton, t = bundle.skeleton, bundle.template
+    weights = load_weights(built["weights"], bundle)
+    zero = skeleton.zero_pose()
+    poses = np.stack([zero] + [zero + np.random.default_rng(k).normal(0.0, 0.4, zero.shape) for k in (1, 2)])
+    job = fit_stage.make_job(bundle, np.repeat(t.vertices[None], 3, axis=0), np.ones((3, t.n_vertices)),
+                             ("good", "good2", "nomarkers"), 0, poses, skeleton.rest_bones(), weights,
+                             fit.FitSettings())
+    char = fit.replace(job.start, dress=t.vertices.copy(), bones=skeleton.rest_bones())
+    folder = tmp_path_factory.mktemp("character")
+    state = fit.FitState(len(fit.SCHEDULE), 0, char, fit.Variances())
+    fit_stage.write_character(job, folder / "complete.h5", state, "complete")
+    fit_stage.write_character(job, folder / "checkpoint.h5", state, "checkpoint")
+    return {"complete": folder / "complete.h5", "checkpoint": folder / "checkpoint.h5", "job": job, "char": char}
+
+
+def test_the_character_is_posed_like_the_skinned_template_it_equals(built, character):
+    # A character whose dress is the template at the rest bones, with the template's weights
+    # and zero offsets, is the skinned template at every pose.
+    bundle = built["bundle"]
+    skeleton = bundle.skeleton
+    init = stage.read_character(character["complete"], bundle)
+    rng = np.random.default_rng(3)
+    q = skeleton.zero_pose() + rng.normal(0.0, 0.3, skeleton.zero_pose().shape)
+    weights = fit.weight_matrix(init.model, init.char.weights)
+    np.testing.assert_allclose(matching.character_initialisation(init.model, init.char, q),
+                               matching.skinned_initialisation(bundle.template.vertices, weights, skeleton, q,
+                                                               skeleton.rest_bones()), atol=1e-10)
+    # Its corrective offsets move it.
+    assert len(init.char.offsets) > 0
+    shifted = fit.replace(init.char, offsets=init.char.offsets + [0.0, 0.01, 0.0])
+    moved = matching.character_initialisation(init.model, shifted, q)
+    assert not np.allclose(moved, matching.character_initialisation(init.model, init.char, q))
+
+
+def test_match_from_a_character(built, character, tmp_path: Path, monkeypatch):
+    bundle = built["bundle"]
+    skeleton = bundle.skeleton
+    # The scan's pose: the fixture's rigid motion as the root's rotation and translation.
+    init = stage.read_character(character["complete"], bundle)
+    q = skeleton.zero_pose()
+    x, y, z, w = Rotation.from_matrix(MOTION[0]).as_quat()
+    q[3:7] = [w - 1.0, x, y, z]  # the root quaternion is stored as its offset from (1, 0, 0, 0)
+    q[:3] = (built["moved"] - matching.character_initialisation(init.model, init.char, q)).mean(axis=0)
+    pose = stage.Pose(q, skeleton.rest_bones())
+    monkeypatch.setattr(stage, "read_poses", lambda path, b: {"good": pose})
+    with pytest.raises(ScanfitError, match="not complete"):
+        stage.run(built["project"], built["template"], tmp_path, "skinned", skeletons_path="poses.h5",
+                  character_path=character["checkpoint"], progress=False)
+    with pytest.raises(ScanfitError, match="needs --skeletons"):
+        stage.run(built["project"], built["template"], tmp_path, "skinned", character_path=character["complete"],
+                  progress=False)
+    summary = stage.run(built["project"], built["template"], tmp_path, "skinned", skeletons_path="poses.h5",
+                        scan_ids=("good",), settings=FAST, progress=False, character_path=character["complete"])
+    assert summary["matched"] == ["good"]
+    art = read_artifact(tmp_path / "good.h5", "matched", template_hash=bundle.hash)
+    assert art.attributes["init"] == "character"
+    np.testing.assert_allclose(art["initial_vertices"], matching.character_initialisation(init.model, init.char,
+                                                                                          pose.q), atol=1e-12)
+    # Posed at the scan's pose, the character is the scan: the match keeps it there.
+    error = np.linalg.norm(art["vertices"] - built["moved"], axis=1)
+    assert np.sqrt(np.mean(error ** 2)) < 1e-4
