@@ -6,14 +6,20 @@ For a pose q the dress shape is corrected before skinning (eq. 2)::
 
     v̄_i(q) = v̄'_i + sum_j sum_k omega_{j,k}(q) k_{j,k,i}
 
-where omega_{j,.}(q) interpolate the keys with Gaussian radial basis functions of the joint's
-rotation relative to its parent: omega_{j,k}(r_{j,l}) = delta_kl. Overlapping regions are
-treated as independent joints, as in the paper.
+where omega_{j,.}(q) interpolate the keys with normalised Gaussian radial basis functions of the
+joint's rotation relative to its parent: omega_{j,k}(r_{j,l}) = delta_kl. Overlapping regions
+are treated as independent joints, as in the paper.
 
 Choices beyond the paper:
 - the kernel is exp(-|R - R_k|_F^2 / (2 w^2)), a Gaussian in the Frobenius (chordal) distance,
   which equals exp(-d^2 / w^2) to second order in the rotation angle d and, being a Gaussian of
-  a Euclidean distance, gives an interpolation matrix that is always positive definite;
+  a Euclidean distance, gives a kernel matrix that is always positive definite;
+- the kernel values of a joint are normalised to sum to one over its keys before the
+  interpolation (normalised RBFs): the interpolation matrix is then the inverse of a matrix
+  whose rows sum to one, so the weights omega_{j,.}(q) sum to one at every pose, and a pose far
+  from every key takes (mostly) its nearest key's correction instead of none. Plain Gaussians
+  decay to zero there: on the small world's many-pose subject the held-out poses lie 0.8-1.1
+  rad from the nearest keys and their weights summed to 0.05-0.1, so the correctives vanished;
 - the offsets of the zero key are fixed at zero: at the dress pose the corrected shape is v̄'
   itself, otherwise v̄' and k_{j,0} could trade off freely;
 - key sets are mirror-symmetric: a joint's pool of rotations includes its mirror joint's
@@ -27,6 +33,7 @@ N offset rows (one per (joint, non-zero key, vertex in the region)). Metres and 
 """
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -42,6 +49,7 @@ SHOULDER_RADIUS = 0.3  # rad: the shoulder's looser spacing (§2.3)
 # (a held-out pose is often more than one radius from every key); the kernel matrices keep a
 # condition number below 100.
 WIDTH_FACTOR = 2.0
+MIN_WIDTH = 0.1        # rad: narrower kernels could underflow far from every key
 _MIRROR = np.diag([-1.0, 1.0, 1.0])
 
 
@@ -52,7 +60,7 @@ class Correctives:
     joints: (D,) corrective joint names; joint_index (D,) their skeleton indices;
     width (D,) RBF widths w (rad); key_joint (C,) the corrective joint (0..D-1) of each key,
     keys of a joint contiguous, its zero key first; key_rotations (C, 3, 3);
-    interpolation (C, C) block-diagonal inverse of each joint's kernel matrix;
+    interpolation (C, C) block-diagonal inverse of each joint's (normalised) kernel matrix;
     offset_vertex (N,) and offset_key (N,) the vertex and key of each offset row (never a zero
     key); offset_mirror (N,) the row holding the mirror image of each row (mirror key, mirror
     vertex; itself for a mid-plane vertex under a self-mirror key of a mid-plane joint).
@@ -79,6 +87,37 @@ class Correctives:
     def keys_per_joint(self) -> np.ndarray:
         """(D,) number of keys of each corrective joint, zero key included."""
         return np.bincount(self.key_joint, minlength=len(self.joints))
+
+    @functools.cached_property
+    def blocks(self) -> tuple["OffsetBlock", ...]:
+        """Each corrective joint's offsets as one dense block (joints without non-zero keys
+        left out): every non-zero key of a joint holds a row for each vertex of its region,
+        key-major, so eq. 2 and its derivatives are dense products per joint."""
+        out = []
+        for d in range(len(self.joints)):
+            rows = np.flatnonzero(self.key_joint[self.offset_key] == d)
+            if not len(rows):
+                continue
+            keys = np.unique(self.offset_key[rows])
+            region = self.offset_vertex[rows[:len(rows) // len(keys)]]
+            if not (np.array_equal(rows, np.arange(rows[0], rows[0] + len(rows)))
+                    and np.array_equal(self.offset_vertex[rows], np.tile(region, len(keys)))
+                    and np.array_equal(self.offset_key[rows], np.repeat(keys, len(region)))):
+                raise ValueError("Correctives: a joint's offset rows are not one key-major block")
+            out.append(OffsetBlock(d, keys, region, slice(int(rows[0]), int(rows[-1]) + 1)))
+        return tuple(out)
+
+
+@dataclass(frozen=True)
+class OffsetBlock:
+    """One corrective joint's offsets: rows ``rows`` of the offset array reshape to
+    (len(keys), len(region), 3). joint: index into Correctives.joints; keys (K,) its non-zero
+    keys (columns of omega); region (R,) its vertices."""
+
+    joint: int
+    keys: np.ndarray
+    region: np.ndarray
+    rows: slice
 
 
 def chordal_angles(ra: np.ndarray, rb: np.ndarray) -> np.ndarray:
@@ -127,9 +166,12 @@ def _mirror_key_index(keys: np.ndarray) -> np.ndarray:
 
 
 def _kernel(rotations: np.ndarray, keys: np.ndarray, width: float) -> np.ndarray:
-    """Gaussian RBF values (..., K) of rotations (..., 3, 3) at keys (K, 3, 3)."""
+    """Normalised Gaussian RBF values (..., K) of rotations (..., 3, 3) at keys (K, 3, 3): they
+    sum to one over the keys. |R - R_k|^2 <= 8 and width >= MIN_WIDTH keep every exponent above
+    -8 / (2 MIN_WIDTH^2) = -400, so the sum never underflows."""
     sq = ((rotations[..., None, :, :] - keys) ** 2).sum(axis=(-2, -1))
-    return np.exp(-sq / (2.0 * width ** 2))
+    phi = np.exp(-sq / (2.0 * width ** 2))
+    return phi / phi.sum(axis=-1, keepdims=True)
 
 
 def build_correctives(skeleton: Skeleton, poses: np.ndarray, deformation: np.ndarray,
@@ -156,6 +198,8 @@ def build_correctives(skeleton: Skeleton, poses: np.ndarray, deformation: np.nda
         if partner[d] != d:
             keys[partner[d]] = _MIRROR @ keys[d] @ _MIRROR
     width = radius * width_factor
+    if width.min() < MIN_WIDTH:
+        raise ValueError(f"build_correctives: RBF widths below {MIN_WIDTH} rad (width_factor {width_factor})")
     key_joint = np.concatenate([np.full(len(k), d) for d, k in enumerate(keys)])
     interpolation = sp.block_diag([np.linalg.inv(_kernel(k, k, w)) for k, w in zip(keys, width)]).toarray()
     first_key = np.concatenate([[0], np.cumsum([len(k) for k in keys])])
@@ -188,37 +232,45 @@ def build_correctives(skeleton: Skeleton, poses: np.ndarray, deformation: np.nda
 
 def rbf_weights(corr: Correctives, skeleton: Skeleton, q: np.ndarray, derivatives: bool = True
                 ) -> tuple[np.ndarray, np.ndarray | None]:
-    """RBF weights omega (P, C) of poses q (P, Q) and, if asked, d omega / dq (P, C, Q)."""
+    """RBF weights omega (P, C) of poses q (P, Q) and, if asked, d omega / dq (P, C, Q).
+
+    omega = n(q) @ interpolation, n the normalised kernel values (:func:`_kernel`); each
+    joint's weights sum to one."""
     q = np.atleast_2d(np.asarray(q, dtype=np.float64))
     n_p, n_q = q.shape
     phi = np.zeros((n_p, corr.n_keys))
-    d_phi = np.zeros((n_p, corr.n_keys, n_q)) if derivatives else None
+    d_omega = np.zeros((n_p, corr.n_keys, n_q)) if derivatives else None
+    rel = None if derivatives else local_rotations(skeleton, q)
     for d, j in enumerate(corr.joint_index):
         cols = np.flatnonzero(corr.key_joint == d)
         keys, w = corr.key_rotations[cols], corr.width[d]
         if derivatives:
             rot, d_rot = local_rotation_jacobian(skeleton, q, int(j))
         else:
-            rot = local_rotations(skeleton, q)[:, j]
-        phi[:, cols] = _kernel(rot, keys, w)
+            rot = rel[:, j]
+        n = _kernel(rot, keys, w)
+        phi[:, cols] = n
         if derivatives:
+            # Only the joint's own pose DOFs move its rotation.
+            dofs = np.flatnonzero(np.abs(d_rot).sum(axis=(0, 2, 3)) > 0)
             diff = rot[:, None] - keys                                   # (P, K, 3, 3)
-            # d phi / dq = -phi / w^2 * <R - R_k, dR/dq>_F.
-            d_phi[:, cols] = -(phi[:, cols, None] / w ** 2) * np.einsum("pkab,pqab->pkq", diff, d_rot)
-    omega = phi @ corr.interpolation
-    d_omega = np.einsum("pkq,kc->pcq", d_phi, corr.interpolation) if derivatives else None
-    return omega, d_omega
+            # Unnormalised g_k: d g_k / dq = -g_k / w^2 * <R - R_k, dR/dq>_F; for n = g / sum g,
+            # d n_k = n_k (d log g_k - sum_l n_l d log g_l).
+            d_log = -np.einsum("pkab,ptab->pkt", diff, d_rot[:, dofs]) / w ** 2
+            d_n = n[..., None] * (d_log - np.einsum("pk,pkt->pt", n, d_log)[:, None])
+            # The interpolation is block-diagonal: the joint's block alone.
+            block = corr.interpolation[np.ix_(cols, cols)]
+            d_omega[:, cols[:, None], dofs] = np.einsum("pkt,kc->pct", d_n, block)
+    return phi @ corr.interpolation, d_omega
 
 
 def corrected_dress(corr: Correctives, dress: np.ndarray, offsets: np.ndarray, omega: np.ndarray
                     ) -> np.ndarray:
     """Eq. 2: corrected dress shapes (P, V, 3) from dress (V, 3), offsets (N, 3), omega (P, C)."""
     out = np.repeat(dress[None], len(omega), axis=0)
-    n_v = len(dress)
-    for p, w in enumerate(omega):
-        moved = w[corr.offset_key, None] * offsets
-        for a in range(3):
-            out[p, :, a] += np.bincount(corr.offset_vertex, moved[:, a], minlength=n_v)
+    for b in corr.blocks:
+        block = offsets[b.rows].reshape(len(b.keys), -1)                     # (K, 3R)
+        out[:, b.region] += (omega[:, b.keys] @ block).reshape(len(omega), -1, 3)
     return out
 
 
@@ -229,11 +281,27 @@ def corrected_dress_vjp(corr: Correctives, offsets: np.ndarray, omega: np.ndarra
     grad_dress: (P, V, 3) dLoss / d(corrected dress). Returns dLoss/ddress (V, 3),
     dLoss/doffsets (N, 3) and dLoss/domega (P, C).
     """
-    gathered = grad_dress[:, corr.offset_vertex]                         # (P, N, 3)
-    g_offsets = np.einsum("pn,pna->na", omega[:, corr.offset_key], gathered)
-    per_row = np.einsum("na,pna->pn", offsets, gathered)
-    g_omega = np.stack([np.bincount(corr.offset_key, r, minlength=corr.n_keys) for r in per_row])
+    g_offsets = np.zeros_like(offsets)
+    g_omega = np.zeros_like(omega)
+    for b in corr.blocks:
+        grad = grad_dress[:, b.region].reshape(len(omega), -1)              # (P, 3R)
+        g_offsets[b.rows] = (omega[:, b.keys].T @ grad).reshape(-1, 3)
+        g_omega[:, b.keys] = grad @ offsets[b.rows].reshape(len(b.keys), -1).T
     return grad_dress.sum(axis=0), g_offsets, g_omega
+
+
+def corrected_dress_jacobian(corr: Correctives, offsets: np.ndarray, d_omega: np.ndarray
+                             ) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """d(corrected dress)/dq of one pose from offsets (N, 3) and d omega / dq (C, Q), by blocks:
+    (region (R,), dofs (t,), derivative (R, 3, t)) per corrective joint, zero elsewhere. A
+    joint's weights depend only on its own few pose DOFs (t <= 4)."""
+    out = []
+    for b in corr.blocks:
+        d_keys = d_omega[b.keys]
+        dofs = np.flatnonzero(np.abs(d_keys).sum(axis=0) > 0)
+        block = offsets[b.rows].reshape(len(b.keys), -1)                     # (K, 3R)
+        out.append((b.region, dofs, (block.T @ d_keys[:, dofs]).reshape(len(b.region), 3, len(dofs))))
+    return out
 
 
 def smoothness_operator(corr: Correctives, faces: np.ndarray, n_vertices: int) -> sp.csr_matrix:

@@ -25,6 +25,7 @@ N offset rows, Z weight non-zeros. Metres and radians.
 """
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field, replace
 from typing import Callable
 
@@ -132,6 +133,11 @@ class Model:
     correctives: cv.Correctives
     smoothness: sp.csr_matrix
     mirrors: dict[str, MirrorMap]
+
+    @functools.cached_property
+    def offset_gram(self) -> sp.csr_matrix:
+        """(N, N) smoothness^T smoothness: eq. 11's quadratic form on the offsets."""
+        return (self.smoothness.T @ self.smoothness).tocsr()
 
 
 def build_model(skeleton: Skeleton, faces: np.ndarray, mirror: np.ndarray, influence: np.ndarray,
@@ -418,34 +424,44 @@ def _blended(w: sp.csr_matrix, kin_p: Kinematics) -> np.ndarray:
 
 
 def _scan_system(model: Model, data: FitData, char: Character, var: Variances, p: int,
-                 weights: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+                 weights: np.ndarray, jacobian: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
     """Scaled residual r and Jacobian dr/dq_p of scan p's data (and eq. 9 prior if standard):
-    r (R,), J (R, Q), so that the scan's share of the energy is |r|^2 / 2."""
+    r (R,), J (R, Q) (None unless ``jacobian``), so that the scan's share of the energy is
+    |r|^2 / 2."""
     skel, corr = model.skeleton, model.correctives
     kin = kinematics(skel, char.poses[p:p + 1], char.bones)
-    omega, d_omega = cv.rbf_weights(corr, skel, char.poses[p:p + 1])
+    omega, d_omega = cv.rbf_weights(corr, skel, char.poses[p:p + 1], derivatives=jacobian)
     dress = cv.corrected_dress(corr, char.dress, char.offsets, omega)[0]
     w = weight_matrix(model, char.weights)
-    inv_dress = np.linalg.inv(kin.dress_frames)
     n_v, n_q = len(dress), skel.n_pose_dofs
-    # d f_i / dq = sum_j s_ij (dM_j/dq) M̄_j^-1 x_i: blend the (Q, 3, 4) matrices per vertex.
-    d_frames = np.einsum("jqab,jbc->jqac", kin.dframes_dq[0, :, :, :3, :], inv_dress)
-    d_blend = np.asarray(w @ d_frames.reshape(len(inv_dress), -1)).reshape(n_v, n_q, 3, 4)
     blend = _blended(w, kin)
     pos = np.einsum("vab,vb->va", blend[:, :, :3], dress) + blend[:, :, 3]
-    d_q = ((d_blend[..., :3] @ dress[:, None, :, None])[..., 0] + d_blend[..., 3]).transpose(0, 2, 1)
-    # Correctives move the dress point with the pose: A_i sum_c k_ci d omega_c / dq.
-    by_key = np.zeros((n_v, corr.n_keys, 3))
-    by_key[corr.offset_vertex, corr.offset_key] = char.offsets
-    moved = by_key.transpose(0, 2, 1) @ d_omega[0]                        # (V, 3, Q)
-    d_q += blend[:, :, :3] @ moved
     scale = np.sqrt(weights[p] / var.v)[:, None]
     r = [(scale * (pos - np.nan_to_num(data.targets[p]))).ravel()]
-    jac = [(scale[..., None] * d_q).reshape(-1, skel.n_pose_dofs)]
-    if p == data.standard and len(data.prior_joints):
-        prior, _ = _prior_residual(model, data, char, kin)
-        r.append(prior.ravel() / np.sqrt(var.b))
-        jac.append(kin.dframes_dq[0, data.prior_joints, :, :3, 3].transpose(0, 2, 1).reshape(-1, skel.n_pose_dofs)
+    prior = data.standard is not None and p == data.standard and len(data.prior_joints)
+    if prior:
+        r.append(_prior_residual(model, data, char, kin)[0].ravel() / np.sqrt(var.b))
+    if not jacobian:
+        return np.concatenate(r), None
+    # d f_i / dq = sum_j s_ij (dM_j/dq) y_ij with y_ij = M̄_j^-1 x_i: for each homogeneous
+    # coordinate c, a sparse (V, J) product of the weights times y_ij,c with column c of dM/dq
+    # (no (V, Q, 3, 4) blended derivative).
+    rows = np.repeat(np.arange(n_v), np.diff(w.indptr))
+    inv_dress = np.linalg.inv(kin.dress_frames)
+    local = np.einsum("zab,zb->za", inv_dress[w.indices, :, :3], dress[rows]) + inv_dress[w.indices, :, 3]
+    d_frames = kin.dframes_dq[0, :, :, :3, :].transpose(3, 0, 2, 1)             # (4, J, 3, Q)
+    d_q = np.zeros((n_v, 3 * n_q))
+    for c in range(4):
+        w_c = sp.csr_matrix((w.data * local[:, c], w.indices, w.indptr), shape=w.shape)
+        d_q += w_c @ d_frames[c].reshape(len(inv_dress), -1)
+    d_q = d_q.reshape(n_v, 3, n_q)
+    # Correctives move the dress point with the pose: A_i d(v̄_i + sum_c omega_c k_ci)/dq.
+    for region, dofs, moved in cv.corrected_dress_jacobian(corr, char.offsets, d_omega[0]):
+        d_q[region[:, None, None], np.arange(3)[:, None], dofs] += blend[region, :, :3] @ moved
+    d_q *= scale[..., None]
+    jac = [d_q.reshape(-1, n_q)]
+    if prior:
+        jac.append(kin.dframes_dq[0, data.prior_joints, :, :3, 3].transpose(0, 2, 1).reshape(-1, n_q)
                    / np.sqrt(var.b))
     return np.concatenate(r), np.concatenate(jac)
 
@@ -454,25 +470,27 @@ def solve_poses(model: Model, data: FitData, char: Character, var: Variances, it
                 trust_standard: bool = True) -> Character:
     """Levenberg-Marquardt on each scan's pose alone (the data term and, for the standard scan,
     eq. 9 only involve that pose), the rest of ``char`` fixed. Exact Jacobians; a step is
-    kept only if it lowers the scan's energy, so the total energy never rises."""
+    kept only if it lowers the scan's energy, so the total energy never rises. Trial steps
+    evaluate the residual alone; the Jacobian is formed only where the next step needs it."""
     weights = data.data_weights(trust_standard)
     poses = char.poses.copy()
     for p in range(len(poses)):
         lam = 1e-3
-        current = replace(char, poses=poses)
-        r, jac = _scan_system(model, data, current, var, p, weights)
-        for _ in range(iterations):
+        r, jac = _scan_system(model, data, replace(char, poses=poses), var, p, weights)
+        for it in range(iterations):
             h, g = jac.T @ jac, jac.T @ r
             while lam < 1e8:
                 trial = poses.copy()
                 trial[p] -= np.linalg.solve(h + lam * (np.diag(np.diag(h)) + 1e-9 * np.eye(len(h))), g)
-                r_new, jac_new = _scan_system(model, data, replace(char, poses=trial), var, p, weights)
+                r_new, _ = _scan_system(model, data, replace(char, poses=trial), var, p, weights, jacobian=False)
                 if r_new @ r_new < r @ r:
-                    poses, r, jac, lam = trial, r_new, jac_new, lam * 0.3
+                    poses, r, lam = trial, r_new, lam * 0.3
                     break
                 lam *= 10.0
             else:
                 break
+            if it + 1 < iterations:
+                jac = _scan_system(model, data, replace(char, poses=poses), var, p, weights)[1]
     return replace(char, poses=normalised_quaternions(model.skeleton, poses))
 
 
@@ -527,14 +545,15 @@ def solve_dress(model: Model, data: FitData, char: Character, trust_standard: bo
 
 
 def solve_offsets(model: Model, data: FitData, char: Character, var: Variances, trust_standard: bool = True,
-                  chunk: int = 256) -> Character:
-    """One block-Jacobi sweep over the corrective offsets, the rest fixed.
+                  chunk: int = 256, sweeps: int = 1) -> Character:
+    """Block-Jacobi sweeps over the corrective offsets, the rest fixed.
 
     Each vertex's offsets (all its keys at once) minimise the data term exactly with the
     eq. 11 edge prior linearised around the neighbours' current offsets; the result is
     mirror-averaged. The offsets are linear in the data (f = A (v̄ + sum_c omega_c k_c) + t),
     so this is what L-BFGS-B converges to slowly: a vertex's keys are strongly coupled through
-    the overlapping RBF weights. Kept only if it lowers the energy.
+    the overlapping RBF weights. Every sweep solves the same per-vertex systems with new
+    neighbours (inverted once). Kept only if it lowers the energy.
     """
     corr = model.correctives
     n_v = len(char.dress)
@@ -552,16 +571,17 @@ def solve_offsets(model: Model, data: FitData, char: Character, var: Variances, 
     rank = np.arange(len(order)) - np.repeat(np.cumsum(counts) - counts, counts)
     slots = np.full((n_v, n_max), -1)
     slots[corr.offset_vertex[order], rank] = order
-    gram = model.smoothness.T @ model.smoothness
+    gram = model.offset_gram
     diag = gram.diagonal()
-    neighbours = gram @ char.offsets - diag[:, None] * char.offsets      # -(sum of neighbours' k)
-    new = char.offsets.copy()
-    for start in range(0, n_v, chunk):
-        vs = np.arange(start, min(start + chunk, n_v))
-        rows = slots[vs]
+    systems = []
+    # Chunks of vertices with similar numbers of offset rows (1 to ~130): each chunk's systems
+    # are padded to its own largest count, not the mesh's (the batched inverse is cubic in it).
+    by_count = np.argsort(counts, kind="stable")
+    by_count = by_count[counts[by_count] > 0]
+    for start in range(0, len(by_count), chunk):
+        vs = by_count[start:start + chunk]
+        rows = slots[vs, :counts[vs].max()]
         present = rows >= 0
-        if not present.any():
-            continue
         safe = np.where(present, rows, 0)
         om = np.where(present[None], omega[:, corr.offset_key[safe]], 0.0)           # (S, v, n)
         c = weights[:, vs]
@@ -574,11 +594,17 @@ def solve_offsets(model: Model, data: FitData, char: Character, var: Variances, 
         h = (cw * ata.T[:, None, :]) @ om.transpose(1, 0, 2)                        # (v, n, n)
         g = cw @ atr.transpose(1, 0, 2)                                             # (v, n, 3)
         h = h + np.eye(n)[None] * (np.where(present, diag[safe], 1.0) / var.k)[:, :, None]
-        g = g - np.where(present[..., None], neighbours[safe], 0.0) / var.k
-        sol = np.linalg.solve(h, g)
-        new[rows[present]] = sol[present]
+        systems.append((rows, present, safe, np.linalg.inv(h), g))
     m = model.mirrors["offsets"]
-    trial = replace(char, offsets=m.expand(m.project(new.ravel())).reshape(new.shape))
+    offsets = char.offsets
+    for _ in range(sweeps):
+        neighbours = gram @ offsets - diag[:, None] * offsets      # -(sum of neighbours' k)
+        new = offsets.copy()
+        for rows, present, safe, inverse, g in systems:
+            sol = inverse @ (g - np.where(present[..., None], neighbours[safe], 0.0) / var.k)
+            new[rows[present]] = sol[present]
+        offsets = m.expand(m.project(new.ravel())).reshape(new.shape)
+    trial = replace(char, offsets=offsets)
     before = energy(model, data, char, var, trust_standard)[0]["total"]
     return trial if energy(model, data, trial, var, trust_standard)[0]["total"] < before else char
 
@@ -606,7 +632,8 @@ class FitSettings:
     """iterations: L-BFGS-B iterations per stage of :data:`SCHEDULE`; segment: iterations
     per round (a round is Gauss-Newton on the poses, the exact dress, then L-BFGS-B on the
     stage's blocks from a fresh memory; rounds are the granularity of checkpoints);
-    pose_iterations: Levenberg-Marquardt steps per scan and round; tolerance: a round that
+    pose_iterations: Levenberg-Marquardt steps per scan and round; offset_sweeps: block-Jacobi
+    sweeps over the offsets per round (:func:`solve_offsets`); tolerance: a round that
     lowers the energy by less than this fraction ends the stage; trust_standard: weight 1 on
     the standard scan; block_solvers False: L-BFGS-B alone on every block of the stage (the
     paper's optimiser, kept for comparison)."""
@@ -614,6 +641,7 @@ class FitSettings:
     iterations: tuple[int, ...] = (40, 60, 100, 100)
     segment: int = 25
     pose_iterations: int = 4
+    offset_sweeps: int = 4
     tolerance: float = 1e-6
     trust_standard: bool = True
     block_solvers: bool = True
@@ -667,7 +695,7 @@ class Fitter:
             if "dress" in blocks:
                 char = solve_dress(self.model, self.data, char, cfg.trust_standard)
             if "offsets" in blocks:
-                char = solve_offsets(self.model, self.data, char, var, cfg.trust_standard)
+                char = solve_offsets(self.model, self.data, char, var, cfg.trust_standard, sweeps=cfg.offset_sweeps)
                 char = solve_dress(self.model, self.data, char, cfg.trust_standard)
             rest = tuple(b for b in blocks if b not in ("poses", "dress")) or blocks
         char, used, converged = minimise(self.model, self.data, char, var, rest, budget,

@@ -39,6 +39,27 @@ def test_gradient_matches_central_differences(syn, name):
     assert abs(numeric - analytic) <= 1e-5 * abs(analytic) + 1e-3, (numeric, analytic)
 
 
+def test_scan_jacobian_matches_central_differences(syn):
+    # The pose Jacobian of the Levenberg-Marquardt block, correctives and eq. 9 prior included.
+    data = fit.FitData(syn.data.targets, syn.data.confidence, 0, np.array([3, 8]),
+                       syn.data.targets[0, [10, 20]] + 0.01)
+    char = fit.replace(syn.start, offsets=syn.truth.offsets * 0.5)
+    weights = data.data_weights(True)
+    direction = np.random.default_rng(5).normal(size=char.poses.shape[1])
+    for p in (0, 1):
+        r, jac = fit._scan_system(syn.model, data, char, fit.Variances(), p, weights)
+        r_only, none = fit._scan_system(syn.model, data, char, fit.Variances(), p, weights, jacobian=False)
+        np.testing.assert_array_equal(r, r_only)
+        assert none is None
+        h = 1e-6
+        shifted = [char.poses.copy(), char.poses.copy()]
+        shifted[0][p] += h * direction
+        shifted[1][p] -= h * direction
+        plus, minus = (fit._scan_system(syn.model, data, fit.replace(char, poses=q), fit.Variances(), p, weights,
+                                        jacobian=False)[0] for q in shifted)
+        np.testing.assert_allclose((plus - minus) / (2 * h), jac @ direction, atol=1e-5 * np.abs(jac @ direction).max())
+
+
 def test_mirror_map_round_trips_and_is_its_own_adjoint():
     partner = np.array([1, 0, 2, 4, 3])
     m = fit.MirrorMap.from_partners(partner, 3, flip_x=True)
@@ -65,7 +86,10 @@ def test_block_solvers_lower_the_energy_and_the_dress_solve_is_exact(syn):
     first = fit.energy(syn.model, syn.data, posed, var)[1]["dress"]
     assert np.abs(g).max() < 1e-6 * np.abs(syn.model.mirrors["dress"].reduce(first.ravel())).max()
     corrected = fit.solve_offsets(syn.model, syn.data, dressed, var)
-    assert fit.energy(syn.model, syn.data, corrected, var)[0]["total"] < 0.8 * e2["total"]
+    e3 = fit.energy(syn.model, syn.data, corrected, var)[0]["total"]
+    assert e3 < 0.8 * e2["total"]
+    swept = fit.solve_offsets(syn.model, syn.data, dressed, var, sweeps=4)
+    assert fit.energy(syn.model, syn.data, swept, var)[0]["total"] < e3
 
 
 def test_fit_recovers_a_synthetic_character(syn):
