@@ -37,7 +37,7 @@ import scipy.sparse as sp
 from scipy.spatial.transform import Rotation
 
 from .errors import ScanfitError
-from .skeleton import Skeleton, forward_kinematics, forward_kinematics_jacobian, joint_centres
+from .skeleton import Skeleton, dof_support, forward_kinematics, forward_kinematics_jacobian, joint_centres
 from .skinning import Kinematics, rigid_points_jacobian
 
 if TYPE_CHECKING:
@@ -538,37 +538,48 @@ def _terms(p: _Problem, x: np.ndarray, active: np.ndarray) -> _Terms:
     rows, cols, vals, res = [], [], [], []
     n_rows = 0
 
-    def block(r: np.ndarray, parts: list[tuple[np.ndarray, np.ndarray]]) -> None:
-        """Append residual groups r (G, 3) with Jacobian parts [(values (G, 3, K), cols (G, K))]."""
+    def block(r: np.ndarray, parts: list[tuple[np.ndarray, np.ndarray, np.ndarray | None]]) -> None:
+        """Append residual groups r (G, 3) with Jacobian parts [(values (G, 3, K), cols (G, K),
+        keep (G, K) bool or None for all)]; entries not kept are zero by structure."""
         nonlocal n_rows
         g = len(r)
         row = n_rows + np.arange(3 * g).reshape(g, 3)
-        for v, c in parts:
-            rows.append(np.broadcast_to(row[:, :, None], v.shape).ravel())
-            cols.append(np.broadcast_to(c[:, None, :], v.shape).ravel())
-            vals.append(v.ravel())
+        for v, c, keep in parts:
+            if keep is None:
+                rows.append(np.broadcast_to(row[:, :, None], v.shape).ravel())
+                cols.append(np.broadcast_to(c[:, None, :], v.shape).ravel())
+                vals.append(v.ravel())
+            else:
+                gi, ki = np.nonzero(keep)
+                rows.append(row[gi].ravel())
+                cols.append(np.repeat(c[gi, ki], 3))
+                vals.append(v[gi, :, ki].ravel())
         res.append(r.ravel())
         n_rows += 3 * g
 
+    # A joint's position depends only on its own and its ancestors' DOFs: the Jacobian keeps
+    # those columns alone (a third of them on a limb), so the normal equations cost less.
+    moves_q, moves_b = dof_support(sk)
     s_idx, m_idx = np.nonzero(active)
+    m_joint = p.marker_joint[m_idx]
     inv = 1.0 / st.marker_sigma_m
     block((pos[s_idx, m_idx] - p.measured[s_idx, m_idx]) * inv,
-          [(d_b[s_idx, m_idx] * inv, np.broadcast_to(np.arange(n_b), (len(s_idx), n_b))),
-           (d_q[s_idx, m_idx] * inv, col_q + s_idx[:, None] * n_q + np.arange(n_q)),
-           (d_l[s_idx, m_idx] * inv, col_l + 3 * m_idx[:, None] + np.arange(3))])
+          [(d_b[s_idx, m_idx] * inv, np.broadcast_to(np.arange(n_b), (len(s_idx), n_b)), moves_b[m_joint]),
+           (d_q[s_idx, m_idx] * inv, col_q + s_idx[:, None] * n_q + np.arange(n_q), moves_q[m_joint]),
+           (d_l[s_idx, m_idx] * inv, col_l + 3 * m_idx[:, None] + np.arange(3), None)])
     n_robust = len(s_idx)
     if len(p.prior_rows):
         s0, jr, inv = p.prior_scans, p.prior_rows, 1.0 / p.prior_sigmas[:, None]
         g = len(jr)
         block((kin.frames[s0, jr, :3, 3] - p.prior_targets) * inv,
               [(kin.dframes_db[s0, jr, :, :3, 3].transpose(0, 2, 1) * inv[..., None],
-                np.broadcast_to(np.arange(n_b), (g, n_b))),
+                np.broadcast_to(np.arange(n_b), (g, n_b)), moves_b[jr]),
                (kin.dframes_dq[s0, jr, :, :3, 3].transpose(0, 2, 1) * inv[..., None],
-                col_q + s0[:, None] * n_q + np.arange(n_q))])
+                col_q + s0[:, None] * n_q + np.arange(n_q), moves_q[jr])])
     # Offsets near the template's: identity Jacobian blocks.
     inv = 1.0 / st.offset_sigma_m
     block((l - p.offsets_prior) * inv,
-          [(np.broadcast_to(np.eye(3) * inv, (n_m, 3, 3)), col_l + 3 * np.arange(n_m)[:, None] + np.arange(3))])
+          [(np.broadcast_to(np.eye(3) * inv, (n_m, 3, 3)), col_l + 3 * np.arange(n_m)[:, None] + np.arange(3), None)])
     # Scalar priors, padded to 3-row groups by stacking them as (G, 3): pose angles and
     # carrying angles towards zero.
     scalar_r, scalar_c, scalar_v = [], [], []
@@ -638,26 +649,79 @@ def _robust(t: _Terms, kappa: float) -> tuple[float, np.ndarray]:
     return float(cost), w
 
 
+def _pose_blocks(p: _Problem, free: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """How the normal equations over the columns ``free`` (bool) split: the positions among
+    the free columns (S', Q) of the pose DOFs of each scan whose pose only its own terms touch
+    (every free scan's but the standard one's, which the clavicle term of :func:`_terms` ties
+    to every other scan's), and the positions (G,) of the rest (bones, offsets, the standard
+    pose), shared by all scans."""
+    n_b, n_s, _ = p.sizes
+    n_q = p.skeleton.n_pose_dofs
+    tied = p.standard if p.standard is not None and n_s > 1 else None
+    cols = n_b + np.arange(n_s)[:, None] * n_q + np.arange(n_q)               # (S, Q)
+    own = free[cols].all(axis=1) & (np.arange(n_s) != tied)
+    blocks = (np.cumsum(free) - 1)[cols[own]]
+    shared = np.ones(int(free.sum()), dtype=bool)
+    shared[blocks.ravel()] = False
+    return blocks, np.flatnonzero(shared)
+
+
+def _damped_step(h: sp.csr_matrix, g: np.ndarray, lam: float, blocks: np.ndarray, shared: np.ndarray
+                 ) -> np.ndarray:
+    """The step solving (H + lam diag(diag H + 1e-9)) step = -g, H (n, n) symmetric and
+    block-diagonal on ``blocks`` (S', K) apart from the ``shared`` columns (:func:`_pose_blocks`).
+
+    The blocks are eliminated first (a Schur complement onto the shared columns): with
+    A_s = L_s L_s^T and [Z_s | z_s] = L_s^-1 [C_s | r_s] (C_s the block's coupling to the
+    shared columns), the shared step solves (D - sum Z_s^T Z_s) x = r - sum Z_s^T z_s, and
+    each block's is L_s^-T (z_s - Z_s x). The factorisations cost linear in the number of
+    scans, where one of the dense H is cubic (a 69-pose subject has ~5000 unknowns).
+    Raises LinAlgError if the damped matrix is not positive definite.
+    """
+    damping = lam * (h.diagonal() + 1e-9)
+    rhs = -g
+    n_blocks, k = blocks.shape
+    local = blocks.ravel()
+    rows = h[local]
+    own = rows[:, local].tocoo()                      # block-diagonal by construction
+    a = np.zeros((n_blocks, k, k))
+    a[own.row // k, own.row % k, own.col % k] = own.data
+    a[:, np.arange(k), np.arange(k)] += damping[blocks]
+    chol = np.linalg.cholesky(a)
+    coupled = np.concatenate([rows[:, shared].toarray(), rhs[local, None]], axis=1)
+    z = np.linalg.solve(chol, coupled.reshape(n_blocks, k, -1))               # (S', K, G + 1)
+    flat = z.reshape(n_blocks * k, -1)
+    step = np.empty(len(g))
+    if len(shared):
+        reduced = h[shared][:, shared].toarray() - flat[:, :-1].T @ flat[:, :-1]
+        reduced[np.diag_indices_from(reduced)] += damping[shared]
+        step[shared] = scipy.linalg.cho_solve(scipy.linalg.cho_factor(reduced, overwrite_a=True),
+                                              rhs[shared] - flat[:, :-1].T @ flat[:, -1])
+    back = z[..., -1] - z[..., :-1] @ step[shared]
+    step[local] = np.linalg.solve(np.swapaxes(chol, -1, -2), back[..., None])[..., 0].ravel()
+    return step
+
+
 def _levenberg_marquardt(p: _Problem, x: np.ndarray, active: np.ndarray, free: np.ndarray,
                          kappa: float) -> tuple[np.ndarray, float, int, bool]:
     """Minimise the energy with Cauchy scale ``kappa`` over the columns ``free`` (bool) from x.
 
-    Each iteration reweights (IRLS), solves the damped normal equations (dense: a subject has
-    at most a few thousand unknowns) and keeps the step only if the robust energy drops.
+    Each iteration reweights (IRLS), solves the damped normal equations (by scan blocks,
+    :func:`_damped_step`) and keeps the step only if the robust energy drops.
     Returns x, energy, iterations and whether the relative decrease fell below tolerance.
     """
     st = p.settings
+    blocks, shared = _pose_blocks(p, free)
     terms = _terms(p, x, active)
     cost, w = _robust(terms, kappa)
     lam = 1e-3
     for it in range(1, st.max_iterations + 1):
         jw = sp.diags(np.sqrt(w)) @ terms.jac[:, free]
-        h = (jw.T @ jw).toarray()
+        h = (jw.T @ jw).tocsr()
         g = jw.T @ (np.sqrt(w) * terms.r)
-        diag = np.diag(h).copy()
         while True:
             try:
-                step = scipy.linalg.cho_solve(scipy.linalg.cho_factor(h + lam * np.diag(diag + 1e-9)), -g)
+                step = _damped_step(h, g, lam, blocks, shared)
             except (np.linalg.LinAlgError, scipy.linalg.LinAlgError):
                 step = None
             if step is not None:

@@ -630,6 +630,18 @@ def forward_kinematics_jacobian(skeleton: Skeleton, q: np.ndarray, b: np.ndarray
     return _fk(skeleton, q, b, derivatives=True)
 
 
+def dof_support(skeleton: Skeleton) -> tuple[np.ndarray, np.ndarray]:
+    """Which DOFs move each joint's world frame: (J, Q) and (J, B) bool, the joint's own and
+    its ancestors'. The derivatives of :func:`forward_kinematics_jacobian` are zero elsewhere,
+    so a Jacobian built on them may leave those entries out."""
+    lay = _layout(skeleton)
+    n_j, n_q, n_b = skeleton.n_joints, skeleton.n_pose_dofs, skeleton.n_bone_dofs
+    pose, bone = np.zeros(n_j * n_q, dtype=bool), np.zeros(n_j * n_b, dtype=bool)
+    pose[lay.pair_flat[:lay.n_pose_pairs]] = True
+    bone[lay.pair_flat[lay.n_pose_pairs:]] = True
+    return pose.reshape(n_j, n_q), bone.reshape(n_j, n_b)
+
+
 def joint_centres(frames: np.ndarray) -> np.ndarray:
     """Joint centres (..., J, 3) metres: the origins of frames (..., J, 4, 4)."""
     return frames[..., :3, 3]

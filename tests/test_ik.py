@@ -133,17 +133,47 @@ def test_regressor_refits_without_missing_landmarks(world):
     np.testing.assert_allclose(r.weights.sum(axis=1), 1.0)
 
 
-def test_jacobian_matches_finite_differences(skel, world):
+def noisy_problem(skel, world, n_scans, standard):
+    """A problem on the first scans' noisy markers, eq. 9 targets spread over them, and a
+    state x away from the truth."""
     rng = np.random.default_rng(1)
     model = world["model"]
-    measured = world["measured"][:2] + rng.normal(0, 0.01, world["measured"][:2].shape)
+    measured = world["measured"][:n_scans] + rng.normal(0, 0.01, world["measured"][:n_scans].shape)
     rows, targets, sigmas, _ = ik._prior_targets(skel, model.regressor, measured[0],
                                                  np.ones(len(measured[0]), bool), 0.003)
     assert len(rows) == len(model.regressor.joints)
     problem = ik._Problem(skel, model.marker_joint, measured, world["rest"] * 0.1, ik.IkSettings(),
-                          np.arange(len(rows)) % 2, rows, targets, sigmas, *ik.bone_prior(skel, 1.02, 0.15), 0)
-    x = problem.join(world["b"], world["q"][:2] + rng.normal(0, 0.05, (2, skel.n_pose_dofs)),
+                          np.arange(len(rows)) % n_scans, rows, targets, sigmas,
+                          *ik.bone_prior(skel, 1.02, 0.15), standard)
+    x = problem.join(world["b"], world["q"][:n_scans] + rng.normal(0, 0.05, (n_scans, skel.n_pose_dofs)),
                      rng.normal(0, 0.05, (len(model.marker_joint), 3)))
+    return problem, x, rng
+
+
+@pytest.mark.parametrize("standard", [1, None], ids=["standard", "no_standard"])
+def test_block_step_equals_the_dense_solve(skel, world, standard):
+    """The damped normal equations solved scan block by scan block (Schur complement) give
+    the dense solution, over all unknowns and over the poses alone."""
+    problem, x, _ = noisy_problem(skel, world, 4, standard)
+    active = np.ones(problem.measured.shape[:2], dtype=bool)
+    terms = ik._terms(problem, x, active)
+    n_b, n_q = skel.n_bone_dofs, skel.n_pose_dofs
+    poses_only = np.zeros(len(x), dtype=bool)
+    poses_only[n_b:n_b + 4 * n_q] = True
+    for free in (np.ones(len(x), dtype=bool), poses_only):
+        blocks, shared = ik._pose_blocks(problem, free)
+        assert len(blocks) == (3 if standard is not None else 4)
+        jac = terms.jac[:, free]
+        h, g = (jac.T @ jac).tocsr(), jac.T @ terms.r
+        dense = h.toarray() + 0.01 * np.diag(h.diagonal() + 1e-9)
+        expected = np.linalg.solve(dense, -g)
+        step = ik._damped_step(h, g, 0.01, blocks, shared)
+        assert np.abs(step - expected).max() < 1e-9 * np.abs(expected).max()
+
+
+def test_jacobian_matches_finite_differences(skel, world):
+    problem, x, rng = noisy_problem(skel, world, 2, 0)
+    model, measured = world["model"], problem.measured
     active = np.ones(measured.shape[:2], dtype=bool)
     terms = ik._terms(problem, x, active)
     h = 1e-6
