@@ -449,12 +449,12 @@ def _scan_system(model: Model, data: FitData, char: Character, var: Variances, p
     rows = np.repeat(np.arange(n_v), np.diff(w.indptr))
     inv_dress = np.linalg.inv(kin.dress_frames)
     local = np.einsum("zab,zb->za", inv_dress[w.indices, :, :3], dress[rows]) + inv_dress[w.indices, :, 3]
+    # (coordinate c, joint j) -> column c J + j of one (V, 4J) sparse matrix s_ij y_ij,c.
+    n_j = len(inv_dress)
+    scaled = sp.csr_matrix(((w.data[:, None] * local).ravel(),
+                            (np.arange(4) * n_j + w.indices[:, None]).ravel(), 4 * w.indptr), shape=(n_v, 4 * n_j))
     d_frames = kin.dframes_dq[0, :, :, :3, :].transpose(3, 0, 2, 1)             # (4, J, 3, Q)
-    d_q = np.zeros((n_v, 3 * n_q))
-    for c in range(4):
-        w_c = sp.csr_matrix((w.data * local[:, c], w.indices, w.indptr), shape=w.shape)
-        d_q += w_c @ d_frames[c].reshape(len(inv_dress), -1)
-    d_q = d_q.reshape(n_v, 3, n_q)
+    d_q = np.asarray(scaled @ d_frames.reshape(4 * n_j, 3 * n_q)).reshape(n_v, 3, n_q)
     # Correctives move the dress point with the pose: A_i d(v̄_i + sum_c omega_c k_ci)/dq.
     for region, dofs, moved in cv.corrected_dress_jacobian(corr, char.offsets, d_omega[0]):
         d_q[region[:, None, None], np.arange(3)[:, None], dofs] += blend[region, :, :3] @ moved
@@ -467,11 +467,12 @@ def _scan_system(model: Model, data: FitData, char: Character, var: Variances, p
 
 
 def solve_poses(model: Model, data: FitData, char: Character, var: Variances, iterations: int = 4,
-                trust_standard: bool = True) -> Character:
+                trust_standard: bool = True, tolerance: float = 0.0) -> Character:
     """Levenberg-Marquardt on each scan's pose alone (the data term and, for the standard scan,
     eq. 9 only involve that pose), the rest of ``char`` fixed. Exact Jacobians; a step is
     kept only if it lowers the scan's energy, so the total energy never rises. Trial steps
-    evaluate the residual alone; the Jacobian is formed only where the next step needs it."""
+    evaluate the residual alone; the Jacobian is formed only where the next step needs it. A
+    scan stops early once a step lowers its energy by less than ``tolerance`` (relative)."""
     weights = data.data_weights(trust_standard)
     poses = char.poses.copy()
     for p in range(len(poses)):
@@ -484,10 +485,13 @@ def solve_poses(model: Model, data: FitData, char: Character, var: Variances, it
                 trial[p] -= np.linalg.solve(h + lam * (np.diag(np.diag(h)) + 1e-9 * np.eye(len(h))), g)
                 r_new, _ = _scan_system(model, data, replace(char, poses=trial), var, p, weights, jacobian=False)
                 if r_new @ r_new < r @ r:
+                    gain = 1.0 - (r_new @ r_new) / (r @ r)
                     poses, r, lam = trial, r_new, lam * 0.3
                     break
                 lam *= 10.0
             else:
+                break
+            if gain < tolerance:
                 break
             if it + 1 < iterations:
                 jac = _scan_system(model, data, replace(char, poses=poses), var, p, weights)[1]
@@ -632,7 +636,8 @@ class FitSettings:
     """iterations: L-BFGS-B iterations per stage of :data:`SCHEDULE`; segment: iterations
     per round (a round is Gauss-Newton on the poses, the exact dress, then L-BFGS-B on the
     stage's blocks from a fresh memory; rounds are the granularity of checkpoints);
-    pose_iterations: Levenberg-Marquardt steps per scan and round; offset_sweeps: block-Jacobi
+    pose_iterations: Levenberg-Marquardt steps per scan and round (fewer once a step gains less
+    than the fraction pose_tolerance of the scan's energy); offset_sweeps: block-Jacobi
     sweeps over the offsets per round (:func:`solve_offsets`); tolerance: a round that
     lowers the energy by less than this fraction ends the stage; trust_standard: weight 1 on
     the standard scan; block_solvers False: L-BFGS-B alone on every block of the stage (the
@@ -641,6 +646,7 @@ class FitSettings:
     iterations: tuple[int, ...] = (40, 60, 100, 100)
     segment: int = 25
     pose_iterations: int = 4
+    pose_tolerance: float = 1e-4
     offset_sweeps: int = 4
     tolerance: float = 1e-6
     trust_standard: bool = True
@@ -691,7 +697,8 @@ class Fitter:
         rest = blocks
         if cfg.block_solvers:
             if "poses" in blocks:
-                char = solve_poses(self.model, self.data, char, var, cfg.pose_iterations, cfg.trust_standard)
+                char = solve_poses(self.model, self.data, char, var, cfg.pose_iterations, cfg.trust_standard,
+                                   cfg.pose_tolerance)
             if "dress" in blocks:
                 char = solve_dress(self.model, self.data, char, cfg.trust_standard)
             if "offsets" in blocks:
