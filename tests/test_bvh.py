@@ -214,31 +214,23 @@ def test_cmu_names_and_a_turned_rest_pose_give_the_same_posed_bones(tmp_path, sk
     np.testing.assert_allclose(centres, truth, atol=1e-6)
 
 
-FOLDED = """HIERARCHY
-ROOT Hips
-{
-  OFFSET 0 0 0
-  CHANNELS 6 Xposition Yposition Zposition Zrotation Xrotation Yrotation
-  JOINT LowerBack
-  {
-    OFFSET 0 5 0
-    CHANNELS 3 Zrotation Xrotation Yrotation
-    JOINT Spine
-    {
-      OFFSET 0 5 0
-      CHANNELS 3 Zrotation Xrotation Yrotation
-      End Site
-      {
-        OFFSET 0 10 0
-      }
-    }
-  }
-}
-MOTION
-Frames: 1
-Frame Time: 0.04
-0 90 0 5 -10 20 10 20 30 -15 5 25
-"""
+def _chain_bvh(names: list[str], offsets: list[str], frame: str) -> str:
+    """A one-frame BVH of a single chain: ``names[0]`` is the root (6 channels), each joint
+    offset by ``offsets[k]`` from its parent, ending in a 10-unit end site."""
+    head = ["HIERARCHY"]
+    for depth, (name, offset) in enumerate(zip(names, offsets)):
+        pad = "  " * depth
+        kind, channels = ("ROOT", "6 Xposition Yposition Zposition") if depth == 0 else ("JOINT", "3")
+        head += [f"{pad}{kind} {name}", f"{pad}{{", f"{pad}  OFFSET {offset}",
+                 f"{pad}  CHANNELS {channels} Zrotation Xrotation Yrotation"]
+    pad = "  " * len(names)
+    head += [f"{pad}End Site", f"{pad}{{", f"{pad}  OFFSET 0 10 0", f"{pad}}}"]
+    head += ["  " * depth + "}" for depth in reversed(range(len(names)))]
+    return "\n".join(head + ["MOTION", "Frames: 1", "Frame Time: 0.04", frame, ""])
+
+
+FOLDED = _chain_bvh(["Hips", "LowerBack", "Spine"], ["0 0 0", "0 5 0", "0 5 0"],
+                    "0 90 0 5 -10 20 10 20 30 -15 5 25")
 
 
 def test_a_joint_without_counterpart_is_folded_into_the_next_mapped_one(tmp_path, skeleton):
@@ -253,31 +245,8 @@ def test_a_joint_without_counterpart_is_folded_into_the_next_mapped_one(tmp_path
     assert out.mapping == {"Hips": "root", "LowerBack": None, "Spine": "waist"} and out.error.max() < 1e-9
 
 
-GROUND = """HIERARCHY
-ROOT Root
-{
-  OFFSET 0 0 0
-  CHANNELS 6 Xposition Yposition Zposition Zrotation Xrotation Yrotation
-  JOINT pelvis
-  {
-    OFFSET 0 100 0
-    CHANNELS 3 Zrotation Xrotation Yrotation
-    JOINT spine_01
-    {
-      OFFSET 0 10 0
-      CHANNELS 3 Zrotation Xrotation Yrotation
-      End Site
-      {
-        OFFSET 0 10 0
-      }
-    }
-  }
-}
-MOTION
-Frames: 1
-Frame Time: 0.04
-10 0 -20 0 0 90 30 0 0 0 0 0
-"""
+GROUND = _chain_bvh(["Root", "pelvis", "spine_01"], ["0 0 0", "0 100 0", "0 10 0"],
+                    "10 0 -20 0 0 90 30 0 0 0 0 0")
 
 
 def test_the_root_follows_the_pelvis_below_a_ground_bone(tmp_path, skeleton):
