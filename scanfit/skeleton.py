@@ -24,7 +24,7 @@ Left and right share their bone DOFs through mirrored axes, except the carrying 
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Mapping
 
 import numpy as np
@@ -401,28 +401,21 @@ def _quaternion_offset(d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 @dataclass(frozen=True, eq=False)
-class _Layout:
-    """A skeleton's rotation factors and DOFs gathered into index tables, so that FK runs as a
-    few array operations over all poses and joints instead of a Python loop per joint.
+class _Rotations:
+    """The rotation factors of n joints gathered into index tables, so that their local
+    rotations are a few array operations over all poses and joints.
 
     DOFs are columns of x = [q (Q) | b (B)]. Factors: K quaternions over ``quat_dofs`` (K, 4)
     and A axis rotations by ``axis_scale`` (A,) times x[:, ``axis_column``] (A,) about axes
     with skew matrices ``axis_skew`` (A, 3, 3) (and their squares ``axis_skew2``). Factor i of
-    joint j is row ``factor_source[j, i]`` (J, F) of the stack [identity, quaternions,
-    axis rotations]; the identity pads joints with fewer than F factors.
+    joint j is row ``factor_source[j, i]`` (n, F) of the stack [identity, quaternions, axis
+    rotations]; the identity pads joints with fewer than F factors.
 
-    The local rotations' derivatives, E of them, one per (joint, DOF): ``entry_joint``,
-    ``entry_factor`` (its position in the joint's product), ``entry_source`` (a row of the
-    stack [dR/dd_i of each quaternion (4K, i fastest), dR/dangle of each axis factor (A)])
-    and ``entry_column``. Translations, T of them: ``shift_joint``, ``shift_column`` and the
-    unit ``shift_axis`` (T, 3) along which the DOF moves the joint in its parent's frame
-    (bone offsets, and the root's translation in the world).
-
-    offsets (J, 3, B): offset_j = offsets[j] @ b. levels: (joints, parents) by tree depth,
-    the root's level left out. Every motion g (the E entries, then the T shifts) moves the
-    world frames of its joint's subtree: ``pair_motion`` and ``pair_joint`` list those
-    (motion, joint) pairs, pose DOFs first (the first ``n_pose_pairs``), and ``pair_flat`` is
-    joint * n_columns + column of the derivative each pair is, in dq (pose DOF pairs) or db.
+    Derivatives, E of them, one per (joint, DOF): ``entry_joint`` (among the n),
+    ``entry_factor`` (the factor's position in the joint's product), ``entry_source`` (a row
+    of the stack [dR/dd_i of each quaternion (4K, i fastest), dR/dangle of each axis factor
+    (A)]) and ``entry_column``; ``alone`` (E,) bool: the joint has that one factor, so the
+    derivative is the factor's own.
     """
 
     quat_dofs: np.ndarray
@@ -435,6 +428,64 @@ class _Layout:
     entry_factor: np.ndarray
     entry_source: np.ndarray
     entry_column: np.ndarray
+    alone: np.ndarray
+
+    @classmethod
+    def of(cls, sk: Skeleton, joints: tuple[int, ...]) -> "_Rotations":
+        n_q = sk.n_pose_dofs
+        quats, axes, sources, entries = [], [], [], []
+        for row_index, j in enumerate(joints):
+            row = []
+            for i, f in enumerate(sk.rotations[j]):
+                if f.axis is None:
+                    row.append(("quat", len(quats)))
+                    entries += [(row_index, i, ("quat", 4 * len(quats) + c), d) for c, d in enumerate(f.dofs)]
+                    quats.append(f.dofs)
+                else:
+                    column = n_q + f.dofs[0] if f.bone else f.dofs[0]
+                    row.append(("axis", len(axes)))
+                    entries.append((row_index, i, ("axis", len(axes)), column))
+                    axes.append((column, f.scale, _skew(np.asarray(f.axis, dtype=np.float64))))
+            sources.append(row)
+        n_k = len(quats)
+        # Stack rows: the identity, then the quaternions, then the axis rotations.
+        stack_row = {"quat": 1, "axis": 1 + n_k}
+        factor_source = np.zeros((len(joints), max(len(r) for r in sources)), dtype=np.int64)
+        for j, row in enumerate(sources):
+            factor_source[j, :len(row)] = [stack_row[kind] + k for kind, k in row]
+        d_row = {"quat": 0, "axis": 4 * n_k}
+        return cls(
+            quat_dofs=np.array(quats, dtype=np.int64).reshape(-1, 4),
+            axis_column=np.array([a[0] for a in axes], dtype=np.int64),
+            axis_scale=np.array([a[1] for a in axes], dtype=np.float64),
+            axis_skew=np.array([a[2] for a in axes]).reshape(-1, 3, 3),
+            axis_skew2=np.array([a[2] @ a[2] for a in axes]).reshape(-1, 3, 3),
+            factor_source=factor_source,
+            entry_joint=np.array([e[0] for e in entries], dtype=np.int64),
+            entry_factor=np.array([e[1] for e in entries], dtype=np.int64),
+            entry_source=np.array([d_row[e[2][0]] + e[2][1] for e in entries], dtype=np.int64),
+            entry_column=np.array([e[3] for e in entries], dtype=np.int64),
+            alone=np.array([len(sources[e[0]]) == 1 for e in entries], dtype=bool))
+
+
+@dataclass(frozen=True, eq=False)
+class _Layout:
+    """A skeleton's tables for batched FK: every joint's :class:`_Rotations` (``rotations``),
+    and what the frames and their derivatives need.
+
+    Translations, T of them: ``shift_joint``, ``shift_column`` (of x = [q | b]) and the unit
+    ``shift_axis`` (T, 3) along which the DOF moves the joint in its parent's frame (bone
+    offsets, and the root's translation in the world). offsets (J, 3, B): offset_j =
+    offsets[j] @ b. levels: (joints, parents) by tree depth, the root's level left out.
+
+    Every motion g (the E rotation entries, then the T shifts; row E + T is a zero motion that
+    pads) moves the world frames of its joint's subtree. ``joint_motions`` (J, D): the motions
+    moving each joint, padded; ``pair_slot`` the flat (joint, slot) positions of the real
+    ones, pose DOFs first (the first ``n_pose_pairs``), and ``pair_flat`` joint * n_columns +
+    column of the derivative each is, in dq (pose DOFs) or db.
+    """
+
+    rotations: _Rotations
     shift_joint: np.ndarray
     shift_column: np.ndarray
     shift_axis: np.ndarray
@@ -442,35 +493,16 @@ class _Layout:
     root: int
     parents: np.ndarray
     levels: tuple[tuple[np.ndarray, np.ndarray], ...]
-    pair_motion: np.ndarray
-    pair_joint: np.ndarray
+    joint_motions: np.ndarray
+    pair_slot: np.ndarray
     pair_flat: np.ndarray
     n_pose_pairs: int
+    subsets: dict = field(default_factory=dict)     # joints -> their _Rotations
 
     @classmethod
     def of(cls, sk: Skeleton) -> "_Layout":
         n_j, n_q, n_b = sk.n_joints, sk.n_pose_dofs, sk.n_bone_dofs
-        quats, axes, sources, entries = [], [], [], []
-        for j, factors in enumerate(sk.rotations):
-            row = []
-            for i, f in enumerate(factors):
-                if f.axis is None:
-                    row.append(1 + len(quats))
-                    entries += [(j, i, 4 * len(quats) + c, d) for c, d in enumerate(f.dofs)]
-                    quats.append(f.dofs)
-                else:
-                    column = n_q + f.dofs[0] if f.bone else f.dofs[0]
-                    row.append(-1 - len(axes))       # made a stack row once K is known
-                    entries.append((j, i, -1 - len(axes), column))
-                    axes.append((column, f.scale, _skew(np.asarray(f.axis, dtype=np.float64))))
-            sources.append(row)
-        n_k, n_f = len(quats), max(len(r) for r in sources)
-        factor_source = np.zeros((n_j, n_f), dtype=np.int64)
-        for j, row in enumerate(sources):
-            factor_source[j, :len(row)] = [s if s > 0 else 1 + n_k + (-1 - s) for s in row]
-        entry = np.array(entries, dtype=np.int64).reshape(-1, 4)
-        entry[:, 2] = np.where(entry[:, 2] < 0, 4 * n_k + (-1 - entry[:, 2]), entry[:, 2])
-
+        rotations = _Rotations.of(sk, tuple(range(n_j)))
         root = sk.kinds.index("root")
         shifts = [(root, a, np.eye(3)[a]) for a in range(3)]    # the root's translation DOFs come first
         offsets = np.zeros((n_j, 3, n_b))
@@ -480,17 +512,22 @@ class _Layout:
                 shifts.append((j, n_q + k, axis))
         parents = np.asarray(sk.parents, dtype=np.int64)
 
-        # Each motion moves its joint and every descendant: (motion, joint) pairs.
+        # Each motion moves its joint and every descendant.
         subtree = np.eye(n_j, dtype=bool)                       # subtree[a, j]: a is j or an ancestor
         for j in range(n_j):                                    # parents come first
             if parents[j] >= 0:
                 subtree[:, j] |= subtree[:, parents[j]]
-        motion_joint = np.concatenate([entry[:, 0], [s[0] for s in shifts]])
-        motion_column = np.concatenate([entry[:, 3], [s[1] for s in shifts]])
-        pm, pj = np.nonzero(subtree[motion_joint])
-        pc = motion_column[pm]
+        motion_joint = np.concatenate([rotations.entry_joint, [s[0] for s in shifts]])
+        motion_column = np.concatenate([rotations.entry_column, [s[1] for s in shifts]])
+        moving = subtree[motion_joint].T                        # (J, motions)
+        width = int(moving.sum(axis=1).max())
+        joint_motions = np.full((n_j, width), len(motion_joint))
+        for j in range(n_j):
+            joint_motions[j, :moving[j].sum()] = np.flatnonzero(moving[j])
+        pj, slot = np.nonzero(joint_motions < len(motion_joint))
+        pc = motion_column[joint_motions[pj, slot]]
         order = np.argsort(pc >= n_q, kind="stable")
-        pm, pj, pc = pm[order], pj[order], pc[order]
+        pj, slot, pc = pj[order], slot[order], pc[order]
         is_pose = pc < n_q
         flat = np.where(is_pose, pj * n_q + pc, pj * n_b + (pc - n_q))
         # One derivative per (joint, DOF): a DOF shared by several joints (left and right
@@ -503,18 +540,18 @@ class _Layout:
             depth[j] = depth[parents[j]] + 1 if parents[j] >= 0 else 0
         levels = tuple((np.flatnonzero(depth == d), parents[depth == d]) for d in range(1, depth.max() + 1))
         return cls(
-            quat_dofs=np.array(quats, dtype=np.int64).reshape(-1, 4),
-            axis_column=np.array([a[0] for a in axes], dtype=np.int64),
-            axis_scale=np.array([a[1] for a in axes], dtype=np.float64),
-            axis_skew=np.array([a[2] for a in axes]).reshape(-1, 3, 3),
-            axis_skew2=np.array([a[2] @ a[2] for a in axes]).reshape(-1, 3, 3),
-            factor_source=factor_source, entry_joint=entry[:, 0], entry_factor=entry[:, 1],
-            entry_source=entry[:, 2], entry_column=entry[:, 3],
+            rotations=rotations,
             shift_joint=np.array([s[0] for s in shifts], dtype=np.int64),
             shift_column=np.array([s[1] for s in shifts], dtype=np.int64),
             shift_axis=np.array([s[2] for s in shifts], dtype=np.float64).reshape(-1, 3),
-            offsets=offsets, root=root, parents=parents, levels=levels,
-            pair_motion=pm, pair_joint=pj, pair_flat=flat, n_pose_pairs=int(is_pose.sum()))
+            offsets=offsets, root=root, parents=parents, levels=levels, joint_motions=joint_motions,
+            pair_slot=pj * width + slot, pair_flat=flat, n_pose_pairs=int(is_pose.sum()))
+
+    def rotations_of(self, skeleton: Skeleton, joints: tuple[int, ...]) -> _Rotations:
+        """The :class:`_Rotations` of a subset of the joints, built once."""
+        if joints not in self.subsets:
+            self.subsets[joints] = _Rotations.of(skeleton, joints)
+        return self.subsets[joints]
 
 
 def _layout(skeleton: Skeleton) -> _Layout:
@@ -526,47 +563,46 @@ def _layout(skeleton: Skeleton) -> _Layout:
     return layout
 
 
-def _local_rotations(skeleton: Skeleton, x: np.ndarray, joints: np.ndarray | None, derivatives: bool):
-    """Local rotations of ``joints`` (n,) (all if None) for DOFs x (P, Q + B) = [q | b].
-
-    Returns R (P, n, 3, 3) and, if ``derivatives``, the derivatives dR (P, E', 3, 3) of the
-    joints' layout entries (``entries`` (E',), indices into the layout's), else None, None.
-    """
-    lay = _layout(skeleton)
+def _local_rotations(table: _Rotations, x: np.ndarray, derivatives: bool):
+    """The local rotations R (P, n, 3, 3) of the joints of ``table`` for DOFs x (P, Q + B) =
+    [q | b] and, if ``derivatives``, their derivatives dR (P, E, 3, 3), one per table entry
+    (else None)."""
     n_p = len(x)
-    quat, d_quat = _quaternion_offset(x[:, lay.quat_dofs].reshape(-1, 4))
-    angle = lay.axis_scale * x[:, lay.axis_column]                          # (P, A)
-    s, c = np.sin(angle)[..., None, None], np.cos(angle)[..., None, None]
-    axis_rot = np.eye(3) + s * lay.axis_skew + (1.0 - c) * lay.axis_skew2
-    stack = np.concatenate([np.broadcast_to(np.eye(3), (n_p, 1, 3, 3)),
-                            quat.reshape(n_p, -1, 3, 3), axis_rot], axis=1)
-    source = lay.factor_source if joints is None else lay.factor_source[joints]
-    factors = stack[:, source]                                             # (P, n, F, 3, 3)
-    n_f = source.shape[1]
+    # Quaternions, then axis rotations (either may be absent from a subset of the joints).
+    parts, d_parts = [np.broadcast_to(np.eye(3), (n_p, 1, 3, 3))], []
+    if len(table.quat_dofs):
+        quat, d_quat = _quaternion_offset(x[:, table.quat_dofs].reshape(-1, 4))
+        parts.append(quat.reshape(n_p, -1, 3, 3))
+        d_parts.append(d_quat.reshape(n_p, -1, 3, 3))
+    if len(table.axis_column):
+        angle = table.axis_scale * x[:, table.axis_column]                    # (P, A)
+        s, c = np.sin(angle)[..., None, None], np.cos(angle)[..., None, None]
+        axis_rot = np.eye(3) + s * table.axis_skew + (1.0 - c) * table.axis_skew2
+        parts.append(axis_rot)
+        d_parts.append(table.axis_scale[:, None, None] * (table.axis_skew @ axis_rot))
+    factors = np.concatenate(parts, axis=1)[:, table.factor_source]         # (P, n, F, 3, 3)
+    n_f = factors.shape[2]
     # Products of the factors before and after each one: R = before_i F_i after_i.
     before = [factors[:, :, 0]]
     for i in range(1, n_f):
         before.append(before[-1] @ factors[:, :, i])
     rot = before[-1]
     if not derivatives:
-        return rot, None, None
+        return rot, None
+    d_stack = np.concatenate(d_parts, axis=1)
+    if table.alone.all():
+        return rot, d_stack[:, table.entry_source]
+    d_rot = np.empty((n_p, len(table.entry_joint), 3, 3))
+    d_rot[:, table.alone] = d_stack[:, table.entry_source[table.alone]]
+    inner = ~table.alone
     after = [np.broadcast_to(np.eye(3), factors.shape[:2] + (3, 3))]
     for i in range(n_f - 1, 0, -1):
         after.append(factors[:, :, i] @ after[-1])
     before = np.stack([after[0]] + before[:-1], axis=2)                      # (P, n, F, 3, 3)
     after = np.stack(after[::-1], axis=2)
-    d_stack = np.concatenate([d_quat.reshape(n_p, -1, 3, 3),
-                              lay.axis_scale[:, None, None] * (lay.axis_skew @ axis_rot)], axis=1)
-    if joints is None:
-        entries, local = np.arange(len(lay.entry_joint)), lay.entry_joint
-    else:
-        position = np.full(skeleton.n_joints, -1)
-        position[joints] = np.arange(len(joints))
-        entries = np.flatnonzero(position[lay.entry_joint] >= 0)
-        local = position[lay.entry_joint[entries]]
-    f = lay.entry_factor[entries]
-    d_rot = before[:, local, f] @ d_stack[:, lay.entry_source[entries]] @ after[:, local, f]
-    return rot, d_rot, entries
+    j, f = table.entry_joint[inner], table.entry_factor[inner]
+    d_rot[:, inner] = before[:, j, f] @ d_stack[:, table.entry_source[inner]] @ after[:, j, f]
+    return rot, d_rot
 
 
 # --- forward kinematics -----------------------------------------------------------------------
@@ -579,7 +615,7 @@ def _fk(skeleton: Skeleton, q: np.ndarray, b: np.ndarray, derivatives: bool):
     lay = _layout(skeleton)
     n_p, n_j, n_q, n_b = len(q), skeleton.n_joints, skeleton.n_pose_dofs, skeleton.n_bone_dofs
     x = np.concatenate([q, np.broadcast_to(b, (n_p, n_b))], axis=1)
-    rot, d_rot, _ = _local_rotations(skeleton, x, None, derivatives)
+    rot, d_rot = _local_rotations(lay.rotations, x, derivatives)
     frames = np.zeros((n_p, n_j, 4, 4))
     frames[..., :3, :3] = rot
     frames[..., :3, 3] = lay.offsets @ b
@@ -597,18 +633,21 @@ def _fk(skeleton: Skeleton, q: np.ndarray, b: np.ndarray, derivatives: bool):
     # Every DOF moves its joint's subtree rigidly: dM_j = G M_j with G = dM_a M_a^-1 (a 4x4
     # with a zero last row) the motion of the joint a it acts on. A rotation factor gives
     # dM_a = [R_p dR, 0]; a translation along the parent's axis u gives dM_a = [0, R_p u].
-    e_j = lay.entry_joint
+    e_j = lay.rotations.entry_joint
     omega = parent_rot[:, e_j] @ d_rot @ np.swapaxes(frames[:, e_j, :3, :3], -1, -2)
-    motion = np.zeros((n_p, len(e_j) + len(lay.shift_joint), 4, 4))
+    motion = np.zeros((n_p, len(e_j) + len(lay.shift_joint) + 1, 4, 4))      # the last one pads
     motion[:, :len(e_j), :3, :3] = omega
     motion[:, :len(e_j), :3, 3] = -(omega @ frames[:, :, :3, 3:][:, e_j])[..., 0]
-    motion[:, len(e_j):, :3, 3] = (parent_rot[:, lay.shift_joint] @ lay.shift_axis[..., None])[..., 0]
-    moved = motion[:, lay.pair_motion] @ frames[:, lay.pair_joint]        # (P, pairs, 4, 4)
+    motion[:, len(e_j):-1, :3, 3] = (parent_rot[:, lay.shift_joint] @ lay.shift_axis[..., None])[..., 0]
+    # All motions of a joint times its frame at once: (D 4, 4) @ (4, 4) products per joint.
+    width = lay.joint_motions.shape[1]
+    moved = (motion[:, lay.joint_motions].reshape(n_p, n_j, width * 4, 4) @ frames
+             ).reshape(n_p, n_j * width, 4, 4)
     dq = np.zeros((n_p, n_j * n_q, 4, 4))
     db = np.zeros((n_p, n_j * n_b, 4, 4))
     split = lay.n_pose_pairs
-    dq[:, lay.pair_flat[:split]] = moved[:, :split]
-    db[:, lay.pair_flat[split:]] = moved[:, split:]
+    dq[:, lay.pair_flat[:split]] = moved[:, lay.pair_slot[:split]]
+    db[:, lay.pair_flat[split:]] = moved[:, lay.pair_slot[split:]]
     return frames, dq.reshape(n_p, n_j, n_q, 4, 4), db.reshape(n_p, n_j, n_b, 4, 4)
 
 
@@ -660,7 +699,7 @@ def local_rotations(skeleton: Skeleton, q: np.ndarray) -> np.ndarray:
     """
     q = np.asarray(q, dtype=np.float64)
     flat = q.reshape(-1, q.shape[-1])
-    rots = _local_rotations(skeleton, _pose_only(skeleton, flat), None, False)[0]
+    rots = _local_rotations(_layout(skeleton).rotations, _pose_only(skeleton, flat), False)[0]
     return rots.reshape(q.shape[:-1] + (skeleton.n_joints, 3, 3))
 
 
@@ -686,8 +725,9 @@ def local_rotation_jacobian(skeleton: Skeleton, q: np.ndarray, joint: int) -> tu
     """
     q = np.asarray(q, dtype=np.float64)
     n_q = skeleton.n_pose_dofs
-    rot, d_entries, entries = _local_rotations(skeleton, _pose_only(skeleton, q), np.array([joint]), True)
-    column = _layout(skeleton).entry_column[entries]
+    table = _layout(skeleton).rotations_of(skeleton, (int(joint),))
+    rot, d_entries = _local_rotations(table, _pose_only(skeleton, q), True)
+    column = table.entry_column
     d_rot = np.zeros((len(q), n_q, 3, 3))
     pose = column < n_q
     d_rot[:, column[pose]] = d_entries[:, pose]
