@@ -44,10 +44,9 @@ from .skeleton import Skeleton, local_rotation_jacobian, local_rotations
 
 RADIUS = 0.2           # rad: every observed pose within this of a key (§2.3)
 SHOULDER_RADIUS = 0.3  # rad: the shoulder's looser spacing (§2.3)
-# RBF width as a multiple of the key radius. Measured on the small world's many-pose subject
-# (8 training poses, 2 held out): 2 lowers the held-out arm RMS 15 % below SSD alone, 1 only 6 %
-# (a held-out pose is often more than one radius from every key); the kernel matrices keep a
-# condition number below 100.
+# RBF width as a multiple of the key radius, chosen on the small world's tuning subject s01
+# (normalised RBFs, bench fit settings; held-out arm RMS with / without correctives, train RMS):
+# 1.25: 11.49 / 11.96 mm, train 3.66; 2: 11.38 / 11.97, train 3.54; 3: 11.36 / 11.92, train 3.81.
 WIDTH_FACTOR = 2.0
 MIN_WIDTH = 0.1        # rad: narrower kernels could underflow far from every key
 _MIRROR = np.diag([-1.0, 1.0, 1.0])
