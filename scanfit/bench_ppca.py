@@ -1,7 +1,10 @@
 """Bench figures of ``scanfit ppca`` and of fitting the model to new subjects (paper §5, Fig. 5).
 
 The model is learned from the artifacts the earlier sections left under ``world.folder/work/bench``
-with :data:`HOLDOUT` two-pose subjects left out.
+with :data:`HOLDOUT` two-pose subjects left out, starting from the many-pose subject's character
+(its weights s and offsets k, §4.2.3 "initialize the rest of c̄ with the single-person
+variables") when one is there: the workflow's ``characters/<id>.h5``, else the fit section's
+``character_<id>.h5``; ``character`` names the one used (None: initial weights, k = 0).
 
 - ``train_rms_mm``: RMS over the observed vertices of the training scans (paper 4.9 mm);
 - ``novel_subject_rms_mm``: the held-out subjects' scans fitted through the new-subject path
@@ -60,7 +63,7 @@ def novel_pose_figures(body, structure, bundle, subject_ids, scan_markers_std, n
             | {f"{name}_arm": _rms_mm(v) for name, v in sq_arm.items()}}
 
 
-def ppca_section(world, iterations: int = 3) -> dict:
+def ppca_section(world, iterations: int = 4) -> dict:
     """Bench section (module docstring); skipped when an earlier section's artifact is missing."""
     import time
     from pathlib import Path
@@ -78,15 +81,18 @@ def ppca_section(world, iterations: int = 3) -> dict:
     if missing:
         return {"skipped": f"missing inputs: {', '.join(missing[:3])}{' ...' if len(missing) > 3 else ''}"}
     held = [s for s in proj.subjects if len(s.scans) <= 2][-HOLDOUT:]
+    many = max(proj.subjects, key=lambda s: len(s.scans)).id
+    character = next((p for p in (folder / "characters" / f"{many}.h5", folder / f"character_{many}.h5")
+                      if p.is_file()), None)
     start = time.perf_counter()
     est = PPCA(iterations=iterations)
-    job = load_ppca_job(world.project, *needed[:3], folder / "matched", est,
+    job = load_ppca_job(world.project, *needed[:3], folder / "matched", est, character,
                         holdout_subjects=tuple(s.id for s in held))
     run_job(job, folder / "model.h5", restart=True, echo=lambda _m: None)
     figures = model_figures(world, folder / "model.h5")
     return figures | {"train_seconds": time.perf_counter() - start - figures["evaluation_seconds"],
                       "n_components": est.n_components, "offset_components": est.offset_components,
-                      "iterations": iterations}
+                      "iterations": iterations, "character": None if character is None else str(character)}
 
 
 def model_figures(world, model_path) -> dict:

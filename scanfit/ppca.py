@@ -7,7 +7,7 @@ every scan a has its own pose q_a. The energy is eq. 8 with c replaced by W x + 
 subjects, plus the latent prior::
 
     E = sum_beta [ data_beta / (2 sigma_v^2) + eq. 9_beta / (2 sigma_b^2) + |x_beta|^2 / 2 ]
-        + sum_m eq. 11(k_m) / (2 sigma_k^2) + |W|^2 / (2 tau^2)
+        + sum_m eq. 11(k_m) / (2 sigma_k^2) + |W|^2 / (2 tau^2) + eq. 10(s) / (2 sigma_s^2) + row sums
 
 Eq. 11 is a prior on the mean offsets and on each offset component k_m (a smooth basis gives
 smooth offsets to everyone), not on each subject's k(x): on k(x) it would pull the latents
@@ -24,13 +24,15 @@ The EM alternates blocks (§4.2.1), each kept only if it lowers E:
   subjects (A^T A taken as a multiple of I as in :func:`scanfit.fit.solve_offsets`, eq. 11
   linearised around the neighbours), then mirror-averaged;
 - ``bones``: the bone rows of [c̄ W] by Levenberg-Marquardt (data and eq. 9, exact Jacobians);
+- ``weights``: the shared enveloping weights s by L-BFGS-B over every subject's data
+  (:func:`solve_weights`);
 - ``latents``: each subject's x and its scans' poses q together by Levenberg-Marquardt
   (:func:`fit_latent`).
 
 x is initialised by PCA of the subjects' (IK) bone DOFs, each DOF standardised (§4.2.2); only
 the first ``offset_components`` columns of W carry offsets k (§4.2.3: 3 of 9). The variances
-are re-estimated in closed form (eq. 12) once, at the start of a chosen iteration. s is kept
-at its initial value (the many-pose character's, or the initial weights).
+are re-estimated in closed form (eq. 12) once, at the start of a chosen iteration. s starts
+from the many-pose character's weights (or the initial weights).
 
 Shapes: S subjects, T scans over all subjects, V vertices, B bone DOFs, Q pose DOFs, N offset
 rows, K latent dims, Ko = offset components. Metres and radians.
@@ -47,7 +49,7 @@ from . import fit
 from .body_model import BodyModel, Identity
 from .skinning import kinematics
 
-STEPS = ("basis", "bones", "latents")
+STEPS = ("basis", "bones", "weights", "latents")
 # Prior standard deviations tau of the components' entries, by part (metres, metres / radians,
 # metres): weak beside the data (a 1 mm noise weighs 1e6 per observation against 1e2 here).
 TAU = {"dress": 0.1, "bones": 0.1, "offsets": 0.01}
@@ -99,11 +101,14 @@ class Basis:
     @classmethod
     def from_vectors(cls, mean: np.ndarray, components: np.ndarray, n_vertices: int, n_bones: int,
                      offset_components: int) -> "Basis":
-        """Inverse of :meth:`vectors`."""
+        """Inverse of :meth:`vectors`. The parts are C-contiguous copies: BLAS sums in another order
+        over strided views, and a resumed EM must repeat the uninterrupted one to the last bit."""
         stacked = np.concatenate([mean[None], components.T])
         n_d = 3 * n_vertices
-        return cls(stacked[:, :n_d].reshape(len(stacked), n_vertices, 3), stacked[:, n_d:n_d + n_bones].copy(),
-                   stacked[:offset_components + 1, n_d + n_bones:].reshape(offset_components + 1, -1, 3))
+        return cls(np.ascontiguousarray(stacked[:, :n_d].reshape(len(stacked), n_vertices, 3)),
+                   np.ascontiguousarray(stacked[:, n_d:n_d + n_bones]),
+                   np.ascontiguousarray(stacked[:offset_components + 1, n_d + n_bones:].reshape(
+                       offset_components + 1, -1, 3)))
 
 
 @dataclass
@@ -165,6 +170,17 @@ def _basis_prior(model: fit.Model, basis: Basis, var: fit.Variances) -> float:
                                           for part, tau in TAU.items())
 
 
+def weight_prior(model: fit.Model, weights: np.ndarray, var: fit.Variances) -> float:
+    """Eq. 10 and the row-sum term of the shared weights s (Z,), counted once for all subjects:
+    :func:`scanfit.fit.energy` of a character without data (one dress pose, no prior, no
+    offsets), so that the two terms have one definition."""
+    skel, n_v = model.skeleton, len(model.mirror)
+    char = fit.Character(np.zeros((n_v, 3)), skel.rest_bones(), skel.zero_pose()[None], np.asarray(weights),
+                         np.zeros((model.correctives.n_offsets, 3)))
+    terms, _ = fit.energy(model, fit.FitData(np.zeros((1, n_v, 3)), np.zeros((1, n_v))), char, var)
+    return terms["weights"] + terms["sums"]
+
+
 def _segments(subjects: list[Subject]) -> list[slice]:
     ends = np.cumsum([len(s.poses) for s in subjects])
     return [slice(int(e - len(s.poses)), int(e)) for s, e in zip(subjects, ends)]
@@ -173,7 +189,7 @@ def _segments(subjects: list[Subject]) -> list[slice]:
 def total_energy(model: fit.Model, subjects: list[Subject], state: PpcaState) -> tuple[float, float]:
     """E at ``state`` and the RMS (mm) of the model against the matched scans over the
     observed vertices (confidence > 0)."""
-    e, sq, n = _basis_prior(model, state.basis, state.var), 0.0, 0
+    e, sq, n = _basis_prior(model, state.basis, state.var) + weight_prior(model, state.weights, state.var), 0.0, 0
     shell = poser(model, state.weights)
     for s, seg, x in zip(subjects, _segments(subjects), state.latents):
         char = subject_character(state.basis, x, state.poses[seg], state.weights)
@@ -312,6 +328,58 @@ def fit_latent(model: fit.Model, basis: Basis, subject: Subject, x: np.ndarray, 
         else:
             break
     return x, poses
+
+
+def weight_objective(model: fit.Model, subjects: list[Subject], state: PpcaState
+                     ) -> tuple[Callable[[np.ndarray], tuple[float, np.ndarray]], np.ndarray]:
+    """E as a function of the shared weights s, c = W x + c̄ and q held at ``state``: f(p) ->
+    (energy, gradient) over the mirror-reduced weights p (P,) (s = mirror expand of p), and the
+    Jacobi scale (P,) from the summed Gauss-Newton diagonals. Each subject's data term and its
+    gradient come from :func:`scanfit.fit.objective`; every one of those carries eq. 10 and
+    the row sums, which E counts once, so a data-free objective takes them out S - 1 times.
+    f differs from E by terms constant in s."""
+    n_v = len(model.mirror)
+    terms = []
+    for s, seg, x in zip(subjects, _segments(subjects), state.latents):
+        char = subject_character(state.basis, x, state.poses[seg], state.weights)
+        packing, f = fit.objective(model, s.data, char, state.var, ("weights",))
+        terms.append((packing.scales[0], f, 1.0))
+    scale = 1.0 / np.sqrt(sum(1.0 / sc ** 2 for sc, _, _ in terms))
+    empty = fit.FitData(np.zeros((1, n_v, 3)), np.zeros((1, n_v)))
+    packing, f = fit.objective(model, empty, subject_character(state.basis, state.latents[0], state.poses[:1],
+                                                              state.weights), state.var, ("weights",))
+    terms.append((packing.scales[0], f, 1.0 - len(subjects)))
+
+    def objective(p: np.ndarray) -> tuple[float, np.ndarray]:
+        e, g = 0.0, np.zeros_like(p)
+        for sc, f_b, times in terms:
+            e_b, g_b = f_b(p / sc)
+            e, g = e + times * e_b, g + times * g_b / sc
+        return e, g
+    return objective, scale
+
+
+def solve_weights(model: fit.Model, subjects: list[Subject], state: PpcaState, iterations: int = 10
+                  ) -> np.ndarray:
+    """The shared enveloping weights s (Z,) lowering E given c = W x + c̄ and q (the M-step's s,
+    §4.1 over every subject's data; :func:`weight_objective`): L-BFGS-B, preconditioned,
+    mirror-symmetric, in [0, 1]. Kept only if E drops."""
+    import scipy.optimize
+
+    mirror = model.mirrors["weights"]
+    f, scale = weight_objective(model, subjects, state)
+
+    def scaled(y: np.ndarray) -> tuple[float, np.ndarray]:
+        e, g = f(y * scale)
+        return e, g * scale
+
+    start = mirror.project(np.asarray(state.weights, dtype=np.float64))
+    res = scipy.optimize.minimize(scaled, start / scale, jac=True, method="L-BFGS-B",
+                                  bounds=[(0.0, 1.0 / sc) for sc in scale],
+                                  options={"maxiter": iterations, "maxcor": 20, "ftol": 1e-12, "gtol": 1e-9})
+    trial = mirror.expand(res.x * scale)
+    before = total_energy(model, subjects, state)[0]
+    return trial if total_energy(model, subjects, replace(state, weights=trial))[0] < before else state.weights
 
 
 def solve_bones(model: fit.Model, subjects: list[Subject], state: PpcaState, iterations: int = 3) -> Basis:
@@ -487,20 +555,25 @@ class PPCA:
 
     n_components: K (the paper's 9); offset_components: leading components carrying k (3);
     iterations: EM sweeps over :data:`STEPS`; variance_iteration: the sweep at whose start
-    eq. 12 re-estimates the variances (None: never); latent_iterations, bone_iterations,
+    eq. 12 re-estimates the variances (negative: counted from the end, -1 the last sweep;
+    None: never). On a 6-subject subset of the small world, re-estimating at the start of sweep
+    1 gave 7.6 mm train RMS after sweep 2 against 9.5 mm without re-estimating (the default
+    variances' 1 mm sigma_v makes the approximate basis step fail its energy test more often);
     latent_iterations, bone_iterations: Levenberg-Marquardt steps per subject / bone block and sweep;
+    weight_iterations: L-BFGS-B iterations on the shared weights s per sweep (0: s kept);
     seed: for the components beyond the bones' rank.
     Fitted attributes: ``basis_``, ``latents_`` (S, K), ``poses_`` (T, Q), ``variances_``, ``log_``.
     """
 
     def __init__(self, n_components: int = 9, offset_components: int = 3, iterations: int = 3,
                  variance_iteration: int | None = 1, latent_iterations: int = 4, bone_iterations: int = 2,
-                 seed: int = 0):
+                 weight_iterations: int = 10, seed: int = 0):
         if not 0 <= offset_components <= n_components:
             raise ValueError("PPCA: offset_components must be within 0..n_components")
         self.n_components, self.offset_components = n_components, offset_components
         self.iterations, self.variance_iteration = iterations, variance_iteration
         self.latent_iterations, self.bone_iterations = latent_iterations, bone_iterations
+        self.weight_iterations = weight_iterations
         self.seed = seed
 
     def initial_state(self, model: fit.Model, subjects: list[Subject], weights: np.ndarray,
@@ -533,13 +606,16 @@ class PPCA:
         if self.done(state):
             return state
         name, var = STEPS[state.step], state.var
-        if state.step == 0 and state.iteration == self.variance_iteration:
+        if state.step == 0 and state.iteration == self.variance_sweep:
             var = estimate(pooled_residuals(model, subjects, state), model, var)
         state = replace(state, var=var, log=list(state.log))
         if name == "basis":
             state.basis = solve_basis(model, subjects, state)
         elif name == "bones":
             state.basis = solve_bones(model, subjects, state, self.bone_iterations)
+        elif name == "weights":
+            if self.weight_iterations:
+                state.weights = solve_weights(model, subjects, state, self.weight_iterations)
         else:
             latents, poses = state.latents.copy(), state.poses.copy()
             for k, (s, seg) in enumerate(zip(subjects, _segments(subjects))):
@@ -552,6 +628,12 @@ class PPCA:
         if state.step == len(STEPS):
             state.iteration, state.step = state.iteration + 1, 0
         return state
+
+    @property
+    def variance_sweep(self) -> int | None:
+        """The sweep at whose start eq. 12 runs (None: never)."""
+        v = self.variance_iteration
+        return None if v is None else (v if v >= 0 else self.iterations + v)
 
     def done(self, state: PpcaState) -> bool:
         return state.iteration >= self.iterations

@@ -19,10 +19,11 @@ from .body_model import BodyModel
 
 @dataclass(frozen=True)
 class SubjectFit:
-    """x (K,); poses (S, Q); posed (S, V, 3) the model at them, metres; rms_mm (S,) over each
-    scan's observed vertices (confidence > 0)."""
+    """x (K,); bones (B,) b = W_b x + b̄; poses (S, Q); posed (S, V, 3) the model at them, metres;
+    rms_mm (S,) over each scan's observed vertices (confidence > 0)."""
 
     x: np.ndarray
+    bones: np.ndarray
     poses: np.ndarray
     posed: np.ndarray
     rms_mm: np.ndarray
@@ -45,7 +46,8 @@ def pattern_weights(structure: fit.Model, weights) -> np.ndarray:
 
 def fit_subject(body: BodyModel, structure: fit.Model, data: fit.FitData, poses: np.ndarray,
                 iterations: int = 10) -> SubjectFit:
-    """x and q of one new subject from its matched scans ``data`` and starting poses (S, Q)."""
+    """x and q of one new subject from its matched scans ``data`` (with its eq. 9 prior, if any)
+    and starting poses (S, Q)."""
     basis = ppca.Basis.from_vectors(body.mean, body.components, body.n_vertices, body.skeleton.n_bone_dofs,
                                     body.offset_components)
     var = fit.Variances(*np.asarray(body.variances, dtype=np.float64).tolist())
@@ -56,4 +58,4 @@ def fit_subject(body: BodyModel, structure: fit.Model, data: fit.FitData, poses:
     seen = data.data_weights(False) > 0
     err = np.where(seen, ((posed - np.nan_to_num(data.targets)) ** 2).sum(axis=-1), 0.0)
     rms = 1e3 * np.sqrt(err.sum(axis=1) / np.maximum(seen.sum(axis=1), 1))
-    return SubjectFit(x[0], q, posed, rms)
+    return SubjectFit(x[0], basis.character(x[0])[1], q, posed, rms)

@@ -3,19 +3,20 @@
 Marker IK gives the scans' poses and the subject's bones (the first scan, or ``--standard``, is
 the standing scan of eq. 9); each scan is matched by the skinned template with the model's
 weights; then the subject's latent x and every pose q are optimised against the matched scans
-(:mod:`scanfit.subject_fit`). Writes ``<out-dir>/<scan id>.ply`` (the fitted mesh per scan) and
-``<out-dir>/subject.json`` (x, q per scan, RMS per scan in mm), atomically.
+with the eq. 9 prior (the joint centres regressed from the standard scan's landmarks, as
+``scanfit fit`` has it) on the standard scan (:mod:`scanfit.subject_fit`). Writes
+``<out-dir>/<scan id>.ply`` (the fitted mesh per scan) and ``<out-dir>/subject.h5`` (the
+``subject_fit`` artifact: x, b, q and RMS per scan, the fitted meshes), each atomically.
 """
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import click
 import numpy as np
 
 from scanfit import fit, ik
-from scanfit.artifacts import atomic_output, load_model, load_template
+from scanfit.artifacts import atomic_output, file_hash, load_model, load_template, write_artifact
 from scanfit.errors import ScanfitError
 from scanfit.landmarks import CAESAR_LANDMARKS
 from scanfit.subject_fit import SubjectFit, fit_structure, fit_subject
@@ -50,23 +51,29 @@ def run(model_path: str | Path, scans: tuple[str | Path, ...], template_path: st
                                Pose(q, skeleton_fit.bones))
         targets.append(result.vertices)
         confidence.append(result.confidence)
-    data = fit.FitData(np.stack(targets), np.stack(confidence), standard)
+    centres, ok = bundle.markers.regressor.predict(measured[standard])
+    cubes = list(bundle.skeleton.cube_names)
+    prior_joints = np.array([cubes.index(c) for c in np.asarray(bundle.markers.regressor.joints)[ok]], np.int64)
+    data = fit.FitData(np.stack(targets), np.stack(confidence), standard, prior_joints, centres[ok])
     result = fit_subject(body, fit_structure(body, bundle), data, skeleton_fit.poses, iterations)
     return result, [e.id for e in entries], {"targets": data.targets, "confidence": data.confidence}
 
 
-def write_outputs(out_dir: str | Path, result: SubjectFit, scan_ids: list[str], faces: np.ndarray) -> None:
-    """The fitted mesh per scan (PLY) and subject.json, each written atomically."""
+def write_outputs(out_dir: str | Path, result: SubjectFit, scan_ids: list[str], standard: int,
+                  faces: np.ndarray, template_hash: str, model_path: str | Path) -> None:
+    """The fitted mesh per scan (PLY) and the ``subject_fit`` artifact subject.h5, each atomically."""
     import trimesh
 
     out_dir = Path(out_dir)
     for scan_id, vertices in zip(scan_ids, result.posed):
         with atomic_output(out_dir / f"{scan_id}.ply") as tmp:
             trimesh.Trimesh(vertices, faces, process=False).export(tmp, file_type="ply")
-    summary = {"x": result.x.tolist(), "scans": {i: {"q": q.tolist(), "rms_mm": float(r)}
-                                                 for i, q, r in zip(scan_ids, result.poses, result.rms_mm)}}
-    with atomic_output(out_dir / "subject.json") as tmp:
-        tmp.write_text(json.dumps(summary, indent=1))
+    write_artifact(out_dir / "subject.h5", "subject_fit",
+                   {"x": result.x, "bones": result.bones, "scans/ids": scan_ids, "scans/standard": np.int64(standard),
+                    "scans/poses": result.poses, "scans/vertices": result.posed, "scans/rms": 1e-3 * result.rms_mm,
+                    "faces": faces},
+                   template_hash=template_hash, parameters={"standard": standard},
+                   inputs={str(model_path): file_hash(model_path)}, attributes={"model": file_hash(model_path)})
 
 
 @click.command("fit-subject")
@@ -75,13 +82,13 @@ def write_outputs(out_dir: str | Path, result: SubjectFit, scan_ids: list[str], 
 @click.option("--template", "template_path", type=click.Path(dir_okay=False), required=True,
               help="The template artifact the model was made for.")
 @click.option("--out-dir", type=click.Path(file_okay=False), required=True,
-              help="Folder for <scan>.ply and subject.json.")
+              help="Folder for <scan>.ply and subject.h5.")
 @click.option("--standard", type=int, default=0, show_default=True, help="Index of the standing scan among SCANS.")
 @click.option("--iterations", type=click.IntRange(1), default=10, show_default=True,
               help="Levenberg-Marquardt steps on x and the poses together.")
 def command(model, scans, template_path, out_dir, standard, iterations) -> None:
     """Fit the model's latent x and a pose per scan to a new subject's scans (paper §5)."""
     result, ids, _ = run(model, scans, template_path, standard, iterations)
-    bundle_faces = load_template(template_path).template.faces
-    write_outputs(out_dir, result, ids, bundle_faces)
+    bundle = load_template(template_path)
+    write_outputs(out_dir, result, ids, standard, bundle.template.faces, bundle.hash, model)
     click.echo(f"fit-subject: {len(ids)} scans, RMS {', '.join(f'{r:.2f}' for r in result.rms_mm)} mm -> {out_dir}")

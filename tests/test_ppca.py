@@ -49,7 +49,7 @@ def population(bundle, n_scans=(3, 2, 2, 2, 2), k=2, ko=1, seed=0, noise=5e-4):
         bones = basis.bones[0] + x[s] @ basis.bones[1:]
         subjects.append(ppca.Subject(f"s{s}", data, q0, bones * (1 + 3e-3 * rng.normal(size=bones.shape))))
         truth.append(clean)
-    return model, basis, x, weights, subjects, truth
+    return model, basis, x, weights, subjects, truth, qs
 
 
 @pytest.fixture(scope="module")
@@ -58,7 +58,7 @@ def pop():
 
 
 def test_fast_energy_matches_fit_residuals(pop):
-    model, basis, x, weights, subjects, _ = pop
+    model, basis, x, weights, subjects, *_ = pop
     s = subjects[0]
     data = fit.FitData(s.data.targets, s.data.confidence, 0, np.array([3, 8]), s.data.targets[0, [10, 20]] + 0.01)
     s = ppca.Subject(s.id, data, s.poses, s.bones)
@@ -71,7 +71,7 @@ def test_fast_energy_matches_fit_residuals(pop):
 
 
 def test_bone_jacobian_matches_central_differences(pop):
-    model, basis, x, weights, subjects, _ = pop
+    model, basis, x, weights, subjects, *_ = pop
     char = ppca.subject_character(basis, x[1], subjects[1].poses, weights)
     w = fit.weight_matrix(model, weights)
     rng = np.random.default_rng(1)
@@ -84,7 +84,7 @@ def test_bone_jacobian_matches_central_differences(pop):
 
 
 def test_latent_jacobian_matches_central_differences(pop):
-    model, basis, x, weights, subjects, _ = pop
+    model, basis, x, weights, subjects, *_ = pop
     s = subjects[1]
     data = fit.FitData(s.data.targets, s.data.confidence, 0, np.array([3, 8]), s.data.targets[0, [10, 20]] + 0.01)
     s = ppca.Subject(s.id, data, s.poses, s.bones)
@@ -98,6 +98,53 @@ def test_latent_jacobian_matches_central_differences(pop):
     h = 1e-6
     rp, rm = system(x[1] + h * d)[0], system(x[1] - h * d)[0]
     np.testing.assert_allclose((rp - rm) / (2 * h), jac @ d, atol=1e-6 * np.abs(jac @ d).max())
+
+
+def _true_state(pop, weights, var=fit.Variances()):
+    """The generating basis, latents and poses with the given weights."""
+    _, basis, x, _, _, _, qs = pop
+    return ppca.PpcaState(0, 0, basis, x, np.concatenate(qs), weights, var)
+
+
+def test_weight_objective_is_the_energy_in_s_with_its_gradient(pop):
+    model, basis, x, weights, subjects, *_ = pop
+    state = _true_state(pop, weights)
+    f, scale = ppca.weight_objective(model, subjects, state)
+    mirror = model.mirrors["weights"]
+    p = mirror.project(weights)
+    rng = np.random.default_rng(2)
+    d = rng.normal(size=p.shape) * scale
+    # f differs from E by a constant in s: the differences of the two agree.
+    moved = p + 0.3 * d
+    e_f = f(moved)[0] - f(p)[0]
+    e_total = (ppca.total_energy(model, subjects, ppca.replace(state, weights=mirror.expand(moved)))[0]
+               - ppca.total_energy(model, subjects, state)[0])
+    assert e_f == pytest.approx(e_total, rel=1e-7)
+    h = 1e-4
+    numeric = (f(p + h * d)[0] - f(p - h * d)[0]) / (2 * h)
+    assert f(p)[1] @ d == pytest.approx(numeric, rel=1e-5)
+
+
+def test_solve_weights_lowers_the_energy_towards_the_true_shapes(pop):
+    model, basis, x, weights, subjects, truth, qs = pop
+    rng = np.random.default_rng(3)
+    mirror = model.mirrors["weights"]
+    # Perturbed weights, their rows summing to one again (the row sums are held stiffly).
+    rows = np.repeat(np.arange(model.pattern.shape[0]), np.diff(model.pattern.indptr))
+    start = mirror.expand(mirror.project(weights * np.exp(rng.normal(scale=0.3, size=weights.shape))))
+    start /= np.bincount(rows, start)[rows]
+    # A weak eq. 10: the generating weights are not its minimum.
+    state = _true_state(pop, start, fit.Variances(s=1.0))
+    new = ppca.solve_weights(model, subjects, state, iterations=30)
+    assert ppca.total_energy(model, subjects, ppca.replace(state, weights=new))[0] < ppca.total_energy(
+        model, subjects, state)[0]
+    assert new.min() >= 0 and new.max() <= 1
+    np.testing.assert_allclose(mirror.expand(mirror.project(new)), new, atol=1e-12)
+    # The weights far from joints are not identifiable; the shapes they make are.
+    def error(w):
+        return sum(float(((fit.posed(model, ppca.subject_character(basis, xs, q, w)) - clean) ** 2).sum())
+                   for q, xs, clean in zip(qs, x, truth))
+    assert error(new) < 0.5 * error(start)
 
 
 def test_bone_latents_standardise_and_have_unit_variance():
@@ -121,7 +168,7 @@ def test_basis_vectors_round_trip(pop):
 
 
 def test_em_lowers_the_energy_and_approaches_the_truth(pop):
-    model, basis, x, weights, subjects, truth = pop
+    model, basis, x, weights, subjects, truth, *_ = pop
     est = ppca.PPCA(n_components=2, offset_components=1, iterations=1, variance_iteration=None)
     state = est.initial_state(model, subjects, weights)
     e0, rms0 = ppca.total_energy(model, subjects, state)
@@ -133,9 +180,9 @@ def test_em_lowers_the_energy_and_approaches_the_truth(pop):
     assert state.log[-1][3] < 0.5 * rms0
     # Against the noise-free truth, all vertices: better than the start.
     err = []
-    shell = ppca.poser(model, weights)
+    shell = ppca.poser(model, state.weights)
     for s, seg, xs, clean in zip(subjects, ppca._segments(subjects), state.latents, truth):
-        char = ppca.subject_character(state.basis, xs, state.poses[seg], weights)
+        char = ppca.subject_character(state.basis, xs, state.poses[seg], state.weights)
         posed = ppca.subject_energy(model, shell, s, char, fit.Variances(), xs)[1]
         err.append(((posed - clean) ** 2).sum(axis=-1).ravel())
     assert 1e3 * np.sqrt(np.concatenate(err).mean()) < rms0 / 2

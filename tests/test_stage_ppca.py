@@ -28,10 +28,10 @@ from stages.ppca import PpcaJob, run_job
 from test_ppca import population
 
 bundle = load_template({template!r})
-model, basis, x, weights, subjects, _ = population(bundle, n_scans=(2, 2, 2))
+model, basis, x, weights, subjects, *_ = population(bundle, n_scans=(2, 2, 2))
 iterations = int(sys.argv[2]) if len(sys.argv) > 2 and sys.argv[2].isdigit() else 2
 est = ppca.PPCA(n_components=2, offset_components=1, iterations=iterations, variance_iteration=None,
-                latent_iterations=1, bone_iterations=1)
+                latent_iterations=1, bone_iterations=1, weight_iterations=2)
 job = PpcaJob(bundle, model, subjects, weights, None, np.array([1.7, 1.8, np.nan]), np.full(3, 70.0), est, {{}},
               {{"estimator": vars(est)}})
 sys.exit(run_job(job, sys.argv[1], checkpoint_every=0.0, restart="--restart" in sys.argv))

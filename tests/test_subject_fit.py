@@ -18,7 +18,7 @@ from test_ppca import population
 @pytest.fixture(scope="module")
 def setup():
     bundle = fs.template_bundle()
-    model, basis, x, weights, subjects, truth = population(bundle, n_scans=(2, 2))
+    model, basis, x, weights, subjects, truth, _ = population(bundle, n_scans=(2, 2))
     mean, comps = basis.vectors()
     body = BodyModel(model.skeleton, bundle.template.faces, fit.weight_matrix(model, weights),
                      model.skeleton.joint_names, model.correctives, mean, comps, basis.offset_components,
@@ -66,3 +66,25 @@ def test_cli_refuses_a_file_that_is_not_a_model(setup, tmp_path):
     assert result.exit_code == 2
     assert str(template) in result.output and "expected 'model'" in result.output
     assert not (tmp_path / "out").exists()
+
+
+def test_outputs_are_a_subject_fit_artifact_and_meshes(setup, tmp_path):
+    import trimesh
+
+    from scanfit.artifacts import read_artifact
+    from stages.fit_subject import write_outputs
+
+    bundle, model, body, x, weights, subjects, truth = setup
+    s = subjects[1]
+    result = fit_subject(body, fit_structure(body, bundle), s.data, s.poses, iterations=1)
+    model_file = tmp_path / "model.h5"
+    model_file.write_bytes(b"stand-in model")
+    write_outputs(tmp_path / "out", result, ["a_standing", "a_seated"], 0, bundle.template.faces, bundle.hash,
+                  model_file)
+    art = read_artifact(tmp_path / "out" / "subject.h5", "subject_fit", template_hash=bundle.hash)
+    np.testing.assert_array_equal(art["x"], result.x)
+    np.testing.assert_array_equal(art["scans/vertices"], result.posed)
+    np.testing.assert_allclose(1e3 * art["scans/rms"], result.rms_mm)
+    assert list(art["scans/ids"]) == ["a_standing", "a_seated"] and int(art["scans/standard"]) == 0
+    mesh = trimesh.load(tmp_path / "out" / "a_seated.ply", process=False)
+    np.testing.assert_allclose(mesh.vertices, result.posed[1], atol=1e-6)
