@@ -647,7 +647,10 @@ class FitSettings:
     segment: int = 25
     pose_iterations: int = 4
     pose_tolerance: float = 1e-4
-    offset_sweeps: int = 4
+    # Measured on the small world's s00 (bench fit): 4 sweeps per round instead of 1 lower the
+    # energy at the stage's variances faster, but end with train RMS 3.96 instead of 3.58 mm and
+    # held-out arm RMS 8.90 instead of 8.71 mm (after eq. 12 the stiffer priors undo it).
+    offset_sweeps: int = 1
     tolerance: float = 1e-6
     trust_standard: bool = True
     block_solvers: bool = True
