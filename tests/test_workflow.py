@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -40,14 +41,40 @@ SMALL = ["template_vertices=1500", f"fit_iterations={FIT_ITERATIONS}", "checkpoi
          "ppca_offset_components=1", "ppca_iterations=2"]
 
 
-def workflow_command(world: Path, out: Path, profile: str) -> list[str]:
-    return [str(SNAKEMAKE), "-s", str(SNAKEFILE), "--profile", str(REPO / "workflows" / "profiles" / profile),
-            "--config", f"project={world / 'project.yaml'}", f"out={out}", *SMALL]
+def workflow_command(world: Path, out: Path, profile: str, config: dict[str, str] | None = None,
+                     targets: tuple[Path, ...] = ()) -> list[str]:
+    """The workflow's Snakemake command on ``world`` with SMALL's config, ``config`` overriding it."""
+    settings = dict(item.split("=", 1) for item in SMALL) | (config or {})
+    return [str(SNAKEMAKE), *map(str, targets), "-s", str(SNAKEFILE),
+            "--profile", str(REPO / "workflows" / "profiles" / profile),
+            "--config", f"project={world / 'project.yaml'}", f"out={out}", *(f"{k}={v}" for k, v in settings.items())]
 
 
-def run_workflow(world: Path, out: Path, profile: str, env: dict | None = None) -> subprocess.CompletedProcess:
-    return subprocess.run(workflow_command(world, out, profile), cwd=out.parent, capture_output=True, text=True,
-                          env=env, timeout=900)
+def run_workflow(world: Path, out: Path, profile: str, env: dict | None = None, config: dict[str, str] | None = None,
+                 targets: tuple[Path, ...] = (), timeout: float = 900) -> subprocess.CompletedProcess:
+    return subprocess.run(workflow_command(world, out, profile, config, targets), cwd=out.parent, capture_output=True,
+                          text=True, env=env, timeout=timeout)
+
+
+def fit_by_hand(world: Path, out: Path, subject: str, character: Path, iterations: str) -> list[str]:
+    """The `scanfit fit` command the workflow's fit rule runs, on the workflow's artifacts in ``out``."""
+    return [str(SNAKEMAKE.with_name("scanfit")), "fit", str(world / "project.yaml"), "--subject", subject,
+            "--template", str(out / "template.h5"), "--weights", str(out / "weights.h5"),
+            "--skeletons", str(out / "skeletons.h5"), "--matched", str(out / "matched"), "--out", str(character),
+            "--iterations", iterations]
+
+
+# The by-hand reference fits run with one BLAS thread, like the workflow's jobs.
+ONE_THREAD = {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+
+
+def assert_same_character(resumed: Path, uninterrupted: Path) -> None:
+    """Equal to the issue's 1e-10 of each array's largest value: the by-hand fit runs in another
+    process, where BLAS may still order its sums differently (seen: 4e-14 m apart, and 1.5e-12 m
+    on a bone length near zero)."""
+    got, want = character_arrays(resumed), character_arrays(uninterrupted)
+    for name, value in want.items():
+        np.testing.assert_allclose(got[name], value, rtol=0, atol=1e-10 * np.abs(value).max(), err_msg=name)
 
 
 def check_outputs(world: Path, out: Path) -> None:
@@ -103,18 +130,10 @@ def test_local_workflow_killed_during_fit_resumes_to_the_same_character(tiny_wor
 
     # The same fit run by hand, uninterrupted, gives the same character.
     reference = tmp_path / "reference.h5"
-    by_hand = subprocess.run(
-        [str(SNAKEMAKE.with_name("scanfit")), "fit", str(tiny_world / "project.yaml"), "--subject", subject,
-         "--template", str(out / "template.h5"), "--weights", str(out / "weights.h5"),
-         "--skeletons", str(out / "skeletons.h5"), "--matched", str(out / "matched"), "--out", str(reference),
-         "--iterations", FIT_ITERATIONS], capture_output=True, text=True, timeout=600,
-        env=os.environ | {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"})
+    by_hand = subprocess.run(fit_by_hand(tiny_world, out, subject, reference, FIT_ITERATIONS), capture_output=True,
+                             text=True, timeout=600, env=os.environ | ONE_THREAD)
     assert by_hand.returncode == 0, by_hand.stderr[-3000:]
-    resumed, uninterrupted = character_arrays(out / "characters" / f"{subject}.h5"), character_arrays(reference)
-    # Equal to the issue's 1e-10: the by-hand fit runs in another process, where BLAS may still
-    # order its sums differently (seen: 4e-14 m apart).
-    for name, value in uninterrupted.items():
-        np.testing.assert_allclose(resumed[name], value, rtol=1e-10, atol=1e-12, err_msg=name)
+    assert_same_character(out / "characters" / f"{subject}.h5", reference)
 
     stamp = (out / "skeletons.h5").stat().st_mtime_ns
     idle = run_workflow(tiny_world, out, "local")
@@ -123,13 +142,19 @@ def test_local_workflow_killed_during_fit_resumes_to_the_same_character(tiny_wor
     assert (out / "skeletons.h5").stat().st_mtime_ns == stamp
 
 
-@pytest.fixture
-def slurm_cluster(tmp_path: Path):
+@pytest.fixture(scope="module")
+def slurm_cluster(tmp_path_factory) -> dict:
+    """A one-node Slurm on localhost for this module's tests, or the running cluster whose
+    slurm.conf SCANFIT_TEST_SLURM_CONF names; the environment its clients need."""
+    running = os.environ.get("SCANFIT_TEST_SLURM_CONF")
+    if running:
+        yield {**os.environ, "SLURM_CONF": running}
+        return
     if not (shutil.which("slurmctld") and shutil.which("slurmd") and shutil.which("munged")):
         pytest.skip("Slurm and munge are not installed (scripts/install-slurm.sh)")
     if os.geteuid() != 0:
         pytest.skip("the local Slurm cluster needs root")
-    state = tmp_path / "slurm"
+    state = tmp_path_factory.mktemp("slurm")
     started = subprocess.run(["bash", str(CLUSTER), "start", str(state)], capture_output=True, text=True)
     try:
         assert started.returncode == 0, started.stdout + started.stderr
@@ -138,13 +163,67 @@ def slurm_cluster(tmp_path: Path):
         subprocess.run(["bash", str(CLUSTER), "stop", str(state)], capture_output=True, text=True)
 
 
-def test_slurm_profile_runs_through_the_batch_system(tiny_world: Path, tmp_path: Path, slurm_cluster: dict):
-    out = tmp_path / "work"
+@pytest.fixture(scope="module")
+def slurm_run(tiny_world: Path, tmp_path_factory, slurm_cluster: dict) -> tuple[Path, str]:
+    """The whole workflow on the tiny world through the Slurm profile: its work folder and log."""
+    out = tmp_path_factory.mktemp("slurm_run") / "work"
     out.mkdir()
     result = run_workflow(tiny_world, out, "slurm", env=slurm_cluster)
     assert result.returncode == 0, result.stderr[-3000:]
-    assert "has been submitted with SLURM jobid" in result.stdout + result.stderr
+    return out, result.stdout + result.stderr
+
+
+def test_slurm_profile_runs_through_the_batch_system(tiny_world: Path, slurm_run: tuple[Path, str]):
+    out, log = slurm_run
+    assert "has been submitted with SLURM jobid" in log
     check_outputs(tiny_world, out)
+
+
+# Enough fit iterations to outlast a one-minute time limit (Slurm's granularity, enforced up to
+# half a minute late) on an idle machine: about 100 s of CPU (300 stage-2 iterations took 23 s);
+# the resubmissions' longer limits (two, three, ... minutes) let it finish on a loaded one.
+TIME_LIMITED_FIT = "5,5,1500,10"
+
+
+def test_slurm_time_limit_cuts_the_fit_which_resubmits_and_resumes(tiny_world: Path, slurm_run: tuple[Path, str],
+                                                                   slurm_cluster: dict, tmp_path: Path):
+    out = tmp_path / "work"
+    out.mkdir()
+    # The Slurm run's upstream artifacts, mtimes kept, so that only the fit is left to do.
+    for name in ("template.h5", "weights.h5", "skeletons.h5"):
+        shutil.copy2(slurm_run[0] / name, out / name)
+    shutil.copytree(slurm_run[0] / "matched", out / "matched")
+    subject = max(read_project(tiny_world / "project.yaml").subjects, key=lambda s: len(s.scans)).id
+    character = out / "characters" / f"{subject}.h5"
+    # The uninterrupted fit runs by hand on the other core meanwhile.
+    reference = tmp_path / "reference.h5"
+    by_hand = subprocess.Popen(fit_by_hand(tiny_world, out, subject, reference, TIME_LIMITED_FIT), text=True,
+                               stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=os.environ | ONE_THREAD)
+    try:
+        limited = run_workflow(tiny_world, out, "slurm", env=slurm_cluster, targets=(character,),
+                               config={"fit_iterations": TIME_LIMITED_FIT, "fit_runtime": "1"},
+                               timeout=1800)  # up to six attempts (1 + 2 + ... + 6 minutes) on a loaded machine
+        log = limited.stdout + limited.stderr
+        assert limited.returncode == 0, log[-3000:]
+        assert not re.search(r"^rule (template|skin_init|ik|match):", log, re.M), "upstream work was redone"
+        # Slurm cut the first job at its time limit, Snakemake resubmitted it, and the stage
+        # continued from the checkpoint the SIGTERM made it write.
+        # (The executor keeps the Slurm logs of failed jobs only.)
+        cut = [p for p in (tmp_path / ".snakemake" / "slurm_logs" / "rule_fit" / subject).glob("*.log")
+               if re.search(r"CANCELLED AT \S+ DUE TO TIME LIMIT", p.read_text())]
+        assert cut, log[-3000:]
+        assert "SLURM status is: 'TIMEOUT'" in log and "Trying to restart job" in log
+        assert log.count("has been submitted with SLURM jobid") == len(cut) + 1
+        stage_log = (out / "characters" / f"{subject}.checkpoint.h5.log").read_text()
+        assert stage_log.count("fit: stopped by signal 15") == len(cut), stage_log
+        assert "resuming at stage" in stage_log.partition("fit: stopped by signal 15")[2], stage_log
+        assert read_artifact(character, "character").attributes["status"] == "complete"
+        assert by_hand.wait(timeout=600) == 0, by_hand.stderr.read()[-3000:]
+        assert_same_character(character, reference)
+    finally:
+        if by_hand.poll() is None:
+            by_hand.kill()
+            by_hand.wait()
 
 
 def test_scanfit_run_is_the_snakemake_command(tiny_world: Path, tmp_path: Path):
