@@ -247,23 +247,19 @@ def _merge_groups(sets: np.ndarray, group: np.ndarray, used: np.ndarray, keys: n
 class _RbfKeys:
     """The correctives' keys for the RBF values as one product: matrix (9D, C) key c's
     rotation (raveled) in the rows of its joint, zeros elsewhere; squares (C,) ||K_c||^2;
-    scale (C,) -1 / (2 w^2) of the key's joint; starts (D,) each joint's first key and
-    counts (D,) its number of keys (a joint's keys are contiguous)."""
+    scale (C,) -1 / (2 w^2) of the key's joint."""
 
     matrix: np.ndarray
     squares: np.ndarray
     scale: np.ndarray
-    starts: np.ndarray
-    counts: np.ndarray
 
     @classmethod
     def of(cls, corr: cv.Correctives) -> "_RbfKeys":
         flat = corr.key_rotations.reshape(-1, 9)
         matrix = np.zeros((len(corr.joints), 9, corr.n_keys))
         matrix[corr.key_joint, :, np.arange(corr.n_keys)] = flat
-        counts = corr.keys_per_joint()
         return cls(matrix.reshape(-1, corr.n_keys), (flat * flat).sum(axis=1),
-                   -1.0 / (2.0 * corr.width[corr.key_joint] ** 2), np.cumsum(counts) - counts, counts)
+                   -1.0 / (2.0 * corr.width[corr.key_joint] ** 2))
 
 
 @dataclass(frozen=True)
@@ -461,10 +457,7 @@ class Identity:
         sq = np.take((rot * rot).reshape(len(rot), -1, 9).sum(axis=-1), corr.key_joint, axis=1)
         sq += keys.squares
         sq -= 2.0 * (rot @ keys.matrix)
-        phi = np.exp(sq * keys.scale)
-        # Normalised per joint, as in scanfit.correctives._kernel.
-        phi /= np.repeat(np.add.reduceat(phi, keys.starts, axis=1), keys.counts, axis=1)
-        return phi @ corr.interpolation
+        return np.exp(sq * keys.scale) @ corr.interpolation
 
     def pose(self, q: np.ndarray) -> np.ndarray:
         """Posed vertices (V, 3) for q (Q,), (P, V, 3) for q (P, Q), metres, in ``dtype``."""

@@ -6,20 +6,19 @@ For a pose q the dress shape is corrected before skinning (eq. 2)::
 
     v̄_i(q) = v̄'_i + sum_j sum_k omega_{j,k}(q) k_{j,k,i}
 
-where omega_{j,.}(q) interpolate the keys with normalised Gaussian radial basis functions of the
-joint's rotation relative to its parent: omega_{j,k}(r_{j,l}) = delta_kl. Overlapping regions
-are treated as independent joints, as in the paper.
+where omega_{j,.}(q) interpolate the keys with Gaussian radial basis functions of the joint's
+rotation relative to its parent: omega_{j,k}(r_{j,l}) = delta_kl. Overlapping regions are
+treated as independent joints, as in the paper.
 
 Choices beyond the paper:
 - the kernel is exp(-|R - R_k|_F^2 / (2 w^2)), a Gaussian in the Frobenius (chordal) distance,
   which equals exp(-d^2 / w^2) to second order in the rotation angle d and, being a Gaussian of
-  a Euclidean distance, gives a kernel matrix that is always positive definite;
-- the kernel values of a joint are normalised to sum to one over its keys before the
-  interpolation (normalised RBFs): the interpolation matrix is then the inverse of a matrix
-  whose rows sum to one, so the weights omega_{j,.}(q) sum to one at every pose, and a pose far
-  from every key takes (mostly) its nearest key's correction instead of none. Plain Gaussians
-  decay to zero there: on the small world's many-pose subject the held-out poses lie 0.8-1.1
-  rad from the nearest keys and their weights summed to 0.05-0.1, so the correctives vanished;
+  a Euclidean distance, gives an interpolation matrix that is always positive definite;
+- plain (not normalised) Gaussians, so the correctives fade far from every key. Normalising
+  each joint's kernel values to sum to one before the interpolation (a far pose then takes its
+  nearest keys' correction) was measured on the small world (bench fit, 1 offset sweep) and
+  lost on the held-out scans: arm RMS 8.71 vs 8.39 mm on s00, 11.59 vs 11.36 mm on s01 (the
+  train RMS was lower: 3.58 vs 3.84 and 3.66 vs 3.92 mm);
 - the offsets of the zero key are fixed at zero: at the dress pose the corrected shape is v̄'
   itself, otherwise v̄' and k_{j,0} could trade off freely;
 - key sets are mirror-symmetric: a joint's pool of rotations includes its mirror joint's
@@ -44,11 +43,13 @@ from .skeleton import Skeleton, local_rotation_jacobian, local_rotations
 
 RADIUS = 0.2           # rad: every observed pose within this of a key (§2.3)
 SHOULDER_RADIUS = 0.3  # rad: the shoulder's looser spacing (§2.3)
-# RBF width as a multiple of the key radius, chosen on the small world's tuning subject s01
-# (normalised RBFs, bench fit settings; held-out arm RMS with / without correctives, train RMS):
-# 1.25: 11.49 / 11.96 mm, train 3.66; 2: 11.38 / 11.97, train 3.54; 3: 11.36 / 11.92, train 3.81.
+# RBF width as a multiple of the key radius. Measured on the small world's many-pose subject
+# (8 training poses, 2 held out): 2 lowers the held-out arm RMS 15 % below SSD alone, 1 only 6 %
+# (a held-out pose is often more than one radius from every key); the kernel matrices keep a
+# condition number below 100. With normalised RBFs on the tuning subject s01 (held-out arm RMS
+# with / without correctives, train RMS) 1.25: 11.49 / 11.96 mm, train 3.66; 2: 11.38 / 11.97,
+# train 3.54; 3: 11.36 / 11.92, train 3.81.
 WIDTH_FACTOR = 2.0
-MIN_WIDTH = 0.1        # rad: narrower kernels could underflow far from every key
 _MIRROR = np.diag([-1.0, 1.0, 1.0])
 
 
@@ -59,7 +60,7 @@ class Correctives:
     joints: (D,) corrective joint names; joint_index (D,) their skeleton indices;
     width (D,) RBF widths w (rad); key_joint (C,) the corrective joint (0..D-1) of each key,
     keys of a joint contiguous, its zero key first; key_rotations (C, 3, 3);
-    interpolation (C, C) block-diagonal inverse of each joint's (normalised) kernel matrix;
+    interpolation (C, C) block-diagonal inverse of each joint's kernel matrix;
     offset_vertex (N,) and offset_key (N,) the vertex and key of each offset row (never a zero
     key); offset_mirror (N,) the row holding the mirror image of each row (mirror key, mirror
     vertex; itself for a mid-plane vertex under a self-mirror key of a mid-plane joint).
@@ -165,12 +166,9 @@ def _mirror_key_index(keys: np.ndarray) -> np.ndarray:
 
 
 def _kernel(rotations: np.ndarray, keys: np.ndarray, width: float) -> np.ndarray:
-    """Normalised Gaussian RBF values (..., K) of rotations (..., 3, 3) at keys (K, 3, 3): they
-    sum to one over the keys. |R - R_k|^2 <= 8 and width >= MIN_WIDTH keep every exponent above
-    -8 / (2 MIN_WIDTH^2) = -400, so the sum never underflows."""
+    """Gaussian RBF values (..., K) of rotations (..., 3, 3) at keys (K, 3, 3)."""
     sq = ((rotations[..., None, :, :] - keys) ** 2).sum(axis=(-2, -1))
-    phi = np.exp(-sq / (2.0 * width ** 2))
-    return phi / phi.sum(axis=-1, keepdims=True)
+    return np.exp(-sq / (2.0 * width ** 2))
 
 
 def build_correctives(skeleton: Skeleton, poses: np.ndarray, deformation: np.ndarray,
@@ -197,8 +195,6 @@ def build_correctives(skeleton: Skeleton, poses: np.ndarray, deformation: np.nda
         if partner[d] != d:
             keys[partner[d]] = _MIRROR @ keys[d] @ _MIRROR
     width = radius * width_factor
-    if width.min() < MIN_WIDTH:
-        raise ValueError(f"build_correctives: RBF widths below {MIN_WIDTH} rad (width_factor {width_factor})")
     key_joint = np.concatenate([np.full(len(k), d) for d, k in enumerate(keys)])
     interpolation = sp.block_diag([np.linalg.inv(_kernel(k, k, w)) for k, w in zip(keys, width)]).toarray()
     first_key = np.concatenate([[0], np.cumsum([len(k) for k in keys])])
@@ -233,8 +229,7 @@ def rbf_weights(corr: Correctives, skeleton: Skeleton, q: np.ndarray, derivative
                 ) -> tuple[np.ndarray, np.ndarray | None]:
     """RBF weights omega (P, C) of poses q (P, Q) and, if asked, d omega / dq (P, C, Q).
 
-    omega = n(q) @ interpolation, n the normalised kernel values (:func:`_kernel`); each
-    joint's weights sum to one."""
+    omega = phi(q) @ interpolation, phi the kernel values (:func:`_kernel`)."""
     q = np.atleast_2d(np.asarray(q, dtype=np.float64))
     n_p, n_q = q.shape
     phi = np.zeros((n_p, corr.n_keys))
@@ -253,10 +248,9 @@ def rbf_weights(corr: Correctives, skeleton: Skeleton, q: np.ndarray, derivative
             # Only the joint's own pose DOFs move its rotation.
             dofs = np.flatnonzero(np.abs(d_rot).sum(axis=(0, 2, 3)) > 0)
             diff = rot[:, None] - keys                                   # (P, K, 3, 3)
-            # Unnormalised g_k: d g_k / dq = -g_k / w^2 * <R - R_k, dR/dq>_F; for n = g / sum g,
-            # d n_k = n_k (d log g_k - sum_l n_l d log g_l).
+            # d phi_k / dq = phi_k d log phi_k, d log phi_k = -<R - R_k, dR/dq>_F / w^2.
             d_log = -np.einsum("pkab,ptab->pkt", diff, d_rot[:, dofs]) / w ** 2
-            d_n = n[..., None] * (d_log - np.einsum("pk,pkt->pt", n, d_log)[:, None])
+            d_n = n[..., None] * d_log
             # The interpolation is block-diagonal: the joint's block alone.
             block = corr.interpolation[np.ix_(cols, cols)]
             d_omega[:, cols[:, None], dofs] = np.einsum("pkt,kc->pct", d_n, block)

@@ -104,22 +104,6 @@ def test_rbf_interpolates_the_keys(setup):
     assert hits > 5
 
 
-def test_rbf_weights_sum_to_one_and_a_far_pose_takes_its_nearest_key(setup):
-    bundle, poses, corr = setup
-    skel = bundle.skeleton
-    far = poses * 4.0        # several key radii beyond the observed poses
-    omega, _ = cv.rbf_weights(corr, skel, np.concatenate([poses, far]), derivatives=False)
-    for d in range(len(corr.joints)):
-        np.testing.assert_allclose(omega[:, corr.key_joint == d].sum(axis=1), 1.0, atol=1e-9)
-    rel = local_rotations(skel, far)
-    elbow = corr.joints.index("elbow_r")
-    cols = np.flatnonzero(corr.key_joint == elbow)
-    nearest = cv.chordal_angles(rel[:, corr.joint_index[elbow], None], corr.key_rotations[cols][None]).argmin(axis=1)
-    top = omega[len(poses):, cols].argmax(axis=1)
-    np.testing.assert_array_equal(top, nearest)
-    assert omega[len(poses):, cols].max(axis=1).min() > 0.5
-
-
 def test_rbf_derivatives_match_finite_differences(setup):
     bundle, poses, corr = setup
     skel = bundle.skeleton
