@@ -24,6 +24,7 @@ from scanfit.artifacts import (TemplateBundle, character_datasets, file_hash, lo
                                load_weights, read_artifact, write_artifact)
 from scanfit.errors import ScanfitError
 from stages._long_run import INTERRUPTED, LongRun
+from stages._options import learning_inputs
 
 
 
@@ -186,13 +187,7 @@ def load_job(project: str | Path, subject: str, template_path: str | Path, weigh
 @click.command("fit")
 @click.argument("project", type=click.Path(dir_okay=False, exists=True))
 @click.option("--subject", required=True, help="Subject id in the project.")
-@click.option("--template", "template_path", type=click.Path(dir_okay=False), required=True)
-@click.option("--weights", "weights_path", type=click.Path(dir_okay=False), required=True,
-              help="Initial weights (scanfit skin-init).")
-@click.option("--skeletons", "skeletons_path", type=click.Path(dir_okay=False), required=True,
-              help="Bones and poses (scanfit ik).")
-@click.option("--matched", "matched_dir", type=click.Path(file_okay=False), required=True,
-              help="Folder of matched/<scan>.h5 (scanfit match).")
+@learning_inputs
 @click.option("--out", type=click.Path(dir_okay=False), required=True, help="Character artifact to write.")
 @click.option("--holdout", multiple=True, help="Leave this scan out of the fit (repeatable).")
 @click.option("--iterations", default="40,60,100,100", show_default=True,

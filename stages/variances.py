@@ -11,6 +11,7 @@ import numpy as np
 from scanfit import fit, variances
 from scanfit.artifacts import load_character, read_artifact
 from scanfit.errors import ScanfitError
+from stages._options import learning_inputs
 from stages.fit import FitJob, load_job, write_character
 
 
@@ -34,10 +35,7 @@ def run(job: FitJob, character: str | Path) -> fit.Variances:
 @click.argument("character", type=click.Path(dir_okay=False, exists=True))
 @click.option("--project", type=click.Path(dir_okay=False, exists=True), required=True)
 @click.option("--subject", required=True)
-@click.option("--template", "template_path", type=click.Path(dir_okay=False), required=True)
-@click.option("--weights", "weights_path", type=click.Path(dir_okay=False), required=True)
-@click.option("--skeletons", "skeletons_path", type=click.Path(dir_okay=False), required=True)
-@click.option("--matched", "matched_dir", type=click.Path(file_okay=False), required=True)
+@learning_inputs
 @click.option("--holdout", multiple=True, help="Scans left out of the fit (as given to scanfit fit).")
 def command(character, project, subject, template_path, weights_path, skeletons_path, matched_dir, holdout) -> None:
     """Re-estimate the variances of CHARACTER in closed form from its matched scans (paper eq. 12)."""
