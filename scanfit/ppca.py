@@ -7,14 +7,18 @@ every scan a has its own pose q_a. The energy is eq. 8 with c replaced by W x + 
 subjects, plus the latent prior::
 
     E = sum_beta [ data_beta / (2 sigma_v^2) + eq. 9_beta / (2 sigma_b^2) + |x_beta|^2 / 2 ]
-        + sum_m eq. 11(k_m) / (2 sigma_k^2) + |W|^2 / (2 tau^2) + eq. 10(s) / (2 sigma_s^2) + row sums
+        + sum_m eq. 11(k_m) / (2 sigma_k^2) + |W|^2 / (2 tau^2) + |k̄|^2 / (2 tau_k^2)
+        + eq. 10(s) / (2 sigma_s^2) + row sums
 
 Eq. 11 is a prior on the mean offsets and on each offset component k_m (a smooth basis gives
 smooth offsets to everyone), not on each subject's k(x): on k(x) it would pull the latents
 towards whatever x makes the components cancel the mean's roughness, against the data (eq. 12
 gives it far more Gaussians than the data has). The last term is a weak Gaussian prior on the
 components, one tau per part of c so that no unit dominates: with fewer subjects than
-components the MAP W is otherwise not unique.
+components the MAP W is otherwise not unique. The mean offsets k̄ have the same zero-mean
+Gaussian as the offset components (tau_k = TAU["offsets"], 1 cm: correctives are a few cm):
+eq. 11 alone leaves a key's offsets free to grow wherever only small or cancelling RBF
+weights (normalised RBFs reach -0.3..2.2) of a few scans see them.
 
 The EM alternates blocks (§4.2.1), each kept only if it lowers E:
 
@@ -32,7 +36,10 @@ The EM alternates blocks (§4.2.1), each kept only if it lowers E:
 x is initialised by PCA of the subjects' (IK) bone DOFs, each DOF standardised (§4.2.2); only
 the first ``offset_components`` columns of W carry offsets k (§4.2.3: 3 of 9). The variances
 are re-estimated in closed form (eq. 12) once, at the start of a chosen iteration. s starts
-from the many-pose character's weights (or the initial weights).
+from the many-pose character's weights (or the initial weights); the offsets start as the
+character's k̄ (or zero) with W_k = 0 and are first solved in sweep 1, once every subject's
+x and poses have been fitted: solved beside the IK poses and the bone-PCA latents they
+absorbed the initial 11-32 mm misfit (k(x) of 100-400 mm on the small world).
 
 Shapes: S subjects, T scans over all subjects, V vertices, B bone DOFs, Q pose DOFs, N offset
 rows, K latent dims, Ko = offset components. Metres and radians.
@@ -164,10 +171,11 @@ def subject_energy(model: fit.Model, shell: BodyModel, subject: Subject, char: f
 
 
 def _basis_prior(model: fit.Model, basis: Basis, var: fit.Variances) -> float:
-    """Eq. 11 on k̄ and every offset component, and the components' Gaussian prior."""
+    """Eq. 11 on k̄ and every offset component, the components' Gaussian prior and k̄'s."""
     smooth = sum(float(((model.smoothness @ o) ** 2).sum()) for o in basis.offsets)
-    return 0.5 * smooth / var.k + 0.5 * sum(float((getattr(basis, part)[1:] ** 2).sum()) / tau ** 2
-                                          for part, tau in TAU.items())
+    return (0.5 * smooth / var.k + 0.5 * sum(float((getattr(basis, part)[1:] ** 2).sum()) / tau ** 2
+                                             for part, tau in TAU.items())
+            + 0.5 * float((basis.offsets[0] ** 2).sum()) / TAU["offsets"] ** 2)
 
 
 def weight_prior(model: fit.Model, weights: np.ndarray, var: fit.Variances) -> float:
@@ -418,16 +426,16 @@ def solve_bones(model: fit.Model, subjects: list[Subject], state: PpcaState, ite
 
 
 def solve_basis(model: fit.Model, subjects: list[Subject], state: PpcaState, chunk: int = 512,
-                only_if_lower: bool = True) -> Basis:
+                only_if_lower: bool = True, offsets: bool = True) -> Basis:
     """The dress and offset rows of [c̄ W] lowering E given x, q, b and s, mirror-averaged and
-    kept only if E drops (``only_if_lower``).
+    kept only if E drops (``only_if_lower``); ``offsets=False`` solves the dress rows alone.
 
     The dress rows first, exactly: each vertex's mean and components (3 (K+1) unknowns) from
     every scan of every subject. Then the offsets one corrective joint at a time (Gauss-Seidel
     over joints): each vertex of the joint's region solves all its keys' mean and offset
     components together, A^T A taken as a multiple of I and eq. 11 on each of k̄, k_m
     linearised around the neighbours (as :func:`scanfit.fit.solve_offsets` does for one
-    character).
+    character), and the Gaussian prior 1 / tau_k^2 on k̄ and on every k_m.
     """
     corr, basis = model.correctives, state.basis
     n_v, n_d, n_e = len(basis.dress[0]), basis.n_latent + 1, basis.offset_components + 1
@@ -471,10 +479,12 @@ def solve_basis(model: fit.Model, subjects: list[Subject], state: PpcaState, chu
     alpha = np.trace(ata, axis1=2, axis2=3) / 3.0                                 # (T, V)
     dress_t = np.einsum("tm,mva->tva", zs, new_dress)
     target = np.einsum("tvba,tvb->tva", a_all, rhs) / np.where(alpha > 0, alpha, 1.0)[..., None] - dress_t
+    new_offsets = basis.offsets.copy()
+    if not offsets:
+        return _kept(model, subjects, state, replace(basis, dress=new_dress), only_if_lower)
     zo = zs[:, :n_e]
     gram = model.smoothness.T @ model.smoothness
     diag = gram.diagonal()
-    new_offsets = basis.offsets.copy()
     cw = conf * alpha                                                             # (T, V)
     key_first = np.concatenate([[0], np.cumsum(corr.keys_per_joint())])
     for d in range(len(corr.joints)):
@@ -493,7 +503,7 @@ def solve_basis(model: fit.Model, subjects: list[Subject], state: PpcaState, chu
         phi = (om[:, :, None] * zo[:, None, :]).reshape(len(zo), -1)              # (T, n e)
         size = phi.shape[1]
         neighbours = np.stack([gram @ o - diag[:, None] * o for o in new_offsets])  # (e, N, 3)
-        ridge = np.tile(np.r_[0.0, np.full(n_e - 1, 1.0 / TAU["offsets"] ** 2)], len(keys))
+        ridge = np.full(size, 1.0 / TAU["offsets"] ** 2)
         for start in range(0, len(region), chunk):
             sl = slice(start, min(start + chunk, len(region)))
             vs, tb = region[sl], table[sl]
@@ -513,10 +523,15 @@ def solve_basis(model: fit.Model, subjects: list[Subject], state: PpcaState, chu
     mo = model.mirrors["offsets"]
     trial = Basis(new_dress, basis.bones,
                   np.stack([mo.expand(mo.project(o.ravel())).reshape(o.shape) for o in new_offsets]))
+    return _kept(model, subjects, state, trial, only_if_lower)
+
+
+def _kept(model: fit.Model, subjects: list[Subject], state: PpcaState, trial: Basis, only_if_lower: bool) -> Basis:
+    """``trial`` if it lowers E (or unconditionally), else the state's basis."""
     if not only_if_lower:
         return trial
     before = total_energy(model, subjects, state)[0]
-    return trial if total_energy(model, subjects, replace(state, basis=trial))[0] < before else basis
+    return trial if total_energy(model, subjects, replace(state, basis=trial))[0] < before else state.basis
 
 
 def _joint_moves(corr: cv.Correctives, offsets: np.ndarray, zo: np.ndarray, omega: np.ndarray,
@@ -579,8 +594,8 @@ class PPCA:
     def initial_state(self, model: fit.Model, subjects: list[Subject], weights: np.ndarray,
                       offsets: np.ndarray | None = None, var: fit.Variances = fit.Variances()) -> PpcaState:
         """x from PCA of the bones, b̄ and W_b by least squares on them, then the dress and offset
-        rows from the data (:func:`solve_basis`); ``offsets`` (N, 3): a starting k̄ (e.g. the
-        many-pose character's)."""
+        rows from the data (:func:`solve_basis`, the offsets kept: module docstring);
+        ``offsets`` (N, 3): the starting k̄ (e.g. the many-pose character's)."""
         bones = np.stack([s.bones for s in subjects])
         x = bone_latents(bones, self.n_components, self.seed)
         z = np.column_stack([np.ones(len(x)), x])
@@ -594,8 +609,8 @@ class PPCA:
         poses = np.concatenate([s.poses for s in subjects])
         state = PpcaState(0, 0, basis, x, poses, np.asarray(weights, dtype=np.float64), var)
         # The dress starts from nothing: the first solve is kept whatever the placeholder's
-        # energy, and it is the first sweep's basis block.
-        state.basis = solve_basis(model, subjects, state, only_if_lower=False)
+        # energy, and it is the first sweep's basis block (the offsets wait for fitted x, q).
+        state.basis = solve_basis(model, subjects, state, only_if_lower=False, offsets=False)
         state.step = 1
         return state
 

@@ -186,3 +186,31 @@ def test_em_lowers_the_energy_and_approaches_the_truth(pop):
         posed = ppca.subject_energy(model, shell, s, char, fit.Variances(), xs)[1]
         err.append(((posed - clean) ** 2).sum(axis=-1).ravel())
     assert 1e3 * np.sqrt(np.concatenate(err).mean()) < rms0 / 2
+
+
+def test_initial_state_keeps_the_starting_offsets(pop):
+    # The offsets wait for fitted latents and poses: the initial basis solves the dress alone.
+    model, basis, x, weights, subjects, *_ = pop
+    est = ppca.PPCA(n_components=2, offset_components=1, iterations=1, variance_iteration=None)
+    state = est.initial_state(model, subjects, weights, offsets=basis.offsets[0])
+    np.testing.assert_array_equal(state.basis.offsets[0], basis.offsets[0])
+    assert not state.basis.offsets[1:].any()
+    assert np.abs(state.basis.dress[0] - basis.dress[0]).max() < 0.05
+
+
+def test_offset_prior_enters_the_energy_and_bounds_the_basis_step(pop, monkeypatch):
+    model, basis, x, weights, subjects, truth, qs = pop
+    state = ppca.PpcaState(1, 0, basis, x, np.concatenate(qs), weights, fit.Variances())
+    free = ppca.solve_basis(model, subjects, state, only_if_lower=False)
+    e_free = ppca.total_energy(model, subjects, state)[0]
+    monkeypatch.setitem(ppca.TAU, "offsets", 1e-5)
+    # E carries |k̄|^2 / (2 tau_k^2) and the components' |W_k|^2 / (2 tau_k^2).
+    e_tight = ppca.total_energy(model, subjects, state)[0]
+    sq = float((basis.offsets ** 2).sum())
+    np.testing.assert_allclose(e_tight - e_free, 0.5 * sq * (1e10 - 1e4), rtol=1e-9)
+    tight = ppca.solve_basis(model, subjects, state, only_if_lower=False)
+    # Without the tight prior the step has offsets of at least the true size (3 mm; at 1 mm
+    # sigma_v the 1 cm prior is weak and some reach 7 cm); with it k̄ and the component shrink.
+    assert np.abs(free.offsets).max() > 1e-3
+    for m in range(2):
+        assert np.abs(tight.offsets[m]).max() < 0.05 * np.abs(free.offsets[m]).max()
