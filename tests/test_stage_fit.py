@@ -2,20 +2,17 @@
 checkpoints; --restart. Runs the stage's run_job on a synthetic character in a subprocess."""
 from __future__ import annotations
 
-import os
 import signal
-import subprocess
-import sys
-import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from scanfit.artifacts import read_artifact, template_datasets, write_artifact
+from scanfit.artifacts import read_artifact
 from scanfit.errors import ScanfitError
 
 import fit_synthetic as fs
+import stage_runner as runner
 
 SCRIPT = """
 import sys
@@ -36,19 +33,7 @@ sys.exit(run_job(job, sys.argv[1], checkpoint_every=0.0, restart="--restart" in 
 
 @pytest.fixture(scope="module")
 def script(tmp_path_factory) -> Path:
-    folder = tmp_path_factory.mktemp("fit")
-    bundle = fs.template_bundle()
-    template = folder / "template.h5"
-    write_artifact(template, "template", template_datasets(bundle), template_hash=bundle.hash)
-    path = folder / "run_fit.py"
-    path.write_text(SCRIPT.format(tests=str(Path(__file__).parent), template=str(template)))
-    return path
-
-
-def _run(script: Path, out: Path, *args: str, **kwargs) -> subprocess.Popen:
-    env = dict(os.environ, OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1", MKL_NUM_THREADS="1")
-    return subprocess.Popen([sys.executable, str(script), str(out), *args], env=env,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **kwargs)
+    return runner.write_script(tmp_path_factory.mktemp("fit"), "run_fit.py", SCRIPT)
 
 
 def _arrays(path: Path) -> dict[str, np.ndarray]:
@@ -59,20 +44,14 @@ def _arrays(path: Path) -> dict[str, np.ndarray]:
 
 def test_sigterm_checkpoints_and_the_rerun_gives_the_uninterrupted_result(script, tmp_path):
     whole = tmp_path / "whole.h5"
-    done = _run(script, whole)
+    done = runner.start(script, whole)
     assert done.wait(timeout=300) == 0, done.stderr.read()
     cut = tmp_path / "cut.h5"
-    proc = _run(script, cut)
-    deadline = time.monotonic() + 240
-    # Wait for the first checkpoint (after the first round), then stop the job mid-way.
-    while not cut.exists() and time.monotonic() < deadline and proc.poll() is None:
-        time.sleep(0.05)
-    proc.send_signal(signal.SIGTERM)
-    out, err = proc.communicate(timeout=120)
-    assert proc.returncode == 75, (out, err)
+    status, out, err = runner.stop_after_first_checkpoint(script, cut)
+    assert status == 75, (out, err)
     assert "checkpoint" in out
     assert read_artifact(cut, "character").attributes["status"] == "checkpoint"
-    again = _run(script, cut)
+    again = runner.start(script, cut)
     out, err = again.communicate(timeout=300)
     assert again.returncode == 0, err
     assert "resuming" in out
@@ -80,20 +59,15 @@ def test_sigterm_checkpoints_and_the_rerun_gives_the_uninterrupted_result(script
     for key in a:
         np.testing.assert_allclose(b[key], a[key], rtol=0, atol=1e-10, err_msg=key)
     # A complete fit is not redone.
-    rerun = _run(script, cut)
+    rerun = runner.start(script, cut)
     out, _ = rerun.communicate(timeout=120)
     assert rerun.returncode == 0 and "complete" in out
 
 
 def test_sigint_checkpoints_too(script, tmp_path):
     cut = tmp_path / "cut.h5"
-    proc = _run(script, cut)
-    deadline = time.monotonic() + 240
-    while not cut.exists() and time.monotonic() < deadline and proc.poll() is None:
-        time.sleep(0.05)
-    proc.send_signal(signal.SIGINT)
-    out, err = proc.communicate(timeout=120)
-    assert proc.returncode == 75, (out, err)
+    status, out, err = runner.stop_after_first_checkpoint(script, cut, signal.SIGINT)
+    assert status == 75, (out, err)
     assert "stopped by signal 2" in out
     assert read_artifact(cut, "character").attributes["status"] == "checkpoint"
 
