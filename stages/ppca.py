@@ -25,6 +25,7 @@ from scanfit.artifacts import (TemplateBundle, file_hash, load_character, load_m
 from scanfit.body_model import BodyModel
 from scanfit.errors import ScanfitError
 from stages._long_run import INTERRUPTED, LongRun
+from stages._options import learning_inputs
 from stages.fit import load_job
 
 
@@ -172,13 +173,7 @@ def run_job(job: PpcaJob, out: str | Path, checkpoint_every: float = 60.0, resta
 
 @click.command("ppca")
 @click.argument("project", type=click.Path(dir_okay=False, exists=True))
-@click.option("--template", "template_path", type=click.Path(dir_okay=False), required=True)
-@click.option("--weights", "weights_path", type=click.Path(dir_okay=False), required=True,
-              help="Initial weights (scanfit skin-init).")
-@click.option("--skeletons", "skeletons_path", type=click.Path(dir_okay=False), required=True,
-              help="Bones and poses (scanfit ik).")
-@click.option("--matched", "matched_dir", type=click.Path(file_okay=False), required=True,
-              help="Folder of matched/<scan>.h5 (scanfit match).")
+@learning_inputs
 @click.option("--character", type=click.Path(dir_okay=False, exists=True), default=None,
               help="The many-pose subject's character (scanfit fit): its weights, keys and offsets start the model.")
 @click.option("--out", type=click.Path(dir_okay=False), required=True, help="Model artifact to write.")

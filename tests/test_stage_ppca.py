@@ -4,19 +4,14 @@ like the EM's own characters; --restart and changed settings. Runs the stage's r
 synthetic population (tests/test_ppca.py) in a subprocess."""
 from __future__ import annotations
 
-import os
-import signal
-import subprocess
-import sys
-import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from scanfit.artifacts import load_model, read_artifact, template_datasets, write_artifact
+from scanfit.artifacts import load_model, read_artifact
 
-import fit_synthetic as fs
+import stage_runner as runner
 
 SCRIPT = """
 import sys
@@ -40,19 +35,7 @@ sys.exit(run_job(job, sys.argv[1], checkpoint_every=0.0, restart="--restart" in 
 
 @pytest.fixture(scope="module")
 def script(tmp_path_factory) -> Path:
-    folder = tmp_path_factory.mktemp("ppca")
-    bundle = fs.template_bundle()
-    template = folder / "template.h5"
-    write_artifact(template, "template", template_datasets(bundle), template_hash=bundle.hash)
-    path = folder / "run_ppca.py"
-    path.write_text(SCRIPT.format(tests=str(Path(__file__).parent), template=str(template)))
-    return path
-
-
-def _run(script: Path, out: Path, *args: str) -> subprocess.Popen:
-    env = dict(os.environ, OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1", MKL_NUM_THREADS="1")
-    return subprocess.Popen([sys.executable, str(script), str(out), *args], env=env,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    return runner.write_script(tmp_path_factory.mktemp("ppca"), "run_ppca.py", SCRIPT)
 
 
 def _arrays(path: Path) -> dict[str, np.ndarray]:
@@ -63,19 +46,15 @@ def _arrays(path: Path) -> dict[str, np.ndarray]:
 
 def test_sigterm_checkpoints_and_the_rerun_gives_the_uninterrupted_result(script, tmp_path):
     whole = tmp_path / "whole.h5"
-    ran = _run(script, whole)
+    ran = runner.start(script, whole)
     assert ran.wait(timeout=900) == 0, ran.stderr.read()
     cut = tmp_path / "cut.h5"
-    proc = _run(script, cut)
-    deadline = time.monotonic() + 900
-    while not cut.exists() and time.monotonic() < deadline:
-        time.sleep(0.2)
-    proc.send_signal(signal.SIGTERM)
-    assert proc.wait(timeout=900) == 75, proc.stderr.read()
+    status, _, err = runner.stop_after_first_checkpoint(script, cut)
+    assert status == 75, err
     art = read_artifact(cut, "model")
     assert art.attributes["status"] == "checkpoint"
     assert (int(art["ppca/iteration"]), int(art["ppca/step"])) < (2, 0)
-    again = _run(script, cut)
+    again = runner.start(script, cut)
     out = again.communicate(timeout=900)[0]
     assert again.returncode == 0 and "resuming" in out
     a, b = _arrays(whole), _arrays(cut)
@@ -91,9 +70,9 @@ def test_sigterm_checkpoints_and_the_rerun_gives_the_uninterrupted_result(script
     assert posed.shape == (2, body.n_vertices, 3) and np.isfinite(posed).all()
 
     # A complete model is not redone; other settings are refused; --restart replaces it.
-    rerun = _run(script, whole)
+    rerun = runner.start(script, whole)
     assert rerun.wait(timeout=60) == 0 and "is complete" in rerun.stdout.read()
-    changed = _run(script, whole, "3")
+    changed = runner.start(script, whole, "3")
     _, err = changed.communicate(timeout=300)
     assert changed.returncode != 0 and "other inputs or settings" in err
 
@@ -101,6 +80,6 @@ def test_sigterm_checkpoints_and_the_rerun_gives_the_uninterrupted_result(script
 def test_corrupted_checkpoint_is_refused(script, tmp_path):
     out = tmp_path / "bad.h5"
     out.write_bytes(b"not hdf5")
-    proc = _run(script, out)
+    proc = runner.start(script, out)
     _, err = proc.communicate(timeout=300)
     assert proc.returncode != 0 and "cannot resume" in err and "--restart" in err
