@@ -139,6 +139,16 @@ def run_job(job: FitJob, out: str | Path, checkpoint_every: float = 60.0, restar
 
 # --- reading a project's artifacts --------------------------------------------------------------
 
+def skeleton_prior(bundle: TemplateBundle, landmarks: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Eq. 9's joint centres from a standard scan's ``landmarks`` (M, 3) (NaN where missing),
+    through the template's joint-centre regressor: skeleton joint indices (J,) int64 and their
+    centres (J, 3) float64, metres, for the joints the present landmarks determine."""
+    centres, ok = bundle.markers.regressor.predict(landmarks)
+    cubes = list(bundle.skeleton.cube_names)
+    joints = [cubes.index(c) for c in np.asarray(bundle.markers.regressor.joints)[ok]]
+    return np.array(joints, dtype=np.int64), centres[ok]
+
+
 def load_job(project: str | Path, subject: str, template_path: str | Path, weights_path: str | Path,
              skeletons_path: str | Path, matched_dir: str | Path, settings: fit.FitSettings,
              holdout: tuple[str, ...] = ()) -> FitJob:
@@ -175,10 +185,7 @@ def load_job(project: str | Path, subject: str, template_path: str | Path, weigh
     prior_joints = prior_centres = None
     if standard is not None:
         landmarks = scan_markers(entries[standard], proj.marker_names, bundle.template.markers.names)
-        centres, ok = bundle.markers.regressor.predict(landmarks)
-        cubes = list(bundle.skeleton.cube_names)
-        joints = [cubes.index(c) for c in np.asarray(bundle.markers.regressor.joints)[ok]]
-        prior_joints, prior_centres = np.array(joints, dtype=np.int64), centres[ok]
+        prior_joints, prior_centres = skeleton_prior(bundle, landmarks)
     return make_job(bundle, np.stack(targets), np.stack(confidence), ids, standard,
                     np.stack([poses[i].q for i in ids]), poses[ids[0]].b, weights, settings,
                     prior_joints, prior_centres, inputs)

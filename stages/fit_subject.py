@@ -20,6 +20,7 @@ from scanfit.artifacts import atomic_output, file_hash, load_model, load_templat
 from scanfit.errors import ScanfitError
 from scanfit.landmarks import CAESAR_LANDMARKS
 from scanfit.subject_fit import SubjectFit, fit_structure, fit_subject
+from stages.fit import skeleton_prior
 from stages.match import Pose, match_scan, scan_entries, scan_markers
 
 
@@ -51,10 +52,7 @@ def run(model_path: str | Path, scans: tuple[str | Path, ...], template_path: st
                                Pose(q, skeleton_fit.bones))
         targets.append(result.vertices)
         confidence.append(result.confidence)
-    centres, ok = bundle.markers.regressor.predict(measured[standard])
-    cubes = list(bundle.skeleton.cube_names)
-    prior_joints = np.array([cubes.index(c) for c in np.asarray(bundle.markers.regressor.joints)[ok]], np.int64)
-    data = fit.FitData(np.stack(targets), np.stack(confidence), standard, prior_joints, centres[ok])
+    data = fit.FitData(np.stack(targets), np.stack(confidence), standard, *skeleton_prior(bundle, measured[standard]))
     result = fit_subject(body, fit_structure(body, bundle), data, skeleton_fit.poses, iterations)
     return result, [e.id for e in entries], {"targets": data.targets, "confidence": data.confidence}
 
