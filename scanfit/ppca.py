@@ -18,7 +18,7 @@ components, one tau per part of c so that no unit dominates: with fewer subjects
 components the MAP W is otherwise not unique. The mean offsets k̄ have the same zero-mean
 Gaussian as the offset components (tau_k = TAU["offsets"], 1 cm: correctives are a few cm):
 eq. 11 alone leaves a key's offsets free to grow wherever only small or cancelling RBF
-weights (normalised RBFs reach -0.3..2.2) of a few scans see them.
+weights (the interpolating RBF weights reach -0.3..2.2) of a few scans see them.
 
 The EM alternates blocks (§4.2.1), each kept only if it lowers E:
 
