@@ -423,8 +423,8 @@ def _blended(w: sp.csr_matrix, kin_p: Kinematics) -> np.ndarray:
     return np.asarray(w @ transforms[:, :3, :].reshape(len(transforms), 12)).reshape(-1, 3, 4)
 
 
-def _scan_system(model: Model, data: FitData, char: Character, var: Variances, p: int,
-                 weights: np.ndarray, jacobian: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
+def scan_system(model: Model, data: FitData, char: Character, var: Variances, p: int,
+                weights: np.ndarray, jacobian: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
     """Scaled residual r and Jacobian dr/dq_p of scan p's data (and eq. 9 prior if standard):
     r (R,), J (R, Q) (None unless ``jacobian``), so that the scan's share of the energy is
     |r|^2 / 2."""
@@ -477,13 +477,13 @@ def solve_poses(model: Model, data: FitData, char: Character, var: Variances, it
     poses = char.poses.copy()
     for p in range(len(poses)):
         lam = 1e-3
-        r, jac = _scan_system(model, data, replace(char, poses=poses), var, p, weights)
+        r, jac = scan_system(model, data, replace(char, poses=poses), var, p, weights)
         for it in range(iterations):
             h, g = jac.T @ jac, jac.T @ r
             while lam < 1e8:
                 trial = poses.copy()
                 trial[p] -= np.linalg.solve(h + lam * (np.diag(np.diag(h)) + 1e-9 * np.eye(len(h))), g)
-                r_new, _ = _scan_system(model, data, replace(char, poses=trial), var, p, weights, jacobian=False)
+                r_new, _ = scan_system(model, data, replace(char, poses=trial), var, p, weights, jacobian=False)
                 if r_new @ r_new < r @ r:
                     gain = 1.0 - (r_new @ r_new) / (r @ r)
                     poses, r, lam = trial, r_new, lam * 0.3
@@ -494,7 +494,7 @@ def solve_poses(model: Model, data: FitData, char: Character, var: Variances, it
             if gain < tolerance:
                 break
             if it + 1 < iterations:
-                jac = _scan_system(model, data, replace(char, poses=poses), var, p, weights)[1]
+                jac = scan_system(model, data, replace(char, poses=poses), var, p, weights)[1]
     return replace(char, poses=normalised_quaternions(model.skeleton, poses))
 
 

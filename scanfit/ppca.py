@@ -316,7 +316,7 @@ def fit_latent(model: fit.Model, basis: Basis, subject: Subject, x: np.ndarray, 
         h[:n_k, :n_k] = np.eye(n_k)
         g[:n_k] = x
         for p, (r, jx) in enumerate(zip(rs, jxs)):
-            jq = fit._scan_system(model, subject.data, char, var, p, conf)[1]
+            jq = fit.scan_system(model, subject.data, char, var, p, conf)[1]
             qs = slice(n_k + p * n_q, n_k + (p + 1) * n_q)
             h[:n_k, :n_k] += jx.T @ jx
             h[:n_k, qs] = jx.T @ jq

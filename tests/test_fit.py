@@ -47,15 +47,15 @@ def test_scan_jacobian_matches_central_differences(syn):
     weights = data.data_weights(True)
     direction = np.random.default_rng(5).normal(size=char.poses.shape[1])
     for p in (0, 1):
-        r, jac = fit._scan_system(syn.model, data, char, fit.Variances(), p, weights)
-        r_only, none = fit._scan_system(syn.model, data, char, fit.Variances(), p, weights, jacobian=False)
+        r, jac = fit.scan_system(syn.model, data, char, fit.Variances(), p, weights)
+        r_only, none = fit.scan_system(syn.model, data, char, fit.Variances(), p, weights, jacobian=False)
         np.testing.assert_array_equal(r, r_only)
         assert none is None
         h = 1e-6
         shifted = [char.poses.copy(), char.poses.copy()]
         shifted[0][p] += h * direction
         shifted[1][p] -= h * direction
-        plus, minus = (fit._scan_system(syn.model, data, fit.replace(char, poses=q), fit.Variances(), p, weights,
+        plus, minus = (fit.scan_system(syn.model, data, fit.replace(char, poses=q), fit.Variances(), p, weights,
                                         jacobian=False)[0] for q in shifted)
         np.testing.assert_allclose((plus - minus) / (2 * h), jac @ direction, atol=1e-5 * np.abs(jac @ direction).max())
 
