@@ -30,7 +30,7 @@ import scipy.sparse as sp
 
 from . import correctives as cv
 from .errors import ScanfitError
-from .skeleton import Skeleton, _quaternion_offset, forward_kinematics
+from .skeleton import Skeleton, _quaternion_offset, fk_layout, forward_kinematics
 from .skinning import rigid_inverse
 
 # Poses whose kinematics and RBF values are computed together (numpy overhead amortised, the
@@ -264,11 +264,11 @@ class _RbfKeys:
 
 @dataclass(frozen=True)
 class _Kinematics:
-    """The skeleton's rotation factors gathered for vectorised evaluation.
-
-    Every joint's local rotation is a product of at most ``slots`` pose factors (quaternion
-    offsets or pose-angle axis rotations; the identity pads), then at most one bone factor
-    (a carrying angle), which the RBFs ignore. levels: (joints, their parents) by tree depth.
+    """The skeleton's rotation factors (:class:`scanfit.skeleton._Rotations`) split for the
+    real-time path: the pose factors, gathered per (slot, joint) so that a batch of local
+    rotations is a product over ``slots``, and the bone factors (carrying angles), which
+    depend on the identity only and which the RBFs ignore. levels: (joints, their parents) by
+    tree depth, as the skeleton's FK walks them.
     """
 
     slots: int
@@ -291,37 +291,26 @@ class _Kinematics:
 
     @classmethod
     def of(cls, skeleton: Skeleton) -> "_Kinematics":
-        quat, axis, bone = [], [], []
-        for j, factors in enumerate(skeleton.rotations):
-            for s, f in enumerate(factors):
-                if f.bone and s != len(factors) - 1:
-                    raise ValueError(f"skeleton joint {skeleton.joint_names[j]}: a bone rotation factor "
-                                     "must come last")
-                if f.axis is None:
-                    quat.append((j, s, f.dofs))
-                else:
-                    (bone if f.bone else axis).append((j, s, f.dofs[0], f.scale, np.asarray(f.axis, float)))
-
-        def column(rows, i, dtype=np.int64):
-            return np.array([r[i] for r in rows], dtype=dtype)
-
-        def skew(rows):
-            k = np.zeros((len(rows), 3, 3))
-            for i, r in enumerate(rows):
-                x, y, z = r[4]
-                k[i] = [[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]]
-            return k, k @ k
-
-        depth = np.zeros(skeleton.n_joints, dtype=np.int64)
-        for j, p in enumerate(skeleton.parents):
-            depth[j] = depth[p] + 1 if p >= 0 else 0
-        parents = np.asarray(skeleton.parents)
-        levels = tuple((np.flatnonzero(depth == d), parents[depth == d]) for d in range(1, depth.max() + 1))
-        slots = max(sum(not f.bone for f in factors) for factors in skeleton.rotations)
-        return cls(slots, column(quat, 0), column(quat, 1), column(quat, 2).reshape(-1, 4),
-                   column(axis, 0), column(axis, 1), column(axis, 2), column(axis, 3, np.float64), *skew(axis),
-                   column(bone, 0), column(bone, 2), column(bone, 3, np.float64), *skew(bone),
-                   skeleton.kinds.index("root"), levels)
+        layout = fk_layout(skeleton)
+        rot, n_q = layout.rotations, skeleton.n_pose_dofs
+        n_k = len(rot.quat_dofs)
+        joint, slot = np.nonzero(rot.factor_source)              # source 0 is the identity padding
+        source = rot.factor_source[joint, slot]
+        quat = source <= n_k
+        axis = np.where(quat, 0, source - 1 - n_k)
+        bone = ~quat & (rot.axis_column[axis] >= n_q)
+        pose_axis = ~quat & ~bone
+        last = np.count_nonzero(rot.factor_source, axis=1)[joint] - 1
+        if np.any(bone & (slot != last)):
+            j = joint[bone & (slot != last)][0]
+            raise ValueError(f"skeleton joint {skeleton.joint_names[j]}: a bone rotation factor must come last")
+        a, b = axis[pose_axis], axis[bone]
+        return cls(int(np.bincount(joint[~bone], minlength=skeleton.n_joints).max()),
+                   joint[quat], slot[quat], rot.quat_dofs[source[quat] - 1],
+                   joint[pose_axis], slot[pose_axis], rot.axis_column[a], rot.axis_scale[a],
+                   rot.axis_skew[a], rot.axis_skew2[a],
+                   joint[bone], rot.axis_column[b] - n_q, rot.axis_scale[b], rot.axis_skew[b], rot.axis_skew2[b],
+                   layout.root, layout.levels)
 
 
 def _rodrigues(skew: np.ndarray, skew2: np.ndarray, angle: np.ndarray) -> np.ndarray:

@@ -554,7 +554,7 @@ class _Layout:
         return self.subsets[joints]
 
 
-def _layout(skeleton: Skeleton) -> _Layout:
+def fk_layout(skeleton: Skeleton) -> _Layout:
     """The skeleton's :class:`_Layout`, built once (kept on the frozen instance)."""
     layout = skeleton.__dict__.get("_fk_layout")
     if layout is None:
@@ -612,7 +612,7 @@ def _fk(skeleton: Skeleton, q: np.ndarray, b: np.ndarray, derivatives: bool):
     if q.ndim != 2 or q.shape[1] != skeleton.n_pose_dofs or b.shape != (skeleton.n_bone_dofs,):
         raise ScanfitError(f"forward kinematics: want q (P, {skeleton.n_pose_dofs}) and "
                            f"b ({skeleton.n_bone_dofs},), got {q.shape} and {b.shape}")
-    lay = _layout(skeleton)
+    lay = fk_layout(skeleton)
     n_p, n_j, n_q, n_b = len(q), skeleton.n_joints, skeleton.n_pose_dofs, skeleton.n_bone_dofs
     x = np.concatenate([q, np.broadcast_to(b, (n_p, n_b))], axis=1)
     rot, d_rot = _local_rotations(lay.rotations, x, derivatives)
@@ -673,7 +673,7 @@ def dof_support(skeleton: Skeleton) -> tuple[np.ndarray, np.ndarray]:
     """Which DOFs move each joint's world frame: (J, Q) and (J, B) bool, the joint's own and
     its ancestors'. The derivatives of :func:`forward_kinematics_jacobian` are zero elsewhere,
     so a Jacobian built on them may leave those entries out."""
-    lay = _layout(skeleton)
+    lay = fk_layout(skeleton)
     n_j, n_q, n_b = skeleton.n_joints, skeleton.n_pose_dofs, skeleton.n_bone_dofs
     pose, bone = np.zeros(n_j * n_q, dtype=bool), np.zeros(n_j * n_b, dtype=bool)
     pose[lay.pair_flat[:lay.n_pose_pairs]] = True
@@ -699,7 +699,7 @@ def local_rotations(skeleton: Skeleton, q: np.ndarray) -> np.ndarray:
     """
     q = np.asarray(q, dtype=np.float64)
     flat = q.reshape(-1, q.shape[-1])
-    rots = _local_rotations(_layout(skeleton).rotations, _pose_only(skeleton, flat), False)[0]
+    rots = _local_rotations(fk_layout(skeleton).rotations, _pose_only(skeleton, flat), False)[0]
     return rots.reshape(q.shape[:-1] + (skeleton.n_joints, 3, 3))
 
 
@@ -725,7 +725,7 @@ def local_rotation_jacobian(skeleton: Skeleton, q: np.ndarray, joint: int) -> tu
     """
     q = np.asarray(q, dtype=np.float64)
     n_q = skeleton.n_pose_dofs
-    table = _layout(skeleton).rotations_of(skeleton, (int(joint),))
+    table = fk_layout(skeleton).rotations_of(skeleton, (int(joint),))
     rot, d_entries = _local_rotations(table, _pose_only(skeleton, q), True)
     column = table.entry_column
     d_rot = np.zeros((len(q), n_q, 3, 3))
