@@ -20,23 +20,60 @@ Reads ``truth/`` — for benchmarking only.
 """
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
 HOLDOUT = 2          # two-pose subjects held out of training (the last ones)
 NOVEL_SUBJECTS = 3   # two-pose training subjects posed in novel poses
-NOVEL_KINDS = ("bent-elbows", "raised-arms")
+# The two-pose subjects' own kinds of pose, left out of the poses borrowed from the many-pose subject.
+OWN_KINDS = ("standing", "seated")
+
+
+def novel_pose_scans(many) -> tuple[str, ...]:
+    """The many-pose subject's (an :class:`scanfit.inputs.Subject`) scans whose true poses are
+    the novel poses: all but its standard scan and those named for the two-pose subjects' own
+    kinds (:data:`OWN_KINDS`)."""
+    return tuple(e.id for e in many.scans if e.id != many.standard_scan and not any(k in e.id for k in OWN_KINDS))
 
 
 def _rms_mm(sq: list[np.ndarray]) -> float:
     return 1e3 * float(np.sqrt(np.concatenate([s.ravel() for s in sq]).mean())) if sq else float("nan")
 
 
-def novel_pose_figures(body, structure, bundle, subject_ids, scan_markers_std, novel, many_id: str,
-                       iterations: int = 10) -> dict:
-    """RMS (mm) of ours / ssd / single_person in the novel poses, all vertices and arms.
+@dataclass(frozen=True)
+class PosedSubject:
+    """A two-pose training subject to pose anew: its id, its standard scan's measured markers
+    (M, 3) and true correspondences (V, 3) metres (world frame), and its novel poses
+    (:class:`scanfit.world.novel.NovelPose`, rig frame)."""
 
-    subject_ids: the subjects posed; scan_markers_std: their standard scans' markers (M, 3)
-    each; novel: their :class:`scanfit.world.novel.NovelPose` lists."""
+    id: str
+    standard_markers: np.ndarray
+    standard_truth: np.ndarray
+    novel: list
+
+
+def _linear_parts(structure, bones: np.ndarray, weights: np.ndarray, poses: np.ndarray) -> np.ndarray:
+    """(P, V, 3, 3) linear part of each vertex's blended skinning transform sum_j s_ij M_j M̄_j^-1
+    at poses (P, Q): how a small dress-space displacement of the vertex moves when posed."""
+    from .fit import weight_matrix
+    from .skeleton import forward_kinematics
+
+    skel = structure.skeleton
+    frames = forward_kinematics(skel, poses, bones)
+    dress = forward_kinematics(skel, skel.zero_pose()[None], bones)[0]
+    rot = (frames[..., :3, :3] @ np.swapaxes(dress[:, :3, :3], -1, -2)).reshape(len(poses), -1, 9)
+    w = weight_matrix(structure, weights)
+    return np.stack([np.asarray(w @ r).reshape(-1, 3, 3) for r in rot])
+
+
+def novel_pose_figures(body, structure, bundle, subjects: list[PosedSubject], many_id: str,
+                       iterations: int = 10) -> dict:
+    """RMS (mm) of ours / ssd / single_person in the novel poses (module docstring), all
+    vertices and arms: against the true correspondences (``novel_pose_rms_mm``), their
+    pose-dependent change from the subject's standing pose (``novel_pose_change_rms_mm``), in
+    the subject's standing scan (``standing_rms_mm``), and the truth's own pose-dependent
+    deformation (``truth_pose_dependent_rms_mm``)."""
     from . import fit, ik
     from .bench_fit import arm_mask
     from .subject_fit import pattern_weights
@@ -45,22 +82,34 @@ def novel_pose_figures(body, structure, bundle, subject_ids, scan_markers_std, n
     weights = pattern_weights(structure, body.weights)
     _, _, k_many = body.character(body.subject(many_id))
     rest = bundle.template.markers.positions(bundle.template.vertices)
-    sq = {name: [] for name in ("ours", "ssd", "single_person")}
-    sq_arm = {name: [] for name in sq}
-    for sid, std_markers, poses in zip(subject_ids, scan_markers_std, novel):
-        dress, bones, k_own = body.character(body.subject(sid))
-        measured = np.stack([std_markers] + [p.markers for p in poses])
-        q0 = ik.fit_subject(bundle.skeleton, bundle.markers, rest, measured, 0).poses[1:]
-        truth = np.stack([p.correspondence for p in poses])
+    names = ("ours", "ssd", "single_person")
+    figures = {key: {name: [] for name in names} for key in ("novel_pose_rms_mm", "novel_pose_change_rms_mm",
+                                                              "standing_rms_mm")}
+    truth_change = []
+    for subj in subjects:
+        dress, bones, k_own = body.character(body.subject(subj.id))
+        measured = np.stack([subj.standard_markers] + [p.markers for p in subj.novel])
+        # IK of the standing scan and the novel poses together (shared bones), as fit-subject starts.
+        q0 = ik.fit_subject(bundle.skeleton, bundle.markers, rest, measured, 0).poses
+        truth = np.stack([subj.standard_truth] + [p.correspondence for p in subj.novel])
+        truth_change += [((p.correspondence - p.enveloped) ** 2).sum(axis=-1) for p in subj.novel]
         data = fit.FitData(truth, np.ones(truth.shape[:2]), None)
         for name, offsets in (("ours", k_own), ("ssd", np.zeros_like(k_own)), ("single_person", k_many)):
             char = fit.Character(dress, bones, q0, weights, offsets)
             char = fit.solve_poses(structure, data, char, fit.Variances(), iterations, trust_standard=False)
-            err = ((fit.posed(structure, char) - truth) ** 2).sum(axis=-1)
-            sq[name].append(err)
-            sq_arm[name].append(err[:, arm])
-    return {"novel_pose_rms_mm": {name: _rms_mm(v) for name, v in sq.items()}
-            | {f"{name}_arm": _rms_mm(v) for name, v in sq_arm.items()}}
+            residual = fit.posed(structure, char) - truth                        # (1 + P, V, 3)
+            # The standing residual (identity and matching error) carried into each novel pose
+            # by the model's own skinning: what remains is the error of the pose-dependent change.
+            linear = _linear_parts(structure, bones, weights, char.poses)
+            carried = np.einsum("pvab,vbc,vc->pva", linear[1:], np.linalg.inv(linear[0]), residual[0])
+            figures["standing_rms_mm"][name].append((residual[0] ** 2).sum(axis=-1)[None])
+            figures["novel_pose_rms_mm"][name].append((residual[1:] ** 2).sum(axis=-1))
+            figures["novel_pose_change_rms_mm"][name].append(((residual[1:] - carried) ** 2).sum(axis=-1))
+    out = {key: {name: _rms_mm(sq) for name, sq in per.items()}
+           | {f"{name}_arm": _rms_mm([s[:, arm] for s in sq]) for name, sq in per.items()}
+           for key, per in figures.items()}
+    return out | {"truth_pose_dependent_rms_mm": {"all": _rms_mm(truth_change),
+                                                  "arm": _rms_mm([s[arm] for s in truth_change])}}
 
 
 def ppca_section(world, iterations: int = 4) -> dict:
@@ -110,7 +159,7 @@ def model_figures(world, model_path) -> dict:
     from .inputs import read_project
     from .landmarks import CAESAR_LANDMARKS
     from .subject_fit import fit_structure
-    from .world.novel import novel_poses
+    from .world.novel import transferred_poses
 
     start = time.perf_counter()
     folder = Path(world.folder) / "work" / "bench"
@@ -140,15 +189,16 @@ def model_figures(world, model_path) -> dict:
     trained = [s for s in proj.subjects if len(s.scans) <= 2 and s.id in body.subject_ids][:NOVEL_SUBJECTS]
     many = max(proj.subjects, key=lambda s: len(s.scans))
     index = {s.id: k for k, s in enumerate(proj.subjects)}
-    std_markers = [scan_markers(s.scan(s.standard_scan), tuple(CAESAR_LANDMARKS), bundle.template.markers.names)
-                   for s in trained]
-    novel = [novel_poses(world.folder, index[s.id], bundle.template, NOVEL_KINDS) for s in trained]
+    pose_scans = novel_pose_scans(many)
+    posed = [PosedSubject(s.id, scan_markers(s.scan(s.standard_scan), tuple(CAESAR_LANDMARKS), bundle.template.markers.names),
+                          truth_of(s.standard_scan), transferred_poses(world.folder, index[s.id], bundle.template, pose_scans))
+             for s in trained]
     figures = {"train_rms_mm": train_rms, "novel_subject_rms_mm": _rms_mm(sq_match),
                "novel_subject_truth_rms_mm": _rms_mm(sq_truth)}
-    figures |= novel_pose_figures(body, structure, bundle, [s.id for s in trained], std_markers, novel, many.id)
+    figures |= novel_pose_figures(body, structure, bundle, posed, many.id)
     pose = figures["novel_pose_rms_mm"]
     return figures | {"novel_pose_ours_below_ssd_pct": 100.0 * (1.0 - pose["ours"] / pose["ssd"]),
                       "model_status": status, "evaluation_seconds": time.perf_counter() - start,
                       "train_subjects": list(body.subject_ids), "heldout_subjects": [s.id for s in held],
-                      "novel_pose_subjects": [s.id for s in trained], "novel_pose_kinds": list(NOVEL_KINDS),
+                      "novel_pose_subjects": [s.id for s in trained], "novel_pose_scans": list(pose_scans),
                       "many_pose_subject": many.id}

@@ -2,7 +2,11 @@
 
 The subject's identity is regenerated exactly as :func:`scanfit.world.build.build_world` made
 it (same seed sequence, checked against the truth's rest body), then posed by the simulator's
-ground-truth model in poses none of its scans has. Nothing here is written into the world.
+ground-truth model in poses none of its scans has: freshly drawn ones of a kind of
+:func:`scanfit.world.poses.random_pose` (:func:`novel_poses`), or the poses another subject
+was scanned in, read from the truth (:func:`transferred_poses`: the per-bone local rotations,
+in each bone's rest frame, carry over between MakeHuman rigs). Nothing here is written into
+the world.
 """
 from __future__ import annotations
 
@@ -15,20 +19,57 @@ import numpy as np
 from ..errors import ScanfitError
 from . import identity as ident
 from .build import BODY_VERTICES
-from .posing import pose_body, weight_matrix
+from .posing import Pose, dual_quaternion_skinning, pose_body, weight_matrix
 from .poses import random_pose
-from .rig import build_rig
+from .rig import build_rig, skinning_transforms
 
 
 @dataclass(frozen=True)
 class NovelPose:
     """One novel pose: its name, the true template correspondences (V, 3) metres (the template's
-    source vertices on the posed body, in the rig's frame: no placement) and the true marker
-    positions (M, 3) in the template's marker order."""
+    source vertices on the posed body, in the rig's frame: no placement), the true marker
+    positions (M, 3) in the template's marker order, and ``enveloped`` (V, 3) metres: the same
+    correspondences of the body posed without its pose-dependent targets (dual-quaternion
+    skinning of the rest shape alone), so ``correspondence - enveloped`` is the truth's
+    pose-dependent deformation in this pose."""
 
     name: str
     correspondence: np.ndarray
     markers: np.ndarray
+    enveloped: np.ndarray
+
+
+class _Subject:
+    """A world's subject regenerated: its identity, rest body, rig and skinning weights."""
+
+    def __init__(self, world_folder: str | Path, subject_index: int):
+        import h5py
+
+        from ..assets import default_assets
+
+        folder = Path(world_folder)
+        with h5py.File(folder / "truth" / "world.h5", "r") as h5:
+            summary = json.loads(h5.attrs["summary"])
+        with h5py.File(folder / "truth" / "subjects" / f"s{subject_index:02d}.h5", "r") as h5:
+            true_rest = h5["rest_hm08_body"][()]
+        self.assets = default_assets()
+        child = np.random.SeedSequence(summary["seed"]).spawn(summary["n_subjects"])[subject_index]
+        self.identity = ident.sample_identity(np.random.default_rng(child))
+        self.rest = ident.morph(self.assets, self.identity)
+        if np.abs(self.rest[:BODY_VERTICES] - true_rest).max() > 1e-4:
+            raise ScanfitError(f"{folder}: subject s{subject_index:02d} cannot be regenerated (built by another version?)")
+        self.rig = build_rig(self.assets, self.rest)
+        self.weights = weight_matrix(self.assets, self.rig)
+
+    def posed(self, template, pose: Pose) -> NovelPose:
+        """The subject in ``pose`` as a :class:`NovelPose` of ``template``'s vertices and markers."""
+        body = pose_body(self.assets, self.identity, self.rest, self.rig, self.weights, pose)
+        plain = dual_quaternion_skinning(self.rest, self.weights, skinning_transforms(self.rig, pose.local_matrices(self.rig)))
+        full, plain = body.vertices[:BODY_VERTICES], plain[:BODY_VERTICES]
+        m = template.markers
+        corners = template.source_vertex[template.faces[m.face]]
+        return NovelPose(pose.name, full[template.source_vertex], np.einsum("mk,mkd->md", m.bary, full[corners]),
+                         plain[template.source_vertex])
 
 
 def novel_poses(world_folder: str | Path, subject_index: int, template, kinds: tuple[str, ...] =
@@ -37,29 +78,31 @@ def novel_poses(world_folder: str | Path, subject_index: int, template, kinds: t
     ``subject_index`` of the world in ``world_folder``; ``template`` the
     :class:`scanfit.template.Template` whose correspondences to report. Raises
     :class:`ScanfitError` if the regenerated identity does not match the world's truth."""
+    subject = _Subject(world_folder, subject_index)
+    rng = np.random.default_rng([seed, subject_index])
+    return [subject.posed(template, random_pose(subject.rig, rng, f"novel{k:02d}-{kind}", kind))
+            for k, kind in enumerate(kinds)]
+
+
+def scanned_pose(world_folder: str | Path, scan_id: str) -> Pose:
+    """The true pose of scan ``scan_id`` of the world (its per-bone local rotations), named by the scan."""
     import h5py
 
-    from ..assets import default_assets
+    path = Path(world_folder) / "truth" / "scans" / f"{scan_id}.h5"
+    if not path.is_file():
+        raise ScanfitError(f"{path}: no truth for scan {scan_id!r}")
+    with h5py.File(path, "r") as h5:
+        bones = [b.decode() if isinstance(b, bytes) else str(b) for b in h5["pose/bones"][()]]
+        rotvec = h5["pose/rotvec"][()]
+    return Pose(scan_id, {b: rv for b, rv in zip(bones, rotvec) if np.any(rv != 0)})
 
-    folder = Path(world_folder)
-    with h5py.File(folder / "truth" / "world.h5", "r") as h5:
-        summary = json.loads(h5.attrs["summary"])
-    with h5py.File(folder / "truth" / "subjects" / f"s{subject_index:02d}.h5", "r") as h5:
-        true_rest = h5["rest_hm08_body"][()]
-    assets = default_assets()
-    child = np.random.SeedSequence(summary["seed"]).spawn(summary["n_subjects"])[subject_index]
-    subject = ident.sample_identity(np.random.default_rng(child))
-    rest = ident.morph(assets, subject)
-    if np.abs(rest[:BODY_VERTICES] - true_rest).max() > 1e-4:
-        raise ScanfitError(f"{folder}: subject s{subject_index:02d} cannot be regenerated (built by another version?)")
-    rig = build_rig(assets, rest)
-    weights = weight_matrix(assets, rig)
-    rng = np.random.default_rng([seed, subject_index])
-    out = []
-    for k, kind in enumerate(kinds):
-        pose = random_pose(rig, rng, f"novel{k:02d}-{kind}", kind)
-        body = pose_body(assets, subject, rest, rig, weights, pose).vertices[:BODY_VERTICES]
-        m = template.markers
-        corners = template.source_vertex[template.faces[m.face]]
-        out.append(NovelPose(pose.name, body[template.source_vertex], np.einsum("mk,mkd->md", m.bary, body[corners])))
-    return out
+
+def transferred_poses(world_folder: str | Path, subject_index: int, template, scan_ids: tuple[str, ...]
+                      ) -> list[NovelPose]:
+    """Subject number ``subject_index`` posed in the true poses of the world's scans ``scan_ids``
+    (usually another subject's: :func:`scanned_pose`), each named by its scan; ``template`` as
+    in :func:`novel_poses`. Raises :class:`ScanfitError` as :func:`novel_poses` does, or for a
+    scan without truth."""
+    poses = [scanned_pose(world_folder, s) for s in scan_ids]
+    subject = _Subject(world_folder, subject_index)
+    return [subject.posed(template, p) for p in poses]
