@@ -48,6 +48,8 @@ from scipy.spatial import cKDTree
 
 from . import mesh
 from .errors import ScanfitError
+from .skeleton import forward_kinematics
+from .skinning import lbs
 
 
 # --- the schedule -----------------------------------------------------------------------------
@@ -352,15 +354,72 @@ def marker_warp(vertices: np.ndarray, faces: np.ndarray, marker_face: np.ndarray
     return v + spla.splu(normal).solve(marker_weight * (k.T @ offsets))
 
 
+def _stretch_targets(skeleton) -> list[list[int]]:
+    """For each joint, the joints its bone reaches: the first descendants at another joint
+    centre, over every joint sharing its centre (a shoulder's twist frames share its elbow;
+    an elbow's twist frames sit at the elbow, so the wrist beyond them is the elbow's)."""
+    children: list[list[int]] = [[] for _ in skeleton.parents]
+    for j, p in enumerate(skeleton.parents):
+        if p >= 0:
+            children[p].append(j)
+    cubes = skeleton.cube_names
+
+    def reached(j: int, cube: str) -> list[int]:
+        return [d for c in children[j] for d in ([c] if cubes[c] != cube else reached(c, cube))]
+
+    return [sorted({d for k, c in enumerate(cubes) if c == cubes[j] for d in reached(k, c)})
+            for j in range(len(cubes))]
+
+
+def bone_stretches(skeleton, b: np.ndarray) -> np.ndarray:
+    """(J, 3, 3) linear maps S_j, in each joint's local frame, from the rest bones b̄ to bones
+    b (B,): what carries a template point at a fraction along its bone to the same fraction
+    along the subject's bone.
+
+    A joint whose bone reaches one joint is stretched along that bone only (S o̅ = o for the
+    offsets o̅ at b̄ and o at b, the plane across it kept: girth is the marker warp's and the
+    data's business); one reaching several (pelvis, chest) is scaled uniformly by the ratio of
+    their summed lengths; an end joint (head, hands, feet) by the ratio of its own bone's
+    length. The identity at b = b̄.
+    """
+    rest = forward_kinematics(skeleton, skeleton.zero_pose()[None], skeleton.rest_bones())[0]
+    dress = forward_kinematics(skeleton, skeleton.zero_pose()[None], b)[0]
+    out = np.tile(np.eye(3), (skeleton.n_joints, 1, 1))
+    for j, targets in enumerate(_stretch_targets(skeleton)):
+        if len(targets) == 1:
+            o_rest = rest[targets[0], :3, 3] - rest[j, :3, 3]    # rest frames are translations
+            o_dress = dress[j, :3, :3].T @ (dress[targets[0], :3, 3] - dress[j, :3, 3])
+            out[j] += np.outer(o_dress - o_rest, o_rest) / (o_rest @ o_rest)
+        elif targets:
+            out[j] *= (np.linalg.norm(dress[targets, :3, 3] - dress[j, :3, 3], axis=1).sum()
+                       / np.linalg.norm(rest[targets, :3, 3] - rest[j, :3, 3], axis=1).sum())
+        elif skeleton.parents[j] >= 0:
+            p = skeleton.parents[j]
+            while skeleton.cube_names[p] == skeleton.cube_names[j] and skeleton.parents[p] >= 0:
+                p = skeleton.parents[p]
+            out[j] *= (np.linalg.norm(dress[j, :3, 3] - dress[p, :3, 3])
+                       / np.linalg.norm(rest[j, :3, 3] - rest[p, :3, 3]))
+    return out
+
+
 def skinned_initialisation(vertices: np.ndarray, weights: sp.csr_matrix, skeleton, q: np.ndarray,
                            b: np.ndarray) -> np.ndarray:
-    """The template (V, 3) posed by LBS (eq. 1) with weights (V, J), pose q (Q,), bones b (B,)."""
-    from .skeleton import forward_kinematics
-    from .skinning import lbs
+    """The template (V, 3) posed by LBS (eq. 1) with weights (V, J), pose q (Q,), bones b (B,),
+    its proportions carried to the subject's bones first.
 
-    frames = forward_kinematics(skeleton, np.asarray(q, dtype=np.float64)[None], b)
-    dress = forward_kinematics(skeleton, skeleton.zero_pose()[None], b)[0]
-    return lbs(vertices, weights, frames, dress)[0]
+    The template's rest vertices are at the rest bones b̄ (the template's own joint centres);
+    each joint's transform is M_{q,b,j} S_j M_{q̄,b̄,j}^{-1} with S_j of :func:`bone_stretches`,
+    so a vertex keeps its fraction along its bone: a thigh vertex half-way down the template's
+    thigh lands half-way down the subject's. (Dress frames at b instead keep the template's
+    proportions and only re-pivot its parts: on the small world 79 mm from the true
+    correspondences against 21 mm so.)
+    """
+    q = np.asarray(q, dtype=np.float64)
+    frames = forward_kinematics(skeleton, q[None], b)[0]
+    rest = forward_kinematics(skeleton, skeleton.zero_pose()[None], skeleton.rest_bones())[0]
+    stretch = np.tile(np.eye(4), (skeleton.n_joints, 1, 1))
+    stretch[:, :3, :3] = bone_stretches(skeleton, b)
+    return lbs(vertices, weights, (frames @ stretch)[None], rest)[0]
 
 
 def character_initialisation(fit_model, char, q: np.ndarray) -> np.ndarray:

@@ -219,7 +219,9 @@ def run(project_or_scan: str | Path, template_path: str | Path, out_dir: str | P
         raise ScanfitError(f"{project_or_scan}: no scan {', '.join(unknown)}")
     entries = [e for e in entries if not scan_ids or e.id in scan_ids]
     label = "character" if character is not None else init
-    parameters = {"init": label} | settings.as_dict()
+    # The skinned template's proportions follow the subject's bones (matching.bone_stretches);
+    # artifacts made before that kept the template's and are not up to date.
+    parameters = {"init": label} | ({"proportions": "bone_stretches"} if label == "skinned" else {}) | settings.as_dict()
     summary: dict = {"matched": [], "skipped": [], "failed": {}, "seconds": {}, "interrupted": None,
                      "pending": []}
     bar = tqdm(entries, desc=f"match ({label})", unit="scan", disable=not progress)

@@ -182,6 +182,43 @@ def test_skinned_initialisation_at_the_rest_pose_is_the_template(built):
         stage.match_scan(entries[0], known, bundle, "skinned", weights, None, FAST)
 
 
+def test_skinned_initialisation_keeps_each_point_at_its_fraction_along_the_bone(built):
+    # The subject's thigh 25 % longer, its knee bent 20 degrees off the carrying axis: points on
+    # the template's thigh land at the same fraction along the subject's, their distance from
+    # the bone kept; the pelvis (reaching the waist and both hips) scales uniformly.
+    import scipy.sparse as sp
+
+    from scanfit.skeleton import forward_kinematics
+
+    skeleton = built["bundle"].skeleton
+    b = skeleton.rest_bones()
+    b[skeleton.bone_dof_names.index("knee.offset")] *= 1.25
+    b[skeleton.bone_dof_names.index("knee_l.carrying")] = np.radians(20.0)
+    np.testing.assert_allclose(matching.bone_stretches(skeleton, skeleton.rest_bones()),
+                               np.tile(np.eye(3), (skeleton.n_joints, 1, 1)), atol=1e-12)
+    q = skeleton.zero_pose() + np.random.default_rng(4).normal(0.0, 0.3, skeleton.zero_pose().shape)
+    rest = forward_kinematics(skeleton, skeleton.zero_pose()[None], skeleton.rest_bones())[0, :, :3, 3]
+    frames = forward_kinematics(skeleton, q[None], b)[0]
+    hip, knee, root = (skeleton.index(n) for n in ("hip_l", "knee_l", "root"))
+    axis = rest[knee] - rest[hip]
+    across = np.cross(axis, [0.0, 0.0, 1.0])
+    across *= 0.06 / np.linalg.norm(across)
+    fraction = np.array([0.2, 0.5, 0.8])
+    points = rest[hip] + fraction[:, None] * axis + across
+    thigh = sp.csr_matrix((np.ones(3), (np.arange(3), np.full(3, hip))), shape=(3, skeleton.n_joints))
+    expected = (frames[hip, :3, 3] + fraction[:, None] * (frames[knee, :3, 3] - frames[hip, :3, 3])
+                + frames[hip, :3, :3] @ across)
+    np.testing.assert_allclose(matching.skinned_initialisation(points, thigh, skeleton, q, b), expected, atol=1e-12)
+    # The pelvis: hips 25 % further from it (their offsets scaled), the waist as it was.
+    b = skeleton.rest_bones()
+    for a in "xyz":
+        b[skeleton.bone_dof_names.index(f"hip.offset_{a}")] *= 1.25
+    reach = [skeleton.index(n) for n in ("waist", "hip_l", "hip_r")]
+    lengths = np.linalg.norm(rest[reach] - rest[root], axis=1)
+    scale = (lengths[0] + 1.25 * lengths[1:].sum()) / lengths.sum()
+    np.testing.assert_allclose(matching.bone_stretches(skeleton, b)[root], scale * np.eye(3), atol=1e-12)
+
+
 def test_skinned_needs_weights_and_skeletons(built, tmp_path: Path):
     with pytest.raises(ScanfitError, match="needs --weights"):
         stage.run(built["project"], built["template"], tmp_path, "skinned", progress=False)
