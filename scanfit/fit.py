@@ -548,26 +548,15 @@ def solve_dress(model: Model, data: FitData, char: Character, trust_standard: bo
     return replace(char, dress=sol)
 
 
-def solve_offsets(model: Model, data: FitData, char: Character, var: Variances, trust_standard: bool = True,
-                  chunk: int = 256, sweeps: int = 1) -> Character:
-    """Block-Jacobi sweeps over the corrective offsets, the rest fixed.
+def _offset_preconditioner(model: Model, omega: np.ndarray, weights: np.ndarray, a: np.ndarray, var: Variances,
+                           chunk: int = 256) -> Callable[[np.ndarray], np.ndarray]:
+    """Block-Jacobi preconditioner of the offsets' normal equations: each vertex's offsets (all
+    its keys at once, coupled through the overlapping RBF weights) with A^T A taken as a
+    multiple of I and the eq. 11 edges reduced to their diagonal. Returns y (N, 3) -> P^-1 y.
 
-    Each vertex's offsets (all its keys at once) minimise the data term exactly with the
-    eq. 11 edge prior linearised around the neighbours' current offsets; the result is
-    mirror-averaged. The offsets are linear in the data (f = A (v̄ + sum_c omega_c k_c) + t),
-    so this is what L-BFGS-B converges to slowly: a vertex's keys are strongly coupled through
-    the overlapping RBF weights. Every sweep solves the same per-vertex systems with new
-    neighbours (inverted once). Kept only if it lowers the energy.
-    """
+    omega (S, C); weights (S, V) c / sigma_v^2; a (S, V, 3, 3) blended linear parts."""
     corr = model.correctives
-    n_v = len(char.dress)
-    weights = data.data_weights(trust_standard) / var.v
-    kin = kinematics(model.skeleton, char.poses, char.bones)
-    omega, _ = cv.rbf_weights(corr, model.skeleton, char.poses, derivatives=False)
-    w = weight_matrix(model, char.weights)
-    blends = np.stack([_blended(w, _kin_of(kin, p)) for p in range(len(char.poses))])   # (S, V, 3, 4)
-    a = blends[..., :3]
-    rhs = np.nan_to_num(data.targets) - blends[..., 3] - np.einsum("pvab,vb->pva", a, char.dress)
+    n_v = a.shape[1]
     # Slots: each vertex's offset rows, padded to the largest count.
     order = np.argsort(corr.offset_vertex, kind="stable")
     counts = np.bincount(corr.offset_vertex, minlength=n_v)
@@ -575,8 +564,7 @@ def solve_offsets(model: Model, data: FitData, char: Character, var: Variances, 
     rank = np.arange(len(order)) - np.repeat(np.cumsum(counts) - counts, counts)
     slots = np.full((n_v, n_max), -1)
     slots[corr.offset_vertex[order], rank] = order
-    gram = model.offset_gram
-    diag = gram.diagonal()
+    diag = model.offset_gram.diagonal()
     systems = []
     # Chunks of vertices with similar numbers of offset rows (1 to ~130): each chunk's systems
     # are padded to its own largest count, not the mesh's (the batched inverse is cubic in it).
@@ -588,29 +576,63 @@ def solve_offsets(model: Model, data: FitData, char: Character, var: Variances, 
         present = rows >= 0
         safe = np.where(present, rows, 0)
         om = np.where(present[None], omega[:, corr.offset_key[safe]], 0.0)           # (S, v, n)
-        c = weights[:, vs]
-        n = rows.shape[1]
-        # A^T A of a blend of rotations is close to a multiple of I: keeping that multiple makes
-        # the vertex's system (n, n) with three right-hand sides instead of (3n, 3n).
         ata = (a[:, vs] ** 2).sum(axis=(2, 3)) / 3.0                                 # (S, v)
-        atr = (np.swapaxes(a[:, vs], -1, -2) @ rhs[:, vs, :, None])[..., 0]       # (S, v, 3)
-        cw = (c[..., None] * om).transpose(1, 2, 0)                                 # (v, n, S)
+        cw = (weights[:, vs, None] * om).transpose(1, 2, 0)                          # (v, n, S)
         h = (cw * ata.T[:, None, :]) @ om.transpose(1, 0, 2)                        # (v, n, n)
-        g = cw @ atr.transpose(1, 0, 2)                                             # (v, n, 3)
-        h = h + np.eye(n)[None] * (np.where(present, diag[safe], 1.0) / var.k)[:, :, None]
-        systems.append((rows, present, safe, np.linalg.inv(h), g))
+        h = h + np.eye(rows.shape[1])[None] * (np.where(present, diag[safe], 1.0) / var.k)[:, :, None]
+        systems.append((rows[present], present, safe, np.linalg.inv(h)))
+
+    def apply(y: np.ndarray) -> np.ndarray:
+        out = np.zeros_like(y)
+        for rows, present, safe, inverse in systems:
+            out[rows] = (inverse @ np.where(present[..., None], y[safe], 0.0))[present]
+        return out
+    return apply
+
+
+def solve_offsets(model: Model, data: FitData, char: Character, var: Variances, trust_standard: bool = True,
+                  iterations: int = 300, tolerance: float = 1e-5) -> Character:
+    """The corrective offsets minimising eq. 8, the rest fixed, mirror-symmetric.
+
+    The energy is exactly quadratic in the offsets (f_ai = A_ai (v̄_i + sum_c omega_ac k_ci)
+    + t_ai, eq. 11 a sum of squared edge differences), so this solves its normal equations
+    H k = g over the symmetric parameters by preconditioned conjugate gradients: H applied
+    matrix-free with the exact 3x3 A^T A of every vertex and pose and the edge prior coupling
+    the neighbours, a block-Jacobi preconditioner per vertex (:func:`_offset_preconditioner`).
+    Starts from ``char.offsets``; CG lowers the quadratic monotonically, so the energy never
+    rises. Stops after ``iterations`` or when the residual falls below ``tolerance`` of |g|.
+    """
+    import scipy.sparse.linalg as spl
+
+    corr = model.correctives
+    weights = data.data_weights(trust_standard) / var.v
+    kin = kinematics(model.skeleton, char.poses, char.bones)
+    omega, _ = cv.rbf_weights(corr, model.skeleton, char.poses, derivatives=False)
+    w = weight_matrix(model, char.weights)
+    blends = np.stack([_blended(w, _kin_of(kin, p)) for p in range(len(char.poses))])   # (S, V, 3, 4)
+    a = blends[..., :3]
+    rhs = np.nan_to_num(data.targets) - blends[..., 3] - np.einsum("pvab,vb->pva", a, char.dress)
+    ata = weights[..., None, None] * np.einsum("pvba,pvbc->pvac", a, a)           # (S, V, 3, 3)
+    gram, zero = model.offset_gram, np.zeros_like(char.dress)
     m = model.mirrors["offsets"]
-    offsets = char.offsets
-    for _ in range(sweeps):
-        neighbours = gram @ offsets - diag[:, None] * offsets      # -(sum of neighbours' k)
-        new = offsets.copy()
-        for rows, present, safe, inverse, g in systems:
-            sol = inverse @ (g - np.where(present[..., None], neighbours[safe], 0.0) / var.k)
-            new[rows[present]] = sol[present]
-        offsets = m.expand(m.project(new.ravel())).reshape(new.shape)
-    trial = replace(char, offsets=offsets)
-    before = energy(model, data, char, var, trust_standard)[0]["total"]
-    return trial if energy(model, data, trial, var, trust_standard)[0]["total"] < before else char
+    count = np.bincount(m.source, m.sign ** 2, minlength=m.n_params)
+    spread = np.divide(1.0, count, out=np.zeros_like(count), where=count > 0)
+    shape = char.offsets.shape
+
+    def hessian(p: np.ndarray) -> np.ndarray:
+        k = m.expand(p).reshape(shape)
+        moved = np.einsum("pvab,pvb->pva", ata, cv.corrected_dress(corr, zero, k, omega))
+        return m.reduce((cv.corrected_dress_vjp(corr, k, omega, moved)[1] + gram @ k / var.k).ravel())
+
+    g = m.reduce(cv.corrected_dress_vjp(corr, char.offsets, omega,
+                                        weights[..., None] * np.einsum("pvba,pvb->pva", a, rhs))[1].ravel())
+    jacobi = _offset_preconditioner(model, omega, weights, a, var)
+    # P^-1 in the parameters: B^T P^-1 B with B = expand . diag(1 / count), symmetric positive.
+    precondition = lambda r: m.project(jacobi(m.expand(r * spread).reshape(shape)).ravel())
+    n = m.n_params
+    p, _ = spl.cg(spl.LinearOperator((n, n), matvec=hessian), g, x0=m.project(char.offsets.ravel()),
+                  rtol=tolerance, maxiter=iterations, M=spl.LinearOperator((n, n), matvec=precondition))
+    return replace(char, offsets=m.expand(p).reshape(shape))
 
 
 # --- initialisation, the schedule, resumable state --------------------------------------------
@@ -637,9 +659,9 @@ class FitSettings:
     per round (a round is Gauss-Newton on the poses, the exact dress, then L-BFGS-B on the
     stage's blocks from a fresh memory; rounds are the granularity of checkpoints);
     pose_iterations: Levenberg-Marquardt steps per scan and round (fewer once a step gains less
-    than the fraction pose_tolerance of the scan's energy); offset_sweeps: block-Jacobi
-    sweeps over the offsets per round (:func:`solve_offsets`); tolerance: a round that
-    lowers the energy by less than this fraction ends the stage; trust_standard: weight 1 on
+    than the fraction pose_tolerance of the scan's energy); offset_iterations: conjugate-
+    gradient iterations of the exact offset solve per round at most (:func:`solve_offsets`);
+    tolerance: a round that lowers the energy by less than this fraction ends the stage; trust_standard: weight 1 on
     the standard scan; block_solvers False: L-BFGS-B alone on every block of the stage (the
     paper's optimiser, kept for comparison)."""
 
@@ -647,10 +669,9 @@ class FitSettings:
     segment: int = 25
     pose_iterations: int = 4
     pose_tolerance: float = 1e-4
-    # Measured on the small world's s00 (bench fit): 4 sweeps per round instead of 1 lower the
-    # energy at the stage's variances faster, but end with train RMS 3.96 instead of 3.58 mm and
-    # held-out arm RMS 8.90 instead of 8.71 mm (after eq. 12 the stiffer priors undo it).
-    offset_sweeps: int = 1
+    # Measured on the small world's s00 (bench fit): 40, 100 and 300 iterations give the same
+    # figures to 0.01 mm (each round starts from the last round's offsets).
+    offset_iterations: int = 50
     tolerance: float = 1e-6
     trust_standard: bool = True
     block_solvers: bool = True
@@ -705,7 +726,8 @@ class Fitter:
             if "dress" in blocks:
                 char = solve_dress(self.model, self.data, char, cfg.trust_standard)
             if "offsets" in blocks:
-                char = solve_offsets(self.model, self.data, char, var, cfg.trust_standard, sweeps=cfg.offset_sweeps)
+                char = solve_offsets(self.model, self.data, char, var, cfg.trust_standard,
+                                     iterations=cfg.offset_iterations)
                 char = solve_dress(self.model, self.data, char, cfg.trust_standard)
             rest = tuple(b for b in blocks if b not in ("poses", "dress")) or blocks
         char, used, converged = minimise(self.model, self.data, char, var, rest, budget,

@@ -85,11 +85,17 @@ def test_block_solvers_lower_the_energy_and_the_dress_solve_is_exact(syn):
     g = syn.model.mirrors["dress"].reduce(grads["dress"].ravel())
     first = fit.energy(syn.model, syn.data, posed, var)[1]["dress"]
     assert np.abs(g).max() < 1e-6 * np.abs(syn.model.mirrors["dress"].reduce(first.ravel())).max()
-    corrected = fit.solve_offsets(syn.model, syn.data, dressed, var)
-    e3 = fit.energy(syn.model, syn.data, corrected, var)[0]["total"]
-    assert e3 < 0.8 * e2["total"]
-    swept = fit.solve_offsets(syn.model, syn.data, dressed, var, sweeps=4)
-    assert fit.energy(syn.model, syn.data, swept, var)[0]["total"] < e3
+    # The offsets solve eq. 8's normal equations in k (exact 3x3 A^T A, eq. 11 coupling the
+    # neighbours): the symmetric offset gradient of the independently coded energy vanishes.
+    corrected = fit.solve_offsets(syn.model, syn.data, dressed, var, iterations=500, tolerance=1e-10)
+    e3, grads = fit.energy(syn.model, syn.data, corrected, var)
+    assert e3["total"] < 0.8 * e2["total"]
+    m = syn.model.mirrors["offsets"]
+    first = m.reduce(fit.energy(syn.model, syn.data, dressed, var)[1]["offsets"].ravel())
+    assert np.abs(m.reduce(grads["offsets"].ravel())).max() < 1e-6 * np.abs(first).max()
+    # Fewer iterations stop short of the minimum, but never raise the energy.
+    few = fit.energy(syn.model, syn.data, fit.solve_offsets(syn.model, syn.data, dressed, var, iterations=3), var)[0]
+    assert e3["total"] < few["total"] < e2["total"]
 
 
 def test_fit_recovers_a_synthetic_character(syn):
