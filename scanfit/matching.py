@@ -22,7 +22,10 @@ data-dominated with a loose smoothness (Allen 2003 §4.2).
 
 Initialisation (2006 §3, Fig. 4): the *skinned* template is the template posed by linear blend
 skinning with the marker-IK pose and the initial weights, which makes the deformation left to
-the affines locally near-constant even for a bent elbow; the *standard* one is the unposed
+the affines locally near-constant even for a bent elbow. The skinning starts from the template's
+own joint centres and stretches each bone to the subject's IK length (:func:`bone_stretches`),
+so every vertex keeps its fraction along its limb and the warp below starts from a body of the
+subject's proportions, not the template's re-pivoted. The *standard* one is the unposed
 template placed by a similarity fitted to the markers. A second pass (2006 §4.2.3) starts
 instead from a fitted character posed at the scan's pose (:func:`character_initialisation`).
 
@@ -411,8 +414,8 @@ def skinned_initialisation(vertices: np.ndarray, weights: sp.csr_matrix, skeleto
     each joint's transform is M_{q,b,j} S_j M_{q̄,b̄,j}^{-1} with S_j of :func:`bone_stretches`,
     so a vertex keeps its fraction along its bone: a thigh vertex half-way down the template's
     thigh lands half-way down the subject's. (Dress frames at b instead keep the template's
-    proportions and only re-pivot its parts: on the small world 79 mm from the true
-    correspondences against 21 mm so.)
+    proportions and only re-pivot its parts: on 8 scans of the small world 79 mm from the
+    true correspondences against 21 mm so.)
     """
     q = np.asarray(q, dtype=np.float64)
     frames = forward_kinematics(skeleton, q[None], b)[0]
