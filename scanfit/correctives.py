@@ -43,12 +43,14 @@ from .skeleton import Skeleton, local_rotation_jacobian, local_rotations
 
 RADIUS = 0.2           # rad: every observed pose within this of a key (§2.3)
 SHOULDER_RADIUS = 0.3  # rad: the shoulder's looser spacing (§2.3)
-# RBF width as a multiple of the key radius. Measured on the small world's many-pose subject
-# (8 training poses, 2 held out): 2 lowers the held-out arm RMS 15 % below SSD alone, 1 only 6 %
-# (a held-out pose is often more than one radius from every key); the kernel matrices keep a
-# condition number below 100. With normalised RBFs on the tuning subject s01 (held-out arm RMS
-# with / without correctives, train RMS) 1.25: 11.49 / 11.96 mm, train 3.66; 2: 11.38 / 11.97,
-# train 3.54; 3: 11.36 / 11.92, train 3.81.
+# RBF width as a multiple of the key radius. Measured with these plain Gaussians on an earlier
+# small world's many-pose subject (8 training poses, 2 held out): 2 lowered the held-out arm RMS
+# 15 % below SSD alone, 1 only 6 %. On the 08d1c74 chain the kernel matrices' condition numbers
+# are at most 77 (s00) and 50 (s01); neighbouring keys (0.2-0.3 rad apart) overlap at
+# exp(-(0.25 / 0.4)^2) = 0.7, and every held-out arm joint of s00 and s01 but one (s01's right
+# shoulder in pose09, 1.04 rad) is within 0.65 rad of a key (20 of 32 within 0.25: the keys
+# include the mirror side's rotations), so the held-out poses do get corrections (sums of
+# |omega| over a joint's non-zero keys 0.35-2.2).
 WIDTH_FACTOR = 2.0
 _MIRROR = np.diag([-1.0, 1.0, 1.0])
 
@@ -242,18 +244,18 @@ def rbf_weights(corr: Correctives, skeleton: Skeleton, q: np.ndarray, derivative
             rot, d_rot = local_rotation_jacobian(skeleton, q, int(j))
         else:
             rot = rel[:, j]
-        n = _kernel(rot, keys, w)
-        phi[:, cols] = n
+        phi_joint = _kernel(rot, keys, w)                               # (P, K)
+        phi[:, cols] = phi_joint
         if derivatives:
             # Only the joint's own pose DOFs move its rotation.
             dofs = np.flatnonzero(np.abs(d_rot).sum(axis=(0, 2, 3)) > 0)
             diff = rot[:, None] - keys                                   # (P, K, 3, 3)
             # d phi_k / dq = phi_k d log phi_k, d log phi_k = -<R - R_k, dR/dq>_F / w^2.
             d_log = -np.einsum("pkab,ptab->pkt", diff, d_rot[:, dofs]) / w ** 2
-            d_n = n[..., None] * d_log
+            d_phi = phi_joint[..., None] * d_log
             # The interpolation is block-diagonal: the joint's block alone.
             block = corr.interpolation[np.ix_(cols, cols)]
-            d_omega[:, cols[:, None], dofs] = np.einsum("pkt,kc->pct", d_n, block)
+            d_omega[:, cols[:, None], dofs] = np.einsum("pkt,kc->pct", d_phi, block)
     return phi @ corr.interpolation, d_omega
 
 
