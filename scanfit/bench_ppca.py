@@ -11,11 +11,27 @@ variables") when one is there: the workflow's ``characters/<id>.h5``, else the f
   (``scanfit fit-subject``: IK, skinned matching with the model's weights, x and q), RMS over
   their matched scans' observed vertices (paper 8.1 mm); ``novel_subject_truth_rms_mm`` the same
   fit against the true correspondences, all vertices;
-- ``novel_pose_rms_mm.{ours,ssd,single_person}``: training two-pose subjects posed in poses
-  none of their scans has (:mod:`scanfit.world.novel`), against the true correspondences (all
-  vertices) after fitting only the pose of each variant (IK start, then Levenberg-Marquardt):
-  ours = the subject's k(x); ssd = k = 0; single_person = the many-pose subject's k transferred
-  as it is (the subject's own v̄ and b). ``*_arm``: the arm regions only.
+- ``novel_pose_rms_mm.{ours,ssd,single_person}`` (Fig. 5): :data:`NOVEL_SUBJECTS` two-pose
+  training subjects put in poses none of their scans has, against the truth, after fitting
+  only the pose of each variant (IK start, then Levenberg-Marquardt to the true
+  correspondences): ours = the subject's k(x); ssd = k = 0; single_person = the many-pose
+  subject's k transferred as it is (the subject's own v̄ and b). ``*_arm``: the arm regions.
+  The poses are those the many-pose subject was scanned in (:func:`novel_pose_scans`: the
+  truth's per-bone rotations, :func:`scanfit.world.novel.transferred_poses`) but its standard
+  one and the two-pose subjects' own kinds (standing, seated). Why: the paper's Fig. 5 poses
+  were "drawn from a motion capture sequence" that the 69-pose subject covers, so the model
+  is asked for poses within the range it learned, never a posed subject's own; poses drawn
+  afresh from :func:`scanfit.world.poses.random_pose` (the previous choice) put the shoulder
+  27-77° from every corrective key (RBF width 34°), where k ≈ 0 and ours = ssd by construction.
+  Beside the issue's all-vertex figure, which keeps the matching stage's tangential error
+  (~10 mm in the subject's own standing scan, ``standing_rms_mm``), two figures meant to be
+  free of it (identity-independent):
+  ``novel_pose_surface_rms_mm`` the distance of the posed model's vertices to the true posed
+  surface (``standing_surface_rms_mm`` the same in the standing scan), and
+  ``novel_pose_change_rms_mm`` the error of the change from the standing pose (each vertex's
+  standing residual carried into the pose by the model's skinning, then subtracted).
+  ``truth_pose_dependent_rms_mm``: the size of the truth's pose-dependent targets in these
+  poses (the most any corrective can add to enveloping, DQS's volume keeping aside).
 Reads ``truth/`` — for benchmarking only.
 """
 from __future__ import annotations
@@ -44,12 +60,13 @@ def _rms_mm(sq: list[np.ndarray]) -> float:
 @dataclass(frozen=True)
 class PosedSubject:
     """A two-pose training subject to pose anew: its id, its standard scan's measured markers
-    (M, 3) and true correspondences (V, 3) metres (world frame), and its novel poses
-    (:class:`scanfit.world.novel.NovelPose`, rig frame)."""
+    (M, 3), true correspondences (V, 3) and true posed HM08 body (13380, 3), metres (world
+    frame), and its novel poses (:class:`scanfit.world.novel.NovelPose`, rig frame)."""
 
     id: str
     standard_markers: np.ndarray
     standard_truth: np.ndarray
+    standard_body: np.ndarray
     novel: list
 
 
@@ -72,19 +89,29 @@ def novel_pose_figures(body, structure, bundle, subjects: list[PosedSubject], ma
     """RMS (mm) of ours / ssd / single_person in the novel poses (module docstring), all
     vertices and arms: against the true correspondences (``novel_pose_rms_mm``), their
     pose-dependent change from the subject's standing pose (``novel_pose_change_rms_mm``), in
-    the subject's standing scan (``standing_rms_mm``), and the truth's own pose-dependent
-    deformation (``truth_pose_dependent_rms_mm``)."""
-    from . import fit, ik
+    the subject's standing scan (``standing_rms_mm``), the distance to the true posed surface
+    (``novel_pose_surface_rms_mm``, ``standing_surface_rms_mm``), and the truth's own
+    pose-dependent deformation (``truth_pose_dependent_rms_mm``)."""
+    from . import fit, ik, mesh
     from .bench_fit import arm_mask
     from .subject_fit import pattern_weights
+    from .world.novel import body_triangles
 
     arm = arm_mask(bundle)
     weights = pattern_weights(structure, body.weights)
     _, _, k_many = body.character(body.subject(many_id))
     rest = bundle.template.markers.positions(bundle.template.vertices)
     names = ("ours", "ssd", "single_person")
-    figures = {key: {name: [] for name in names} for key in ("novel_pose_rms_mm", "novel_pose_change_rms_mm",
-                                                              "standing_rms_mm")}
+    figures = {key: {name: [] for name in names} for key in (
+        "novel_pose_rms_mm", "novel_pose_change_rms_mm", "novel_pose_surface_rms_mm", "standing_rms_mm",
+        "standing_surface_rms_mm")}
+    triangles = body_triangles()
+
+    def surface_sq(points: np.ndarray, surfaces: list[np.ndarray]) -> np.ndarray:
+        """(P, V) squared distances of posed vertices (P, V, 3) to the true bodies' surfaces."""
+        return np.stack([((mesh.closest_points(b, triangles, x)[0] - x) ** 2).sum(axis=-1)
+                         for b, x in zip(surfaces, points)])
+
     truth_change = []
     for subj in subjects:
         dress, bones, k_own = body.character(body.subject(subj.id))
@@ -92,12 +119,14 @@ def novel_pose_figures(body, structure, bundle, subjects: list[PosedSubject], ma
         # IK of the standing scan and the novel poses together (shared bones), as fit-subject starts.
         q0 = ik.fit_subject(bundle.skeleton, bundle.markers, rest, measured, 0).poses
         truth = np.stack([subj.standard_truth] + [p.correspondence for p in subj.novel])
+        surfaces = [subj.standard_body] + [p.body for p in subj.novel]
         truth_change += [((p.correspondence - p.enveloped) ** 2).sum(axis=-1) for p in subj.novel]
         data = fit.FitData(truth, np.ones(truth.shape[:2]), None)
         for name, offsets in (("ours", k_own), ("ssd", np.zeros_like(k_own)), ("single_person", k_many)):
             char = fit.Character(dress, bones, q0, weights, offsets)
             char = fit.solve_poses(structure, data, char, fit.Variances(), iterations, trust_standard=False)
-            residual = fit.posed(structure, char) - truth                        # (1 + P, V, 3)
+            model = fit.posed(structure, char)                                   # (1 + P, V, 3)
+            residual = model - truth
             # The standing residual (identity and matching error) carried into each novel pose
             # by the model's own skinning: what remains is the error of the pose-dependent change.
             linear = _linear_parts(structure, bones, weights, char.poses)
@@ -105,6 +134,9 @@ def novel_pose_figures(body, structure, bundle, subjects: list[PosedSubject], ma
             figures["standing_rms_mm"][name].append((residual[0] ** 2).sum(axis=-1)[None])
             figures["novel_pose_rms_mm"][name].append((residual[1:] ** 2).sum(axis=-1))
             figures["novel_pose_change_rms_mm"][name].append(((residual[1:] - carried) ** 2).sum(axis=-1))
+            surface = surface_sq(model, surfaces)
+            figures["standing_surface_rms_mm"][name].append(surface[:1])
+            figures["novel_pose_surface_rms_mm"][name].append(surface[1:])
     out = {key: {name: _rms_mm(sq) for name, sq in per.items()}
            | {f"{name}_arm": _rms_mm([s[:, arm] for s in sq]) for name, sq in per.items()}
            for key, per in figures.items()}
@@ -171,9 +203,9 @@ def model_figures(world, model_path) -> dict:
         train_rms, status = float(h5.attrs["rms_mm"]), str(h5.attrs["status"])
     held = [s for s in proj.subjects if s.id not in body.subject_ids]
 
-    def truth_of(scan_id):
+    def truth_of(scan_id, *names):
         with h5py.File(Path(world.truth) / "scans" / f"{scan_id}.h5", "r") as h5:
-            return h5["correspondence"][()]
+            return [h5[n][()].astype(np.float64) for n in names]
 
     sq_match, sq_truth = [], []
     for s in held:
@@ -183,7 +215,7 @@ def model_figures(world, model_path) -> dict:
                                                standard, progress=False)
         seen = matched["confidence"] > 0
         sq_match.append(((result.posed - matched["targets"]) ** 2).sum(axis=-1)[seen])
-        truth = np.stack([truth_of(e.id) for e in entries])
+        truth = np.stack([truth_of(e.id, "correspondence")[0] for e in entries])
         sq_truth.append(((result.posed - truth) ** 2).sum(axis=-1))
 
     trained = [s for s in proj.subjects if len(s.scans) <= 2 and s.id in body.subject_ids][:NOVEL_SUBJECTS]
@@ -191,7 +223,8 @@ def model_figures(world, model_path) -> dict:
     index = {s.id: k for k, s in enumerate(proj.subjects)}
     pose_scans = novel_pose_scans(many)
     posed = [PosedSubject(s.id, scan_markers(s.scan(s.standard_scan), tuple(CAESAR_LANDMARKS), bundle.template.markers.names),
-                          truth_of(s.standard_scan), transferred_poses(world.folder, index[s.id], bundle.template, pose_scans))
+                          *truth_of(s.standard_scan, "correspondence", "hm08_body"),
+                          transferred_poses(world.folder, index[s.id], bundle.template, pose_scans))
              for s in trained]
     figures = {"train_rms_mm": train_rms, "novel_subject_rms_mm": _rms_mm(sq_match),
                "novel_subject_truth_rms_mm": _rms_mm(sq_truth)}

@@ -28,15 +28,27 @@ from .rig import build_rig, skinning_transforms
 class NovelPose:
     """One novel pose: its name, the true template correspondences (V, 3) metres (the template's
     source vertices on the posed body, in the rig's frame: no placement), the true marker
-    positions (M, 3) in the template's marker order, and ``enveloped`` (V, 3) metres: the same
+    positions (M, 3) in the template's marker order, ``enveloped`` (V, 3) metres: the same
     correspondences of the body posed without its pose-dependent targets (dual-quaternion
     skinning of the rest shape alone), so ``correspondence - enveloped`` is the truth's
-    pose-dependent deformation in this pose."""
+    pose-dependent deformation in this pose; and ``body`` (13380, 3) metres the whole posed
+    HM08 body (its surface: :func:`body_triangles`)."""
 
     name: str
     correspondence: np.ndarray
     markers: np.ndarray
     enveloped: np.ndarray
+    body: np.ndarray
+
+
+def body_triangles() -> np.ndarray:
+    """(T, 3) int64 triangles of the HM08 body (its quads split), over its 13380 vertices: the
+    true surface of :attr:`NovelPose.body` and of the truth's ``hm08_body``."""
+    from ..assets import default_assets
+    from .build import _triangles
+
+    # The world builder's own split, so the surface is the one the scans were sampled from.
+    return _triangles(default_assets())
 
 
 class _Subject:
@@ -69,7 +81,7 @@ class _Subject:
         m = template.markers
         corners = template.source_vertex[template.faces[m.face]]
         return NovelPose(pose.name, full[template.source_vertex], np.einsum("mk,mkd->md", m.bary, full[corners]),
-                         plain[template.source_vertex])
+                         plain[template.source_vertex], full)
 
 
 def novel_poses(world_folder: str | Path, subject_index: int, template, kinds: tuple[str, ...] =

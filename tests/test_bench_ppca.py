@@ -1,0 +1,78 @@
+"""bench ppca's Fig. 5 pieces: the borrowed poses, the skinning's push of dress displacements,
+and the world's novel poses reproducing its own posing."""
+from __future__ import annotations
+
+from dataclasses import replace
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+
+from scanfit import bench_ppca as bp, fit, mesh
+from scanfit.assets import default_assets
+from scanfit.inputs import ScanEntry, Subject
+from scanfit.template import build_template
+from scanfit.world.build import Preset, build_world
+from scanfit.world.novel import body_triangles, scanned_pose, transferred_poses
+from scanfit.world.scanner import ScannerConfig
+
+from fit_synthetic import make, template_bundle
+
+TINY = Preset("tiny", (3,), 1, replace(ScannerConfig(), edge_m=0.015, surface_samples_per_m2=100_000.0))
+
+
+def test_novel_pose_scans_leave_out_the_standard_and_the_two_pose_kinds():
+    scans = tuple(ScanEntry(i, Path(f"{i}.ply"), Path(f"{i}.csv"))
+                  for i in ("s00_standing", "s00_seated", "s00_pose02-bent-elbows", "s00_pose03-any"))
+    many = Subject("s00", scans, "s00_standing")
+    assert bp.novel_pose_scans(many) == ("s00_pose02-bent-elbows", "s00_pose03-any")
+
+
+def test_linear_parts_carry_a_dress_displacement_into_each_pose():
+    s = make(template_bundle(), n_scans=3, pose_scale=0.5)
+    linear = bp._linear_parts(s.model, s.truth.bones, s.truth.weights, s.truth.poses)
+    delta = np.random.default_rng(1).normal(0.0, 1e-2, s.truth.dress.shape)
+    moved = fit.posed(s.model, replace(s.truth, dress=s.truth.dress + delta)) - fit.posed(s.model, s.truth)
+    # LBS is affine in the dress shape: the push is exact, not a linearisation.
+    np.testing.assert_allclose(moved, np.einsum("pvab,vb->pva", linear, delta), atol=1e-12)
+    assert np.abs(moved).max() > 1e-2
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory) -> Path:
+    folder = tmp_path_factory.mktemp("world") / "tiny"
+    build_world(folder, TINY, seed=5, progress=False)
+    return folder
+
+
+def test_transferred_poses_reproduce_the_worlds_own_scans(world):
+    template = build_template(default_assets())
+    scans = ("s00_pose02-bent-elbows", "s00_seated")
+    own = transferred_poses(world, 0, template, scans)
+    other = transferred_poses(world, 1, template, scans)
+    for scan, pose, moved in zip(scans, own, other):
+        with h5py.File(world / "truth" / "scans" / f"{scan}.h5", "r") as h5:
+            placement, truth = h5["placement"][()], h5["correspondence"][()]
+            markers = h5["markers/true"][()]
+        place = lambda x: x @ placement[:3, :3].T + placement[:3, 3]  # noqa: E731
+        assert pose.name == scan
+        np.testing.assert_allclose(place(pose.correspondence), truth, atol=1e-9)
+        np.testing.assert_allclose(place(pose.markers), markers, atol=1e-9)
+        np.testing.assert_array_equal(pose.body[template.source_vertex], pose.correspondence)
+        # The truth's pose-dependent targets are on: the bent elbow / seated body differs from
+        # the rest shape merely skinned, by a few millimetres at most vertices.
+        change = np.linalg.norm(pose.correspondence - pose.enveloped, axis=1)
+        assert 1e-3 < change.max() < 0.06
+        # Another subject in the same pose: the same joint angles, another body.
+        assert np.abs(moved.correspondence - pose.correspondence).max() > 5e-3
+        # The template vertices lie on the posed body's own surface.
+        closest = mesh.closest_points(pose.body, body_triangles(), pose.correspondence[:200])[0]
+        np.testing.assert_allclose(closest, pose.correspondence[:200], atol=1e-9)
+
+
+def test_scanned_pose_of_a_missing_scan_is_a_clear_error(world):
+    from scanfit.errors import ScanfitError
+
+    with pytest.raises(ScanfitError, match="no truth for scan 's00_nowhere'"):
+        scanned_pose(world, "s00_nowhere")
