@@ -22,11 +22,11 @@ weights (the interpolating RBF weights reach -0.3..2.2) of a few scans see them.
 
 The EM alternates blocks (§4.2.1), each kept only if it lowers E:
 
-- ``basis``: the dress and offset rows of [c̄ W] given x, q, b, s. f is linear in them: each
-  vertex's posed position is A_ai (v̄_i + sum_c omega_ac k_ci) + t_ai, so every vertex's mean,
-  components and key offsets are one small least-squares problem over all scans of all
-  subjects (A^T A taken as a multiple of I as in :func:`scanfit.fit.solve_offsets`, eq. 11
-  linearised around the neighbours), then mirror-averaged;
+- ``basis``: the dress and offset rows of [c̄ W] given x, q, b and s. f is linear in them: each
+  vertex's posed position is A_ai (v̄_i + sum_c omega_ac k_ci) + t_ai, so every vertex's mean
+  and components are one small least-squares problem over all scans of all subjects; then the
+  offset rows [k̄ W_k] minimise E exactly given the new dress (:func:`solve_offset_rows`: the
+  exact 3x3 A^T A, eq. 11 coupling the neighbours, conjugate gradients);
 - ``bones``: the bone rows of [c̄ W] by Levenberg-Marquardt (data and eq. 9, exact Jacobians);
 - ``weights``: the shared enveloping weights s by L-BFGS-B over every subject's data
   (:func:`solve_weights`);
@@ -50,6 +50,7 @@ from dataclasses import dataclass, field, replace
 from typing import Callable
 
 import numpy as np
+import scipy.sparse as sp
 
 from . import correctives as cv
 from . import fit
@@ -426,19 +427,18 @@ def solve_bones(model: fit.Model, subjects: list[Subject], state: PpcaState, ite
 
 
 def solve_basis(model: fit.Model, subjects: list[Subject], state: PpcaState, chunk: int = 512,
-                only_if_lower: bool = True, offsets: bool = True) -> Basis:
-    """The dress and offset rows of [c̄ W] lowering E given x, q, b and s, mirror-averaged and
+                only_if_lower: bool = True, offsets: bool = True, offset_iterations: int = 100,
+                offset_tolerance: float = 1e-4) -> Basis:
+    """The dress and offset rows of [c̄ W] lowering E given x, q, b and s, mirror-symmetric and
     kept only if E drops (``only_if_lower``); ``offsets=False`` solves the dress rows alone.
 
     The dress rows first, exactly: each vertex's mean and components (3 (K+1) unknowns) from
-    every scan of every subject. Then the offsets one corrective joint at a time (Gauss-Seidel
-    over joints): each vertex of the joint's region solves all its keys' mean and offset
-    components together, A^T A taken as a multiple of I and eq. 11 on each of k̄, k_m
-    linearised around the neighbours (as :func:`scanfit.fit.solve_offsets` does for one
-    character), and the Gaussian prior 1 / tau_k^2 on k̄ and on every k_m.
+    every scan of every subject, then mirror-averaged. Then the offset rows [k̄ W_k] given the
+    new dress, by :func:`solve_offset_rows` (the exact minimiser of E in them, up to the
+    conjugate-gradient tolerance).
     """
     corr, basis = model.correctives, state.basis
-    n_v, n_d, n_e = len(basis.dress[0]), basis.n_latent + 1, basis.offset_components + 1
+    n_v, n_d = len(basis.dress[0]), basis.n_latent + 1
     shell = poser(model, state.weights)
     a_all, rhs, conf, omega, zs, offs = [], [], [], [], [], []
     for s, seg, x in zip(subjects, _segments(subjects), state.latents):
@@ -474,56 +474,139 @@ def solve_basis(model: fit.Model, subjects: list[Subject], state: PpcaState, chu
         new_dress[:, vs] = np.linalg.solve(h, g[..., None])[..., 0].reshape(-1, n_d, 3).transpose(1, 0, 2)
     md = model.mirrors["dress"]
     new_dress = np.stack([md.expand(md.project(d.ravel())).reshape(d.shape) for d in new_dress])
-
-    # Offsets, joint by joint, against the data left by the new dress and the other joints' offsets.
-    alpha = np.trace(ata, axis1=2, axis2=3) / 3.0                                 # (T, V)
-    dress_t = np.einsum("tm,mva->tva", zs, new_dress)
-    target = np.einsum("tvba,tvb->tva", a_all, rhs) / np.where(alpha > 0, alpha, 1.0)[..., None] - dress_t
-    new_offsets = basis.offsets.copy()
     if not offsets:
         return _kept(model, subjects, state, replace(basis, dress=new_dress), only_if_lower)
-    zo = zs[:, :n_e]
-    gram = model.smoothness.T @ model.smoothness
-    diag = gram.diagonal()
-    cw = conf * alpha                                                             # (T, V)
-    key_first = np.concatenate([[0], np.cumsum(corr.keys_per_joint())])
-    for d in range(len(corr.joints)):
-        keys = np.arange(key_first[d] + 1, key_first[d + 1])
-        rows = np.flatnonzero(np.isin(corr.offset_key, keys))
-        if not len(rows):
-            continue
-        region = np.unique(corr.offset_vertex[rows])
-        table = np.full((n_v, len(keys)), -1)
-        table[corr.offset_vertex[rows], corr.offset_key[rows] - keys[0]] = rows
-        table = table[region]                                                     # (R, n) rows of each key
-        # Data left for this joint: the target minus every other joint's current offsets.
-        others = offs - _joint_moves(corr, new_offsets, zo, omega, rows, n_v)
-        left = target[:, region] - others[:, region]                              # (T, R, 3)
-        om = omega[:, keys]                                                       # (T, n)
-        phi = (om[:, :, None] * zo[:, None, :]).reshape(len(zo), -1)              # (T, n e)
-        size = phi.shape[1]
-        neighbours = np.stack([gram @ o - diag[:, None] * o for o in new_offsets])  # (e, N, 3)
-        ridge = np.full(size, 1.0 / TAU["offsets"] ** 2)
-        for start in range(0, len(region), chunk):
-            sl = slice(start, min(start + chunk, len(region)))
-            vs, tb = region[sl], table[sl]
-            h = np.einsum("tv,tp,tq->vpq", cw[:, vs], phi, phi)
-            g = np.einsum("tv,tp,tva->vpa", conf[:, vs] * alpha[:, vs], phi, left[:, sl])
-            d_r = diag[tb] / state.var.k                                          # (v, n)
-            h = h.reshape(len(vs), len(keys), n_e, len(keys), n_e)
-            idx = np.arange(len(keys))
-            h[:, idx, :, idx, :] += d_r.T[:, :, None, None] * np.eye(n_e)
-            g = g.reshape(len(vs), len(keys), n_e, 3)
-            g -= neighbours[:, tb].transpose(1, 2, 0, 3) / state.var.k
-            h = h.reshape(len(vs), size, size)
-            h[:, np.arange(size), np.arange(size)] += ridge + 1e-12
-            sol = np.linalg.solve(h, g.reshape(len(vs), size, 3)).reshape(len(vs), len(keys), n_e, 3)
-            new_offsets[:, tb.ravel()] = sol.reshape(-1, n_e, 3).transpose(1, 0, 2)
-        offs = others + _joint_moves(corr, new_offsets, zo, omega, rows, n_v)
-    mo = model.mirrors["offsets"]
-    trial = Basis(new_dress, basis.bones,
-                  np.stack([mo.expand(mo.project(o.ravel())).reshape(o.shape) for o in new_offsets]))
-    return _kept(model, subjects, state, trial, only_if_lower)
+
+    # The data left for the offsets in posed space: e - t - A v̄(x) with the new dress.
+    target = rhs - np.einsum("tvab,tvb->tva", a_all, np.einsum("tm,mva->tva", zs, new_dress))
+    system = OffsetSystem(conf[..., None, None] * ata, conf[..., None] * np.einsum("tvba,tvb->tva", a_all, target),
+                          omega, zs[:, :basis.offset_components + 1])
+    new_offsets = solve_offset_rows(model, system, basis.offsets, state.var, offset_iterations, offset_tolerance,
+                                    chunk)
+    return _kept(model, subjects, state, Basis(new_dress, basis.bones, new_offsets), only_if_lower)
+
+
+@dataclass(frozen=True, eq=False)
+class OffsetSystem:
+    """Every scan's data term as a quadratic in the offset rows theta = [k̄ W_k] (Ko+1, N, 3).
+
+    Scan a of subject beta poses vertex i at A_ai (v̄_i(x) + sum_c omega_ac k_ci(x)) + t_ai with
+    k(x) = sum_m z_m theta_m, z = [1, x_1..x_Ko]: its data term is
+    |A_ai o_ai - r_ai|^2 c_ai / (2 sigma_v^2), o_ai = sum_c omega_ac k_ci(x). The gradient
+    wrt o_ai is mass_ai o_ai - rhs_ai.
+
+    mass (T, V, 3, 3) c A^T A / sigma_v^2; rhs (T, V, 3) c A^T r / sigma_v^2 (r the data left
+    by the rest of the model, e - t - A v̄(x)); omega (T, C); zo (T, Ko+1) each scan's z.
+    """
+
+    mass: np.ndarray
+    rhs: np.ndarray
+    omega: np.ndarray
+    zo: np.ndarray
+
+    def moves(self, corr: cv.Correctives, theta: np.ndarray) -> np.ndarray:
+        """o_a = sum_c omega_ac k_c(x_a) (T, V, 3) of the rows theta (Ko+1, N, 3): eq. 2 of every
+        component at once, each scan's RBF weights scaled by its z."""
+        n_t = len(self.omega)
+        out = np.zeros((n_t,) + self.mass.shape[1:3])
+        for b in corr.blocks:
+            w = (self.zo[:, :, None] * self.omega[:, None, b.keys]).reshape(n_t, -1)          # (T, (Ko+1) n)
+            out[:, b.region] += (w @ theta[:, b.rows].reshape(len(w.T), -1)).reshape(n_t, -1, 3)
+        return out
+
+    def adjoint(self, corr: cv.Correctives, y: np.ndarray) -> np.ndarray:
+        """The transpose of :meth:`moves`: (Ko+1, N, 3) from y (T, V, 3)."""
+        n_t, n_e = len(self.omega), self.zo.shape[1]
+        out = np.zeros((n_e, corr.n_offsets, 3))
+        for b in corr.blocks:
+            w = (self.zo[:, :, None] * self.omega[:, None, b.keys]).reshape(n_t, -1)
+            out[:, b.rows] = (w.T @ y[:, b.region].reshape(n_t, -1)).reshape(n_e, -1, 3)
+        return out
+
+    def data_product(self, corr: cv.Correctives, theta: np.ndarray) -> np.ndarray:
+        """The data term's part of H theta (Ko+1, N, 3)."""
+        return self.adjoint(corr, (self.mass @ self.moves(corr, theta)[..., None])[..., 0])
+
+
+def _offset_preconditioner(model: fit.Model, system: OffsetSystem, var: fit.Variances, chunk: int = 512
+                           ) -> Callable[[np.ndarray], np.ndarray]:
+    """Block-Jacobi preconditioner of the offset rows' normal equations: per corrective joint
+    and vertex of its region, all its keys' mean and components together (coupled through the
+    overlapping RBF weights and the subjects' z), with A^T A taken as a multiple of I, eq. 11
+    reduced to its diagonal and the Gaussian prior. Returns y (Ko+1, N, 3) -> P^-1 y."""
+    corr = model.correctives
+    diag = model.offset_gram.diagonal()
+    alpha = np.trace(system.mass, axis1=2, axis2=3) / 3.0                         # (T, V)
+    zo, n_e = system.zo, system.zo.shape[1]
+    ridge = 1.0 / TAU["offsets"] ** 2
+    blocks = []
+    for b in corr.blocks:
+        n, n_r = len(b.keys), len(b.region)
+        phi = (system.omega[:, b.keys, None] * zo[:, None, :]).reshape(len(zo), n * n_e)   # (T, n e)
+        prior = np.repeat(diag[b.rows].reshape(n, n_r).T / var.k, n_e, axis=1) + ridge     # (R, n e)
+        inverses = []
+        for start in range(0, n_r, chunk):
+            vs = b.region[start:start + chunk]
+            h = (alpha[:, vs].T[:, None, :] * phi.T[None]) @ phi                     # (v, n e, n e)
+            h[:, np.arange(n * n_e), np.arange(n * n_e)] += prior[start:start + chunk]
+            inverses.append(np.linalg.inv(h))
+        blocks.append((b, np.concatenate(inverses)))
+
+    def apply(y: np.ndarray) -> np.ndarray:
+        out = np.zeros_like(y)
+        for b, inverse in blocks:
+            n, n_r = len(b.keys), len(b.region)
+            yb = y[:, b.rows].reshape(n_e, n, n_r, 3).transpose(2, 1, 0, 3).reshape(n_r, n * n_e, 3)
+            out[:, b.rows] = (inverse @ yb).reshape(n_r, n, n_e, 3).transpose(2, 1, 0, 3).reshape(n_e, -1, 3)
+        return out
+    return apply
+
+
+def solve_offset_rows(model: fit.Model, system: OffsetSystem, start: np.ndarray, var: fit.Variances,
+                      iterations: int = 100, tolerance: float = 1e-4, chunk: int = 512) -> np.ndarray:
+    """The offset rows theta = [k̄ W_k] (Ko+1, N, 3) minimising E, the rest of the model fixed,
+    mirror-symmetric (each theta_m mirrored as the character's offsets are).
+
+    E is exactly quadratic in theta: the data term (:class:`OffsetSystem`, the exact 3x3
+    A^T A of every vertex and scan), eq. 11 on k̄ and on every k_m (theta_m^T G theta_m /
+    (2 sigma_k^2), G the edge Gram matrix coupling each row to its neighbours) and the Gaussian
+    prior |theta|^2 / (2 tau_k^2). Its normal equations over the symmetric parameters are
+    solved by preconditioned conjugate gradients (H applied matrix-free, the block-Jacobi
+    :func:`_offset_preconditioner`) from ``start``: CG lowers the quadratic at every
+    iteration, so E never rises. Stops after ``iterations`` or at ``tolerance`` of |g|."""
+    import scipy.sparse.linalg as spl
+
+    corr, m = model.correctives, model.mirrors["offsets"]
+    gram, n_e, shape = model.offset_gram, len(start), start.shape
+    ridge = 1.0 / TAU["offsets"] ** 2
+    # The mirror map as a sparse (3N, P) matrix B: theta_m = B p_m for every part at once.
+    mirror = sp.csr_matrix((m.sign, (np.arange(len(m.source)), m.source)), shape=(len(m.source), m.n_params))
+    count = np.asarray(mirror.multiply(mirror).sum(axis=0)).ravel()
+    spread = np.divide(1.0, count, out=np.zeros_like(count), where=count > 0)[:, None]
+    pinned = (count == 0)[:, None]             # parameters no row uses (kept at zero)
+
+    def expand(p: np.ndarray) -> np.ndarray:
+        return (mirror @ p.reshape(-1, n_e)).T.reshape(shape)
+
+    def reduce(theta: np.ndarray) -> np.ndarray:
+        return mirror.T @ theta.reshape(n_e, -1).T                                # (P, Ko+1)
+
+    def hessian(p: np.ndarray) -> np.ndarray:
+        theta = expand(p)
+        smooth = (gram @ theta.transpose(1, 0, 2).reshape(shape[1], -1)).reshape(shape[1], n_e, 3)
+        full = system.data_product(corr, theta) + smooth.transpose(1, 0, 2) / var.k + ridge * theta
+        return (reduce(full) + pinned * p.reshape(-1, n_e)).ravel()
+
+    jacobi = _offset_preconditioner(model, system, var, chunk)
+    n = n_e * m.n_params
+    # P^-1 in the parameters: D^-1 B^T P^-1 B D^-1 with D = B^T B (diagonal), symmetric positive.
+    precondition = spl.LinearOperator(
+        (n, n), matvec=lambda r: (spread * reduce(jacobi(expand(spread * r.reshape(-1, n_e))))).ravel())
+    g = reduce(system.adjoint(corr, system.rhs)).ravel()
+    x0 = (spread * reduce(start)).ravel()
+    p, _ = spl.cg(spl.LinearOperator((n, n), matvec=hessian), g, x0=x0, rtol=tolerance, maxiter=iterations,
+                  M=precondition)
+    return expand(p)
 
 
 def _kept(model: fit.Model, subjects: list[Subject], state: PpcaState, trial: Basis, only_if_lower: bool) -> Basis:
@@ -532,19 +615,6 @@ def _kept(model: fit.Model, subjects: list[Subject], state: PpcaState, trial: Ba
         return trial
     before = total_energy(model, subjects, state)[0]
     return trial if total_energy(model, subjects, replace(state, basis=trial))[0] < before else state.basis
-
-
-def _joint_moves(corr: cv.Correctives, offsets: np.ndarray, zo: np.ndarray, omega: np.ndarray,
-                 rows: np.ndarray, n_v: int) -> np.ndarray:
-    """(T, V, 3) dress displacement sum_c omega_ac k_c(x_a) of the offset ``rows`` alone in each
-    scan a (zo (T, Ko+1) the scan's subject's [1, x_1..x_Ko])."""
-    out = np.zeros((len(zo), n_v, 3))
-    vert, key = corr.offset_vertex[rows], corr.offset_key[rows]
-    for t in range(len(zo)):
-        k = np.tensordot(zo[t], offsets[:, rows], 1) * omega[t, key][:, None]     # (n_rows, 3)
-        for a in range(3):
-            out[t, :, a] = np.bincount(vert, k[:, a], minlength=n_v)
-    return out
 
 
 # --- initialisation and the estimator ----------------------------------------------------------
@@ -576,19 +646,23 @@ class PPCA:
     variances' 1 mm sigma_v makes the approximate basis step fail its energy test more often);
     latent_iterations, bone_iterations: Levenberg-Marquardt steps per subject / bone block and sweep;
     weight_iterations: L-BFGS-B iterations on the shared weights s per sweep (0: s kept);
+    offset_iterations, offset_tolerance: conjugate-gradient iterations at most and relative
+    residual of the offset rows' solve per basis block (:func:`solve_offset_rows`);
     seed: for the components beyond the bones' rank.
     Fitted attributes: ``basis_``, ``latents_`` (S, K), ``poses_`` (T, Q), ``variances_``, ``log_``.
     """
 
     def __init__(self, n_components: int = 9, offset_components: int = 3, iterations: int = 3,
-                 variance_iteration: int | None = 1, latent_iterations: int = 4, bone_iterations: int = 2,
-                 weight_iterations: int = 10, seed: int = 0):
+                 variance_iteration: int | None = None, latent_iterations: int = 4, bone_iterations: int = 2,
+                 weight_iterations: int = 10, offset_iterations: int = 100, offset_tolerance: float = 1e-4,
+                 seed: int = 0):
         if not 0 <= offset_components <= n_components:
             raise ValueError("PPCA: offset_components must be within 0..n_components")
         self.n_components, self.offset_components = n_components, offset_components
         self.iterations, self.variance_iteration = iterations, variance_iteration
         self.latent_iterations, self.bone_iterations = latent_iterations, bone_iterations
         self.weight_iterations = weight_iterations
+        self.offset_iterations, self.offset_tolerance = offset_iterations, offset_tolerance
         self.seed = seed
 
     def initial_state(self, model: fit.Model, subjects: list[Subject], weights: np.ndarray,
@@ -625,7 +699,8 @@ class PPCA:
             var = estimate(pooled_residuals(model, subjects, state), model, var)
         state = replace(state, var=var, log=list(state.log))
         if name == "basis":
-            state.basis = solve_basis(model, subjects, state)
+            state.basis = solve_basis(model, subjects, state, offset_iterations=self.offset_iterations,
+                                      offset_tolerance=self.offset_tolerance)
         elif name == "bones":
             state.basis = solve_bones(model, subjects, state, self.bone_iterations)
         elif name == "weights":

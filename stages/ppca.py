@@ -32,7 +32,8 @@ from stages.fit import load_job
 @dataclass(frozen=True, eq=False)
 class PpcaJob:
     """Everything the EM needs: structure, subjects, start weights (Z,) and offsets (N, 3) or
-    None, metadata (S,) height m / weight kg (NaN unknown), the estimator and provenance."""
+    None, metadata (S,) height m / weight kg (NaN unknown), the estimator, provenance and the
+    starting variances (the many-pose character's eq. 12 estimates, or the paper's initial ones)."""
 
     bundle: TemplateBundle
     model: fit.Model
@@ -44,6 +45,7 @@ class PpcaJob:
     estimator: ppca.PPCA
     inputs: dict
     parameters: dict
+    variances: fit.Variances = fit.Variances()
 
     @property
     def scan_ids(self) -> list[str]:
@@ -69,12 +71,13 @@ def load_ppca_job(project: str | Path, template_path: str | Path, weights_path: 
         subjects.append(ppca.Subject(subj.id, job.data, job.start.poses, job.start.bones, job.scan_ids))
         inputs |= job.inputs
     t = bundle.template
-    offsets = None
+    offsets, variances = None, fit.Variances()
     if character is not None:
         corr, state, _, status = load_character(character, bundle)
         if status != "complete":
             raise ScanfitError(f"{character}: the character fit is not complete (status {status})")
-        offsets, weights = state.char.offsets, state.char.weights
+        # §4.2.3: the rest of c̄ starts as the single-person variables, its variances too.
+        offsets, weights, variances = state.char.offsets, state.char.weights, state.var
         inputs[str(character)] = file_hash(character)
     else:
         corr = cv.build_correctives(bundle.skeleton, np.concatenate([s.poses for s in subjects]),
@@ -85,7 +88,7 @@ def load_ppca_job(project: str | Path, template_path: str | Path, weights_path: 
     mass = np.array([np.nan if meta[s.id].weight_kg is None else meta[s.id].weight_kg for s in subjects])
     parameters = {"estimator": vars(estimator), "subjects": [s.id for s in subjects],
                   "character": None if character is None else str(character)}
-    return PpcaJob(bundle, model, subjects, weights, offsets, height, mass, estimator, inputs, parameters)
+    return PpcaJob(bundle, model, subjects, weights, offsets, height, mass, estimator, inputs, parameters, variances)
 
 
 def body_model(job: PpcaJob, state: ppca.PpcaState) -> BodyModel:
@@ -151,7 +154,7 @@ def run_job(job: PpcaJob, out: str | Path, checkpoint_every: float = 60.0, resta
         if resumed:
             state = resumed[0]
         else:
-            state = est.initial_state(job.model, job.subjects, job.weights, job.offsets)
+            state = est.initial_state(job.model, job.subjects, job.weights, job.offsets, job.variances)
             run.say(f"initial: rms {ppca.total_energy(job.model, job.subjects, state)[1]:.3f} mm")
         while not est.done(state):
             if run.stopped_by is not None:

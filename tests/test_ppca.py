@@ -209,8 +209,82 @@ def test_offset_prior_enters_the_energy_and_bounds_the_basis_step(pop, monkeypat
     sq = float((basis.offsets ** 2).sum())
     np.testing.assert_allclose(e_tight - e_free, 0.5 * sq * (1e10 - 1e4), rtol=1e-9)
     tight = ppca.solve_basis(model, subjects, state, only_if_lower=False)
-    # Without the tight prior the step has offsets of at least the true size (3 mm; at 1 mm
-    # sigma_v the 1 cm prior is weak and some reach 7 cm); with it k̄ and the component shrink.
+    # Without the tight prior the step has offsets of at least the true size (3 mm); with it k̄
+    # and the component shrink.
     assert np.abs(free.offsets).max() > 1e-3
     for m in range(2):
         assert np.abs(tight.offsets[m]).max() < 0.05 * np.abs(free.offsets[m]).max()
+
+
+@pytest.fixture(scope="module")
+def small():
+    """Three subjects in two poses each (few keys: a cheap offset solve)."""
+    return population(fs.template_bundle(), n_scans=(2, 2, 2), seed=1)
+
+
+def _offset_system(model, basis, x, weights, subjects, qs, rng):
+    zo, omega = [], []
+    for s, q, xs in zip(subjects, qs, x):
+        omega.append(ppca._omega(model, weights, ppca.subject_character(basis, xs, q, weights), q))
+        zo += [np.r_[1.0, xs[:basis.offset_components]]] * len(q)
+    omega, zo = np.concatenate(omega), np.stack(zo)
+    n_t, n_v = len(omega), len(model.mirror)
+    a = rng.normal(size=(n_t, n_v, 3, 3))
+    return ppca.OffsetSystem(a.transpose(0, 1, 3, 2) @ a, rng.normal(size=(n_t, n_v, 3)), omega, zo)
+
+
+def test_offset_system_is_eq2_of_each_subjects_offsets_and_its_adjoint_the_transpose(small):
+    model, basis, x, weights, subjects, truth, qs = small
+    corr = model.correctives
+    rng = np.random.default_rng(4)
+    system = _offset_system(model, basis, x, weights, subjects, qs, rng)
+    theta = rng.normal(size=basis.offsets.shape)
+    moved = system.moves(corr, theta)
+    for seg, xs in zip(ppca._segments(subjects), x):
+        k = np.tensordot(np.r_[1.0, xs[:basis.offset_components]], theta, 1)
+        np.testing.assert_allclose(moved[seg], cv.corrected_dress(corr, np.zeros((len(model.mirror), 3)), k,
+                                                                  system.omega[seg]), atol=1e-12)
+    y = rng.normal(size=moved.shape)
+    assert float((system.adjoint(corr, y) * theta).sum()) == pytest.approx(float((y * moved).sum()), rel=1e-10)
+
+
+def _offset_gradient(model, basis, state, subjects):
+    """dE / d[k̄ W_k] (Ko+1, N, 3) from fit.energy's analytic gradients (each subject's data
+    term through k(x) = k̄ + W_k x), eq. 11 on every part and the Gaussian prior."""
+    var, n_e = state.var, basis.offset_components + 1
+    grad = np.zeros_like(basis.offsets)
+    for s, seg, xs in zip(subjects, ppca._segments(subjects), state.latents):
+        char = ppca.subject_character(basis, xs, state.poses[seg], state.weights)
+        g = fit.energy(model, s.data, char, var)[1]["offsets"] - model.offset_gram @ char.offsets / var.k
+        grad += np.r_[1.0, xs[:n_e - 1]][:, None, None] * g[None]
+    return grad + np.stack([model.offset_gram @ o for o in basis.offsets]) / var.k + basis.offsets / ppca.TAU[
+        "offsets"] ** 2
+
+
+def test_offset_step_minimises_the_energy_in_the_offsets_and_recovers_them(small):
+    # From the true model with the offsets zeroed: the old joint-by-joint step (A^T A as a
+    # multiple of I, eq. 11 linearised) raised E here and returned offsets of ~7 cm for true
+    # ones of 3 mm; the exact step lowers E to its minimum in the offsets.
+    model, basis, x, weights, subjects, truth, qs = small
+    start = ppca.Basis(basis.dress, basis.bones, np.zeros_like(basis.offsets))
+    state = ppca.PpcaState(1, 0, start, x, np.concatenate(qs), weights, fit.Variances())
+    new = ppca.solve_basis(model, subjects, state, only_if_lower=False, offset_iterations=400,
+                           offset_tolerance=1e-9)
+    e0 = ppca.total_energy(model, subjects, state)[0]
+    after = ppca.replace(state, basis=new)
+    assert ppca.total_energy(model, subjects, after)[0] < e0
+    # Optimal in the (mirror-symmetric) offsets: the analytic gradient of E, reduced to the
+    # symmetric parameters, is gone (relative to the start's, same dress).
+    mo = model.mirrors["offsets"]
+    def reduced(b, st):
+        return np.concatenate([mo.reduce(g.ravel()) for g in _offset_gradient(model, b, st, subjects)])
+    before = reduced(ppca.Basis(new.dress, basis.bones, start.offsets), state)
+    assert np.linalg.norm(reduced(new, after)) < 1e-5 * np.linalg.norm(before)
+    # Recovered: against the noise-free shapes the offsets' effect (3.6 mm RMS when left out)
+    # is gone to about the scans' 0.5 mm noise, with offsets of the true size.
+    def error(b):
+        sq = [((fit.posed(model, ppca.subject_character(b, xs, q, weights)) - clean) ** 2).sum(axis=-1)
+              for xs, q, clean in zip(x, qs, truth)]
+        return 1e3 * np.sqrt(np.concatenate(sq).mean())
+    assert error(new) < 0.3 * error(start)
+    assert np.abs(new.offsets).max() < 3 * np.abs(basis.offsets).max()
