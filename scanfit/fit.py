@@ -591,16 +591,20 @@ def _offset_preconditioner(model: Model, omega: np.ndarray, weights: np.ndarray,
 
 
 def solve_offsets(model: Model, data: FitData, char: Character, var: Variances, trust_standard: bool = True,
-                  iterations: int = 300, tolerance: float = 1e-5) -> Character:
-    """The corrective offsets minimising eq. 8, the rest fixed, mirror-symmetric.
+                  iterations: int = 300, tolerance: float = 1e-5, with_dress: bool = False) -> Character:
+    """The corrective offsets (and, ``with_dress``, the dress shape with them) minimising
+    eq. 8, the rest fixed, mirror-symmetric.
 
-    The energy is exactly quadratic in the offsets (f_ai = A_ai (v̄_i + sum_c omega_ac k_ci)
-    + t_ai, eq. 11 a sum of squared edge differences), so this solves its normal equations
-    H k = g over the symmetric parameters by preconditioned conjugate gradients: H applied
-    matrix-free with the exact 3x3 A^T A of every vertex and pose and the edge prior coupling
-    the neighbours, a block-Jacobi preconditioner per vertex (:func:`_offset_preconditioner`).
-    Starts from ``char.offsets``; CG lowers the quadratic monotonically, so the energy never
-    rises. Stops after ``iterations`` or when the residual falls below ``tolerance`` of |g|.
+    The energy is exactly quadratic in the offsets and the dress (f_ai = A_ai (v̄_i + sum_c
+    omega_ac k_ci) + t_ai, eq. 11 a sum of squared edge differences, a uniform prior on v̄),
+    so this solves its normal equations H x = g over the symmetric parameters by
+    preconditioned conjugate gradients: H applied matrix-free with the exact 3x3 A^T A of
+    every vertex and pose and the edge prior coupling the neighbours; a block-Jacobi
+    preconditioner per vertex (:func:`_offset_preconditioner`; the dress's own 3x3 blocks).
+    The dress enters like one more key with omega = 1 in every pose: solving both at once
+    avoids alternating between two strongly coupled blocks. Starts from ``char``; CG lowers
+    the quadratic monotonically, so the energy never rises. Stops after ``iterations`` or
+    when the residual falls below ``tolerance`` of |g|.
     """
     import scipy.sparse.linalg as spl
 
@@ -611,28 +615,56 @@ def solve_offsets(model: Model, data: FitData, char: Character, var: Variances, 
     w = weight_matrix(model, char.weights)
     blends = np.stack([_blended(w, _kin_of(kin, p)) for p in range(len(char.poses))])   # (S, V, 3, 4)
     a = blends[..., :3]
-    rhs = np.nan_to_num(data.targets) - blends[..., 3] - np.einsum("pvab,vb->pva", a, char.dress)
+    rhs = np.nan_to_num(data.targets) - blends[..., 3]
+    if not with_dress:
+        rhs = rhs - np.einsum("pvab,vb->pva", a, char.dress)
     ata = weights[..., None, None] * np.einsum("pvba,pvbc->pvac", a, a)           # (S, V, 3, 3)
-    gram, zero = model.offset_gram, np.zeros_like(char.dress)
-    m = model.mirrors["offsets"]
-    count = np.bincount(m.source, m.sign ** 2, minlength=m.n_params)
-    spread = np.divide(1.0, count, out=np.zeros_like(count), where=count > 0)
-    shape = char.offsets.shape
+    gram = model.offset_gram
+    maps = {"offsets": model.mirrors["offsets"]} | ({"dress": model.mirrors["dress"]} if with_dress else {})
+    sizes = [m.n_params for m in maps.values()]
+    spread = {}
+    for name, m in maps.items():
+        count = np.bincount(m.source, m.sign ** 2, minlength=m.n_params)
+        spread[name] = np.divide(1.0, count, out=np.zeros_like(count), where=count > 0)
 
-    def hessian(p: np.ndarray) -> np.ndarray:
-        k = m.expand(p).reshape(shape)
-        moved = np.einsum("pvab,pvb->pva", ata, cv.corrected_dress(corr, zero, k, omega))
-        return m.reduce((cv.corrected_dress_vjp(corr, k, omega, moved)[1] + gram @ k / var.k).ravel())
+    def full(x: np.ndarray) -> dict[str, np.ndarray]:
+        parts = np.split(x, np.cumsum(sizes)[:-1])
+        out = {name: m.expand(p).reshape(char.block(name).shape) for (name, m), p in zip(maps.items(), parts)}
+        return {"dress": np.zeros_like(char.dress)} | out
 
-    g = m.reduce(cv.corrected_dress_vjp(corr, char.offsets, omega,
-                                        weights[..., None] * np.einsum("pvba,pvb->pva", a, rhs))[1].ravel())
+    def reduced(grads: dict[str, np.ndarray]) -> np.ndarray:
+        return np.concatenate([m.reduce(grads[name].ravel()) for name, m in maps.items()])
+
+    def hessian(x: np.ndarray) -> np.ndarray:
+        blocks = full(x)
+        moved = np.einsum("pvab,pvb->pva", ata, cv.corrected_dress(corr, blocks["dress"], blocks["offsets"], omega))
+        g_dress, g_offsets, _ = cv.corrected_dress_vjp(corr, blocks["offsets"], omega, moved)
+        return reduced({"dress": g_dress, "offsets": g_offsets + gram @ blocks["offsets"] / var.k})
+
+    g_dress, g_offsets, _ = cv.corrected_dress_vjp(corr, char.offsets, omega,
+                                                   weights[..., None] * np.einsum("pvba,pvb->pva", a, rhs))
+    g = reduced({"dress": g_dress, "offsets": g_offsets})
     jacobi = _offset_preconditioner(model, omega, weights, a, var)
-    # P^-1 in the parameters: B^T P^-1 B with B = expand . diag(1 / count), symmetric positive.
-    precondition = lambda r: m.project(jacobi(m.expand(r * spread).reshape(shape)).ravel())
-    n = m.n_params
-    p, _ = spl.cg(spl.LinearOperator((n, n), matvec=hessian), g, x0=m.project(char.offsets.ravel()),
-                  rtol=tolerance, maxiter=iterations, M=spl.LinearOperator((n, n), matvec=precondition))
-    return replace(char, offsets=m.expand(p).reshape(shape))
+    h_dress = ata.sum(axis=0)
+    h_dress += 1e-9 * max(float(np.trace(h_dress, axis1=1, axis2=2).max()), 1.0) * np.eye(3)
+    inv_dress = np.linalg.inv(h_dress)
+
+    def precondition(r: np.ndarray) -> np.ndarray:
+        # P^-1 in the parameters: B^T P^-1 B with B = expand . diag(1 / count), symmetric positive.
+        parts = np.split(r, np.cumsum(sizes)[:-1])
+        out = []
+        for (name, m), p in zip(maps.items(), parts):
+            y = m.expand(p * spread[name]).reshape(char.block(name).shape)
+            y = jacobi(y) if name == "offsets" else np.einsum("vab,vb->va", inv_dress, y)
+            out.append(m.project(y.ravel()))
+        return np.concatenate(out)
+
+    n = sum(sizes)
+    x0 = np.concatenate([m.project(char.block(name).ravel()) for name, m in maps.items()])
+    x, _ = spl.cg(spl.LinearOperator((n, n), matvec=hessian), g, x0=x0, rtol=tolerance, maxiter=iterations,
+                  M=spl.LinearOperator((n, n), matvec=precondition))
+    solved = full(x)
+    return replace(char, **{name: solved[name] for name in maps})
 
 
 # --- initialisation, the schedule, resumable state --------------------------------------------
@@ -656,13 +688,14 @@ def initial_dress(model: Model, data: FitData, bones: np.ndarray, poses: np.ndar
 @dataclass(frozen=True)
 class FitSettings:
     """iterations: L-BFGS-B iterations per stage of :data:`SCHEDULE`; segment: iterations
-    per round (a round is Gauss-Newton on the poses, the exact dress, then L-BFGS-B on the
-    stage's blocks from a fresh memory; rounds are the granularity of checkpoints);
+    per round (a round is Gauss-Newton on the poses, the exact dress, with the offsets in the
+    stages that fit them (:func:`solve_offsets`), then L-BFGS-B on the stage's blocks from a
+    fresh memory; rounds are the granularity of checkpoints);
     pose_iterations: Levenberg-Marquardt steps per scan and round (fewer once a step gains less
     than the fraction pose_tolerance of the scan's energy); offset_iterations: conjugate-
     gradient iterations of the exact offset solve per round at most (:func:`solve_offsets`);
-    tolerance: a round that lowers the energy by less than this fraction ends the stage; trust_standard: weight 1 on
-    the standard scan; block_solvers False: L-BFGS-B alone on every block of the stage (the
+    tolerance: a round that lowers the energy by less than this fraction ends the stage;
+    trust_standard: weight 1 on the standard scan; block_solvers False: L-BFGS-B alone on every block of the stage (the
     paper's optimiser, kept for comparison)."""
 
     iterations: tuple[int, ...] = (40, 60, 100, 100)
@@ -723,11 +756,10 @@ class Fitter:
             if "poses" in blocks:
                 char = solve_poses(self.model, self.data, char, var, cfg.pose_iterations, cfg.trust_standard,
                                    cfg.pose_tolerance)
-            if "dress" in blocks:
-                char = solve_dress(self.model, self.data, char, cfg.trust_standard)
             if "offsets" in blocks:
                 char = solve_offsets(self.model, self.data, char, var, cfg.trust_standard,
-                                     iterations=cfg.offset_iterations)
+                                     iterations=cfg.offset_iterations, with_dress="dress" in blocks)
+            elif "dress" in blocks:
                 char = solve_dress(self.model, self.data, char, cfg.trust_standard)
             rest = tuple(b for b in blocks if b not in ("poses", "dress")) or blocks
         char, used, converged = minimise(self.model, self.data, char, var, rest, budget,

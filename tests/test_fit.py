@@ -96,6 +96,15 @@ def test_block_solvers_lower_the_energy_and_the_dress_solve_is_exact(syn):
     # Fewer iterations stop short of the minimum, but never raise the energy.
     few = fit.energy(syn.model, syn.data, fit.solve_offsets(syn.model, syn.data, dressed, var, iterations=3), var)[0]
     assert e3["total"] < few["total"] < e2["total"]
+    # With the dress: both blocks' gradients vanish, and the joint minimum is below the
+    # offsets-alone one.
+    joint = fit.solve_offsets(syn.model, syn.data, dressed, var, iterations=500, tolerance=1e-10, with_dress=True)
+    e4, grads = fit.energy(syn.model, syn.data, joint, var)
+    assert e4["total"] < e3["total"]
+    for name in ("offsets", "dress"):
+        m = syn.model.mirrors[name]
+        first = m.reduce(fit.energy(syn.model, syn.data, posed, var)[1][name].ravel())
+        assert np.abs(m.reduce(grads[name].ravel())).max() < 1e-5 * np.abs(first).max(), name
 
 
 def test_fit_recovers_a_synthetic_character(syn):

@@ -46,3 +46,23 @@ def test_variances_stage_rewrites_the_character(tmp_path):
                      syn.truth.bones, fit.weight_matrix(syn.model, syn.truth.weights), fit.FitSettings())
     with pytest.raises(ScanfitError, match=r"character\.h5: was fitted to other scans"):
         run(other, path)
+
+
+def test_eq_12_counts_the_offset_edges_inside_the_regions():
+    # Eq. 11 has one 3-D Gaussian per (key, mesh edge with an end in the key's region): an edge
+    # outside every region is identically zero and is not counted, an edge crossing the border
+    # (k_i - 0) is. Counted here from the mesh, independently of smoothness_operator.
+    from scanfit import mesh
+
+    syn = fs.make(fs.template_bundle(), n_scans=2, noise_m=2e-3, hole_fraction=0.0)
+    corr, t = syn.model.correctives, syn.bundle.template
+    e = mesh.edges(t.faces)
+    count = 0
+    for key in np.unique(corr.offset_key):
+        inside = np.zeros(t.n_vertices, bool)
+        inside[corr.offset_vertex[corr.offset_key == key]] = True
+        count += int(inside[e].any(axis=1).sum())
+    assert count < len(np.unique(corr.offset_key)) * len(e)
+    res = fit.residuals(syn.model, syn.data, syn.truth, trust_standard=False)
+    var = variances.estimate(res, syn.model)
+    np.testing.assert_allclose(var.k, float((res.offsets ** 2).sum()) / (3 * count), rtol=1e-12)
