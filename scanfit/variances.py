@@ -1,12 +1,20 @@
 """Closed-form variance estimates of Allen et al. 2006 (§4.1.6, eq. 12).
 
 For a term made of n Gaussians of dimension d with residuals e_i, the sigma^2 that minimises
-eq. 8 is sum_i |e_i|^2 / (n d). The data term's Gaussians are weighted by the matching
-confidence, so its n is the sum of the weights (a weight-c observation counts c times). The
-weight prior (eq. 10) has one Gaussian per vertex of dimension J, as the paper counts it,
-although only about a tenth of the V x J entries of U^2 s can be non-zero (counting only
-those was measured: held-out arm RMS 9.9 mm instead of 9.6 on the small world's s01, train
-RMS unchanged, so the paper's count is kept).
+eq. 8 is sum_i |e_i|^2 / (n d). Each term's n, checked against eqs. 5 and 9-11:
+
+- data (eq. 5): the confidence weights each observation's log-likelihood (§4.1.4), so a
+  weight-c observation counts c times: n = sum of the weights, d = 3. sigma_v is re-estimated
+  as well: the paper re-estimates "each of the aforementioned sigma values", sigma_v included;
+- skeleton prior (eq. 9): one Gaussian per prior joint, d = 3;
+- weight prior (eq. 10): one Gaussian per vertex of dimension J, as the paper counts it,
+  although only about a tenth of the V x J entries of U^2 s can be non-zero. Counting only
+  those (the structural non-zeros of U^2 times the influence pattern) was measured: on the small
+  world's s01 with the Jacobi offset sweeps, held-out arm RMS 9.9 mm instead of 9.6, train RMS
+  unchanged; on s00 with the exact offset solve, sigma_s 0.0114 instead of 0.0037 and the same
+  figures to 0.01 mm (train 3.11, held-out arm 8.43 mm). The paper's count is kept;
+- offset prior (eq. 11): one Gaussian per (key, mesh edge with an end in the key's region),
+  d = 3; edges with both ends outside are identically zero and not counted.
 """
 from __future__ import annotations
 
