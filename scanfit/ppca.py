@@ -35,7 +35,12 @@ The EM alternates blocks (§4.2.1), each kept only if it lowers E:
 
 x is initialised by PCA of the subjects' (IK) bone DOFs, each DOF standardised (§4.2.2); only
 the first ``offset_components`` columns of W carry offsets k (§4.2.3: 3 of 9). The variances
-are re-estimated in closed form (eq. 12) once, at the start of a chosen iteration. s starts
+start as the many-pose character's eq. 12 estimates (§4.2.3: the rest of c̄ starts as the
+single-person variables; without a character the paper's initial ones) and may be re-estimated in closed form (eq. 12) once, at the start of
+a chosen sweep (:class:`PPCA`; by default not: pooled over k̄ and the offset components,
+whose edge differences are tiny, sigma_k collapses to ~0.35 mm, 4.5x below the single fit's,
+and stiffens the offsets: small world, bench ppca, train RMS 4.93 mm re-estimating at the last
+sweep against 3.12 mm without; 6.19 mm after sweep 1 re-estimating at its start). s starts
 from the many-pose character's weights (or the initial weights); the offsets start as the
 character's k̄ (or zero) with W_k = 0 and are first solved in sweep 1, once every subject's
 x and poses have been fitted: solved beside the IK poses and the bone-PCA latents they
@@ -641,9 +646,10 @@ class PPCA:
     n_components: K (the paper's 9); offset_components: leading components carrying k (3);
     iterations: EM sweeps over :data:`STEPS`; variance_iteration: the sweep at whose start
     eq. 12 re-estimates the variances (negative: counted from the end, -1 the last sweep;
-    None: never). On a 6-subject subset of the small world, re-estimating at the start of sweep
-    1 gave 7.6 mm train RMS after sweep 2 against 9.5 mm without re-estimating (the default
-    variances' 1 mm sigma_v makes the approximate basis step fail its energy test more often);
+    None: never, the default: starting from the many-pose character's variances, re-estimating
+    stiffens the offsets, module docstring). From the paper's initial variances (no character)
+    re-estimating at the start of sweep 1 gave 7.6 mm train RMS after sweep 2 on a 6-subject
+    subset of the small world against 9.5 mm without (with the earlier approximate offset step);
     latent_iterations, bone_iterations: Levenberg-Marquardt steps per subject / bone block and sweep;
     weight_iterations: L-BFGS-B iterations on the shared weights s per sweep (0: s kept);
     offset_iterations, offset_tolerance: conjugate-gradient iterations at most and relative

@@ -192,7 +192,10 @@ def command(project, template_path, weights_path, skeletons_path, matched_dir, c
     """Learn the multi-identity model c = W x + c̄ from every subject's matched scans (paper §4.2)."""
     if offset_components > components:
         raise click.BadParameter("cannot exceed --components", param_hint="--offset-components")
-    est = ppca.PPCA(n_components=components, offset_components=offset_components, iterations=iterations)
+    # Without a character the variances start at the paper's guesses (1 mm sigma_v): eq. 12 then
+    # re-estimates them once, at the start of sweep 1 (:class:`scanfit.ppca.PPCA`).
+    est = ppca.PPCA(n_components=components, offset_components=offset_components, iterations=iterations,
+                    variance_iteration=None if character else 1)
     job = load_ppca_job(project, template_path, weights_path, skeletons_path, matched_dir, est, character,
                         tuple(holdout_subject))
     raise SystemExit(run_job(job, out, checkpoint_every, restart, click.echo))

@@ -263,8 +263,9 @@ def _offset_gradient(model, basis, state, subjects):
 
 def test_offset_step_minimises_the_energy_in_the_offsets_and_recovers_them(small):
     # From the true model with the offsets zeroed: the old joint-by-joint step (A^T A as a
-    # multiple of I, eq. 11 linearised) raised E here and returned offsets of ~7 cm for true
-    # ones of 3 mm; the exact step lowers E to its minimum in the offsets.
+    # multiple of I, eq. 11 linearised) raised E here fourfold (63695 -> 265144) and returned
+    # offsets of 12 cm for true ones of 3 mm (8.5 mm from the noise-free shapes); the exact step
+    # lowers E to its minimum in the offsets (15709).
     model, basis, x, weights, subjects, truth, qs = small
     start = ppca.Basis(basis.dress, basis.bones, np.zeros_like(basis.offsets))
     state = ppca.PpcaState(1, 0, start, x, np.concatenate(qs), weights, fit.Variances())
@@ -280,8 +281,9 @@ def test_offset_step_minimises_the_energy_in_the_offsets_and_recovers_them(small
         return np.concatenate([mo.reduce(g.ravel()) for g in _offset_gradient(model, b, st, subjects)])
     before = reduced(ppca.Basis(new.dress, basis.bones, start.offsets), state)
     assert np.linalg.norm(reduced(new, after)) < 1e-5 * np.linalg.norm(before)
-    # Recovered: against the noise-free shapes the offsets' effect (3.6 mm RMS when left out)
-    # is gone to about the scans' 0.5 mm noise, with offsets of the true size.
+    # Recovered: against the noise-free shapes the offsets' effect (4.0 mm RMS when left out)
+    # falls to 1.0 mm (the scans' noise is 0.87 mm per vertex, holes 10 %), with offsets of the
+    # true size (at most 7 mm where few scans see a key, true 3 mm).
     def error(b):
         sq = [((fit.posed(model, ppca.subject_character(b, xs, q, weights)) - clean) ** 2).sum(axis=-1)
               for xs, q, clean in zip(x, qs, truth)]
