@@ -355,6 +355,10 @@ class IkSettings:
     # whatever the arm's skin markers disagree on (the acromion, when it is rejected).
     clavicle_motion_sigma_rad: float = 0.05
     carrying_sigma_rad: float = 0.2
+    # Sigma of an angle's excursion beyond its joint's range (:func:`joint_ranges`): markers
+    # do not see a limb's twist about its own axis, so without it the half-twist frames
+    # (that carry the skin between the markers) may take a full turn too many.
+    range_sigma_rad: float = 0.05
     quaternion_sigma: float = 0.01
     robust_scale: float = 3.0
     reject_m: float = 0.04
@@ -477,6 +481,71 @@ def inconsistent_landmarks(rest_markers: np.ndarray, scan: np.ndarray, reject_m:
         bad[good[worst]] = True
 
 
+# Ranges of the skeleton's angle DOFs, degrees, (joint kind, DOF role) -> (low, high): only
+# wide enough to rule out the wrong branches. A hinge's flexion counts from the straight limb
+# (human: 0-150 deg at the elbow, 0-140 at the knee); the forearm turns within about +-90 deg
+# of the rest pose's. The shoulder's Euler angles are left free (their twist departs from the
+# anatomical one in a raised arm); :func:`canonical_shoulders` picks their branch instead.
+RANGES_DEG: dict[tuple[str, str], tuple[float, float]] = {
+    ("elbow", "flexion"): (-15.0, 160.0), ("knee", "flexion"): (-15.0, 160.0),
+    ("forearm", "twist"): (-100.0, 100.0)}
+
+
+def joint_ranges(skeleton: Skeleton) -> tuple[np.ndarray, np.ndarray]:
+    """Low and high bounds (Q,) radians of each pose DOF (:data:`RANGES_DEG`); -inf / inf for
+    the others (the root, the quaternion joints).
+
+    A flexion's range is moved by the template's rest bend: the angle between the joint's bone
+    and its parent's (the elbow rests bent by ~47 deg)."""
+    low, high = np.full(skeleton.n_pose_dofs, -np.inf), np.full(skeleton.n_pose_dofs, np.inf)
+    centres = joint_centres(forward_kinematics(skeleton, skeleton.zero_pose()[None], skeleton.rest_bones()))[0]
+    children = {p: j for j, p in enumerate(skeleton.parents) if p >= 0}
+    for k, name in enumerate(skeleton.pose_dof_names):
+        joint, _, role = name.partition(".")
+        bounds = RANGES_DEG.get((joint.split("_")[0], role))
+        if bounds is None:
+            continue
+        low[k], high[k] = np.radians(bounds)
+        if role == "flexion":
+            j = skeleton.index(joint)
+            u = centres[j] - centres[skeleton.parents[j]]
+            v = centres[_segment_end(centres, children, j)] - centres[j]
+            rest_bend = np.arccos(np.clip(u @ v / np.linalg.norm(u) / np.linalg.norm(v), -1.0, 1.0))
+            low[k], high[k] = low[k] - rest_bend, high[k] - rest_bend
+    return low, high
+
+
+def canonical_shoulders(skeleton: Skeleton, q: np.ndarray, sides: tuple[str, ...] = ("l", "r")) -> np.ndarray:
+    """Poses q (S, Q) with each shoulder's Euler angles (elevation, abduction, twist about
+    orthogonal axes) on the branch nearest the rest pose.
+
+    (a, b, c) and (a + pi, pi - b, c + pi) give the same rotation, so every marker (they ride
+    below the full twist) stays where it is, and the angles are wrapped to (-pi, pi]; only the
+    shoulder's frames before the full twist, which carry skin but no marker, tell the
+    branches apart. Of the two,
+    the smaller |angles|^2 is kept: the lower energy under the pose prior."""
+    q = np.array(q, dtype=np.float64)
+    names = skeleton.pose_dof_names
+    for side in sides:
+        cols = [names.index(f"shoulder_{side}.{role}") for role in ("elevation", "abduction", "twist")]
+        a, b, c = q[:, cols].T
+        wrap = lambda x: np.pi - np.mod(np.pi - x, 2.0 * np.pi)               # noqa: E731
+        first = np.stack([wrap(a), wrap(b), wrap(c)], axis=1)
+        second = np.stack([wrap(a + np.pi), wrap(np.pi - b), wrap(c + np.pi)], axis=1)
+        pick = ((second ** 2).sum(axis=1) < (first ** 2).sum(axis=1))[:, None]
+        q[:, cols] = np.where(pick, second, first)
+    return q
+
+
+def _segment_end(centres: np.ndarray, children: dict[int, int], joint: int) -> int:
+    """The first joint below ``joint`` (along ``children``: parent -> a child) away from its
+    centre (J, 3): twist frames share the elbow's origin."""
+    j = children[joint]
+    while np.linalg.norm(centres[j] - centres[joint]) < 1e-6 and j in children:
+        j = children[j]
+    return j
+
+
 def _quaternion_dofs(skeleton: Skeleton) -> np.ndarray:
     """(K, 4) pose DOF indices of every quaternion factor."""
     return np.array([f.dofs for fs in skeleton.rotations for f in fs if f.axis is None], dtype=np.int64)
@@ -590,6 +659,12 @@ def _terms(p: _Problem, x: np.ndarray, active: np.ndarray) -> _Terms:
     scalar_r.append((q[:, angles] * inv).ravel())
     scalar_c.append((col_q + np.arange(n_s)[:, None] * n_q + angles).ravel())
     scalar_v.append(np.tile(inv, n_s))
+    low, high = joint_ranges(sk)
+    bounded = np.flatnonzero(np.isfinite(low))
+    excess = q[:, bounded] - np.clip(q[:, bounded], low[bounded], high[bounded])           # (S, n)
+    scalar_r.append((excess / st.range_sigma_rad).ravel())
+    scalar_c.append((col_q + np.arange(n_s)[:, None] * n_q + bounded).ravel())
+    scalar_v.append(np.where(excess != 0.0, 1.0 / st.range_sigma_rad, 0.0).ravel())
     carrying = np.array([k for k, n in enumerate(sk.bone_dof_names) if n.endswith(".carrying")])
     scalar_r.append(b[carrying] / st.carrying_sigma_rad)
     scalar_c.append(carrying)
@@ -764,6 +839,17 @@ def _place_scans(skeleton: Skeleton, model: MarkerModel, rest_markers: np.ndarra
     return q, placements
 
 
+def _with_canonical_shoulders(p: _Problem, x: np.ndarray) -> np.ndarray:
+    """x with its poses' shoulders on their :func:`canonical_shoulders` branch, on the sides
+    where no marker rides on the frames that tell the branches apart (then the marker energy
+    is the same on both)."""
+    b, q, l = p.split(x)
+    sk = p.skeleton
+    sides = tuple(s for s in ("l", "r") if not np.isin(
+        [sk.index(f"shoulder_{s}"), sk.index(f"shoulder_twist50_{s}")], p.marker_joint).any())
+    return p.join(b, canonical_shoulders(sk, q, sides), l)
+
+
 def segment_targets(skeleton: Skeleton, marker_joint: np.ndarray, rest_markers: np.ndarray, scale: float,
                     measured: np.ndarray, active: np.ndarray, max_rms_m: float = 0.03
                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -860,6 +946,7 @@ def fit_subject(skeleton: Skeleton, model: MarkerModel, rest_markers: np.ndarray
             prior_rows=np.concatenate([rows, seg_j]), prior_targets=np.concatenate([targets, seg_c]),
             prior_sigmas=np.concatenate([sigmas, np.full(len(seg_j), settings.segment_sigma_m)]))
         x, _, its, _ = _levenberg_marquardt(guided, problem.join(b, q0, offsets), active, poses_only, np.inf)
+        x = _with_canonical_shoulders(problem, x)
         x, cost, its_all, converged = _levenberg_marquardt(problem, x, active, np.ones_like(poses_only),
                                                            settings.robust_scale)
         iterations += its + its_all

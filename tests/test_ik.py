@@ -174,6 +174,13 @@ def test_block_step_equals_the_dense_solve(skel, world, standard):
 def test_jacobian_matches_finite_differences(skel, world):
     problem, x, rng = noisy_problem(skel, world, 2, 0)
     model, measured = world["model"], problem.measured
+    # The standard scan's forearms and elbows beyond their ranges, so that those rows count.
+    low, high = ik.joint_ranges(skel)
+    names = skel.pose_dof_names
+    n_b = skel.n_bone_dofs
+    for name, value in (("forearm_l.twist", high), ("forearm_r.twist", low), ("elbow_l.flexion", low)):
+        k = names.index(name)
+        x[n_b + k] = value[k] + np.sign(value[k]) * 0.3
     active = np.ones(measured.shape[:2], dtype=bool)
     terms = ik._terms(problem, x, active)
     h = 1e-6
@@ -188,3 +195,37 @@ def test_jacobian_matches_finite_differences(skel, world):
                         / (2 * h) for k in cols], axis=1)
     analytic = terms.jac.toarray()[:, cols]
     assert np.abs(analytic - numeric).max() < 1e-5 * max(1.0, np.abs(numeric).max())
+
+
+def test_joint_ranges_bound_hinges_from_the_straight_limb_and_the_forearm_twist(skel):
+    low, high = ik.joint_ranges(skel)
+    names = skel.pose_dof_names
+    rest = rest_centres(skel, skel.rest_bones())
+    shoulder, elbow, wrist = (rest[skel.index(n)] for n in ("shoulder_l", "elbow_l", "wrist_l"))
+    u, v = elbow - shoulder, wrist - elbow
+    rest_bend = np.arccos(u @ v / np.linalg.norm(u) / np.linalg.norm(v))
+    k = names.index("elbow_l.flexion")
+    assert np.isclose(low[k], np.radians(-15.0) - rest_bend) and np.isclose(high[k], np.radians(160.0) - rest_bend)
+    assert 0.5 < rest_bend < 1.2        # the template's elbows rest bent
+    k = names.index("forearm_r.twist")
+    assert np.isclose(high[k], np.radians(100.0)) and np.isclose(low[k], -np.radians(100.0))
+    free = [n for n, lo in zip(names, low) if not np.isfinite(lo)]
+    assert "shoulder_l.twist" in free and "root.tx" in free and "hip_l.qw" in free
+
+
+def test_canonical_shoulders_keep_every_marker_frame_and_the_smaller_angles(skel):
+    rng = np.random.default_rng(3)
+    q = rng.normal(0.0, 2.5, (40, skel.n_pose_dofs))
+    q[:, :7] = 0.0
+    canon = ik.canonical_shoulders(skel, q)
+    before, after = (forward_kinematics(skel, p, skel.rest_bones()) for p in (q, canon))
+    half_twist = [skel.index(f"shoulder{t}_{s}") for s in "lr" for t in ("", "_twist50")]
+    others = [j for j in range(skel.n_joints) if j not in half_twist]
+    np.testing.assert_allclose(after[:, others], before[:, others], atol=1e-12)
+    cols = [skel.pose_dof_names.index(f"shoulder_{s}.{r}") for s in "lr" for r in ("elevation", "abduction", "twist")]
+    assert (np.abs(canon[:, cols]) <= np.pi + 1e-12).all()
+    rest_cols = np.setdiff1d(np.arange(skel.n_pose_dofs), cols)
+    assert (canon[:, rest_cols] == q[:, rest_cols]).all()
+    # The branch kept is the one nearer the rest pose: canonical twice is canonical once.
+    np.testing.assert_allclose(ik.canonical_shoulders(skel, canon), canon, atol=1e-12)
+    assert not np.allclose(after[:, half_twist], before[:, half_twist])
