@@ -7,7 +7,11 @@ more than two or exactly two scans (``_many_pose`` is the figure the issue's 10 
 about; ``_many_pose_by_subject`` gives it per subject), and ``_no_prior`` is the two-pose
 figure of a fit without the eq. 9 prior (what the prior buys). ``ik.bone_length_rms_mm`` compares, per subject, the
 distance of each joint centre to its parent's at the fitted bones with the same distance
-between the true rest joint centres. ``ik.swap_*_max_move_mm``: how far a swapped marker pair
+between the true rest joint centres. ``ik.segment_rotation_rms_deg`` (and ``_arms``): how far
+each limb segment's fitted orientation is from the truth, which joint centres do not show (a
+limb's twist about its own axis): per scan and segment, the angle between the fitted frame's
+rotation from rest and the rotation that best carries the segment's template vertices to
+their true positions (:func:`segment_rotation_errors`). ``ik.swap_*_max_move_mm``: how far a swapped marker pair
 in one scan of a two-pose subject moves its joint centres (:func:`swap_figures`). Reads
 ``truth/`` and is for benchmarking only.
 """
@@ -53,6 +57,50 @@ def _joint_errors(skeletons, world_dir: Path, skeleton: Skeleton) -> dict[str, n
     return out
 
 
+# Limb segments: the frame whose rotation moves them (the upper arm and forearm by their full
+# twist frames, which the distal half of each follows).
+SEGMENT_FRAMES = ("shoulder_twist100", "forearm_twist100", "hip", "knee")
+
+
+def segment_rotation_errors(bundle, skeletons, world_dir: Path, assets, min_weight: float = 0.7
+                            ) -> dict[str, np.ndarray]:
+    """Scan id -> (G,) orientation errors (radians) of the segments of :data:`SEGMENT_FRAMES`
+    (left then right): the rotation angle between the fitted frame's rotation from rest
+    M_{q,b,j} M_{0,b,j}^-1 and the Kabsch rotation of the template vertices the frame's weight
+    (the template's split MakeHuman weights) exceeds ``min_weight`` for, from rest to the
+    scan's true correspondences (in the world frame: the truth's placement applied)."""
+    import h5py
+
+    from .regions import split_joint_weights
+
+    skeleton, template = bundle.skeleton, bundle.template
+    weights = split_joint_weights(template.vertices, template.source_vertex, skeleton, assets)
+    frames = [skeleton.index(f"{name}_{side}") for side in "lr" for name in SEGMENT_FRAMES]
+    members = [np.flatnonzero(weights[:, j] > min_weight) for j in frames]
+    subject_bones = dict(zip(skeletons["subjects/ids"], skeletons["subjects/bones"]))
+    subject_ids = skeletons["subjects/ids"]
+    out = {}
+    for scan_id, pose, k in zip(skeletons["scans/ids"], skeletons["scans/poses"], skeletons["scans/subject"]):
+        bones = subject_bones[subject_ids[k]]
+        posed = forward_kinematics(skeleton, np.stack([pose, skeleton.zero_pose()]), bones)[:, frames, :3, :3]
+        fitted = posed[0] @ np.swapaxes(posed[1], -1, -2)
+        with h5py.File(world_dir / "truth" / "scans" / f"{scan_id}.h5", "r") as h5:
+            truth, placement = h5["correspondence"][()], h5["placement"][()]
+        angles = []
+        for g, v in enumerate(members):
+            true = placement[:3, :3] @ _kabsch(template.vertices[v], (truth[v] - placement[:3, 3]) @ placement[:3, :3])
+            cos = (np.trace(true.T @ fitted[g]) - 1.0) / 2.0
+            angles.append(np.arccos(np.clip(cos, -1.0, 1.0)))
+        out[str(scan_id)] = np.array(angles)
+    return out
+
+
+def _kabsch(source: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """(3, 3) rotation R minimising |R (source - mean) - (target - mean)|^2 over (N, 3) points."""
+    u, _, vt = np.linalg.svd((target - target.mean(axis=0)).T @ (source - source.mean(axis=0)))
+    return u @ np.diag([1.0, 1.0, np.sign(np.linalg.det(u @ vt))]) @ vt
+
+
 def _rms_mm(errors: list[np.ndarray]) -> float:
     return float(np.sqrt(np.mean(np.concatenate(errors) ** 2)) * 1000) if errors else float("nan")
 
@@ -93,6 +141,12 @@ def bench_figures(template_path: str | Path, skeletons_path: str | Path, world_d
             lengths.append(np.linalg.norm(rest[j] - rest[p]) - true)
     used = art["scans/marker_status"] == 1
     residuals = np.linalg.norm(art["scans/marker_residuals"], axis=2)[used]
+    from .assets import MakeHumanAssets
+
+    rotations = np.stack(list(segment_rotation_errors(bundle, art, world_dir, MakeHumanAssets()).values()))
+    arms = np.tile([name.endswith("twist100") for name in SEGMENT_FRAMES], 2)
+    figures |= {"segment_rotation_rms_deg": float(np.degrees(np.sqrt((rotations ** 2).mean()))),
+                "segment_rotation_rms_deg_arms": float(np.degrees(np.sqrt((rotations[:, arms] ** 2).mean())))}
     return figures | {"bone_length_rms_mm": _rms_mm([np.asarray(lengths)]),
                       "marker_rms_mm": _rms_mm([residuals]),
                       "seconds": float(art.attributes.get("seconds", float("nan"))),
