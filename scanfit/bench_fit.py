@@ -59,14 +59,17 @@ def train_figures(model: fit.Model, data: fit.FitData, char: fit.Character,
 HELDOUT = ("pose05-bent-elbows", "pose09-any")  # pose names of the many-pose subject kept out
 
 
-def fit_section(world, iterations: tuple[int, ...] = (10, 20, 80, 40), subject: str | None = None) -> dict:
+def fit_section(world, iterations: tuple[int, ...] = (10, 20, 80, 100), subject: str | None = None) -> dict:
     """Bench section: fit the world's first many-pose subject (or ``subject``) from the
     artifacts the earlier sections left under ``world.folder/work/bench`` (template, weights,
     skeletons, matched/), holding out the scans named in :data:`HELDOUT`; skipped when an
     input is missing. Settings are tuned on another many-pose subject than the reported one:
     on s01 of the small world, 80 + 40 iterations in the k stages instead of 40 + 20 gave train
     RMS 3.05 instead of 3.29 mm (held-out arm 9.7 vs 9.6 mm) in 1.7 times the time; rounds of
-    10 instead of 25 L-BFGS-B iterations were worse (3.11 vs 2.66 mm after the k stage)."""
+    10 instead of 25 L-BFGS-B iterations were worse (3.11 vs 2.66 mm after the k stage). With the
+    exact dress-and-offset solve, 100 instead of 40 iterations after the variance update (the
+    fit still lowers the energy there): s01 train 2.78 vs 2.96 mm, held-out arm 12.19 vs 11.97
+    mm; s00 train 2.91 vs 3.03 mm, held-out arm 8.67 vs 8.68 mm."""
     import resource
     import time
     from pathlib import Path
