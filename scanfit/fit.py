@@ -696,7 +696,9 @@ class FitSettings:
     gradient iterations of the exact offset solve per round at most (:func:`solve_offsets`);
     tolerance: a round that lowers the energy by less than this fraction ends the stage;
     trust_standard: weight 1 on the standard scan; block_solvers False: L-BFGS-B alone on every block of the stage (the
-    paper's optimiser, kept for comparison)."""
+    paper's optimiser, kept for comparison); correctives False: no stage fits the offsets, which
+    stay at the start's (zero): the SSD-alone character of the same schedule, the baseline the
+    correctives are measured against."""
 
     iterations: tuple[int, ...] = (40, 60, 100, 100)
     segment: int = 25
@@ -708,6 +710,7 @@ class FitSettings:
     tolerance: float = 1e-6
     trust_standard: bool = True
     block_solvers: bool = True
+    correctives: bool = True
 
 
 @dataclass
@@ -749,7 +752,7 @@ class Fitter:
         var = s.var
         if s.stage == len(SCHEDULE) - 1 and s.spent == 0:
             var = estimate(residuals(self.model, self.data, s.char, cfg.trust_standard), self.model)
-        blocks, char = SCHEDULE[s.stage], s.char
+        blocks, char = tuple(b for b in SCHEDULE[s.stage] if cfg.correctives or b != "offsets"), s.char
         before = energy(self.model, self.data, char, var, cfg.trust_standard)[0]["total"]
         rest = blocks
         if cfg.block_solvers:

@@ -118,3 +118,22 @@ def test_fit_recovers_a_synthetic_character(syn):
     energies = [row[2] for row in fitter.state.log]
     assert np.all(np.diff(energies) <= 1e-9 * abs(energies[0]))
     assert end < 3.0 and end < 0.1 * start, (start, end)
+
+
+def test_fit_without_correctives_keeps_the_offsets_at_zero(syn):
+    """The SSD-alone baseline (FitSettings.correctives False): same schedule, k stays 0, the
+    energy still falls, and it cannot reach the pose-dependent shape the correctives fit."""
+    rms = lambda c: 1e3 * np.sqrt(((fit.posed(syn.model, c) - fit.posed(syn.model, syn.truth)) ** 2).sum(-1).mean())
+    ends = {}
+    for correctives in (True, False):
+        settings = fit.FitSettings(iterations=(5, 10, 25, 10), segment=15, correctives=correctives)
+        fitter = fit.Fitter(syn.model, syn.data, fit.FitState(0, 0, syn.start, fit.Variances()), settings)
+        while not fitter.state.done:
+            fitter.step()
+        energies = [row[2] for row in fitter.state.log if row[0] < len(fit.SCHEDULE) - 1]
+        assert np.all(np.diff(energies) <= 1e-9 * abs(energies[0]))
+        ends[correctives] = rms(fitter.state.char)
+        if not correctives:
+            assert not fitter.state.char.offsets.any()
+    assert np.abs(syn.truth.offsets).max() > 0
+    assert ends[True] < ends[False], ends
