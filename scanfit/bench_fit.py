@@ -2,9 +2,14 @@
 
 - ``train_rms_mm``: RMS over observed vertices of the fitted model against the matched scans;
 - ``heldout_rms_mm``: on the subject's held-out scans, fitting only their poses (Gauss-Newton,
-  everything else fixed); ``heldout_rms_mm_ssd`` the same with k = 0 (SSD alone); ``*_arm`` the
-  same two restricted to the arm regions (the influence regions of the shoulder, elbow, forearm
-  and wrist frames);
+  everything else fixed);
+- ``heldout_rms_mm_ssd``: the same for an SSD-alone character, fitted to the same training scans
+  with the same schedule but no correctives (k = 0 throughout, ``FitSettings.correctives``
+  False): the baseline the correctives must beat;
+- ``heldout_rms_mm_k0``: the corrective character with its k zeroed (its dress was solved jointly
+  with k, so this is not an SSD fit: it shows how much of the shape the offsets carry);
+- ``*_arm``: each of the three restricted to the arm regions (the influence regions of the
+  shoulder, elbow, forearm and wrist frames);
 - ``truth_rms_mm``: the model's posed vertices against the true correspondences of the
   training scans (all vertices, holes included) — reads ``truth/``, for benchmarking only.
 """
@@ -27,17 +32,19 @@ def _rms_mm(diff: np.ndarray, seen: np.ndarray) -> float:
     return 1e3 * float(np.sqrt((diff[seen] ** 2).sum(axis=-1).mean())) if seen.any() else float("nan")
 
 
-def heldout_figures(model: fit.Model, char: fit.Character, targets: np.ndarray, confidence: np.ndarray,
-                    poses: np.ndarray, arm: np.ndarray, iterations: int = 10) -> dict[str, float]:
-    """Held-out RMS (mm) with correctives and with k = 0, over observed and arm vertices.
+def heldout_figures(model: fit.Model, chars: dict[str, fit.Character], targets: np.ndarray,
+                    confidence: np.ndarray, poses: np.ndarray, arm: np.ndarray,
+                    iterations: int = 10) -> dict[str, float]:
+    """Held-out RMS (mm) of each character of ``chars`` (key suffix -> character), fitting only
+    the poses of the held-out scans, over observed and over arm vertices.
 
     targets (H, V, 3), confidence (H, V), poses (H, Q) starting poses; arm (V,) bool.
     """
     data = fit.FitData(targets, confidence, None)
     seen = data.data_weights(False) > 0
     out = {}
-    for suffix, offsets in (("", char.offsets), ("_ssd", np.zeros_like(char.offsets))):
-        held = fit.replace(char, poses=np.asarray(poses, float), offsets=offsets)
+    for suffix, char in chars.items():
+        held = fit.replace(char, poses=np.asarray(poses, float))
         held = fit.solve_poses(model, data, held, fit.Variances(), iterations, trust_standard=False)
         diff = fit.posed(model, held) - np.nan_to_num(targets)
         out[f"heldout_rms_mm{suffix}"] = _rms_mm(diff, seen)
@@ -92,14 +99,17 @@ def fit_section(world, iterations: tuple[int, ...] = (10, 20, 80, 100), subject:
     missing = [str(p) for p in needed if not p.is_file()]
     if missing:
         return {"skipped": f"missing inputs: {', '.join(missing[:3])}{' ...' if len(missing) > 3 else ''}"}
-    start = time.perf_counter()
-    settings = fit.FitSettings(iterations=iterations)
-    args = (world.project, subject.id, needed[0], needed[1], needed[2], folder / "matched", settings)
-    job = load_job(*args, holdout=heldout)
-    out = folder / f"character_{subject.id}.h5"
-    run_job(job, out, restart=True, echo=lambda _m: None)
-    seconds = time.perf_counter() - start
-    _, state, _, _ = load_character(out, job.bundle)
+    chars, seconds = {}, {}
+    for suffix, correctives in (("", True), ("_ssd", False)):
+        start = time.perf_counter()
+        settings = fit.FitSettings(iterations=iterations, correctives=correctives)
+        args = (world.project, subject.id, needed[0], needed[1], needed[2], folder / "matched", settings)
+        job = load_job(*args, holdout=heldout)
+        out = folder / f"character_{subject.id}{suffix}.h5"
+        run_job(job, out, restart=True, echo=lambda _m: None)
+        seconds[suffix] = time.perf_counter() - start
+        chars[suffix] = load_character(out, job.bundle)[1]
+    state = chars[""]
     truth = []
     for scan_id in job.scan_ids:
         with h5py.File(Path(world.truth) / "scans" / f"{scan_id}.h5", "r") as h5:
@@ -107,10 +117,13 @@ def fit_section(world, iterations: tuple[int, ...] = (10, 20, 80, 100), subject:
     figures = train_figures(job.model, job.data, state.char, np.stack(truth))
     held = load_job(*args, holdout=tuple(i for i in job.scan_ids))
     poses = read_poses(needed[2], job.bundle)
-    figures |= heldout_figures(job.model, state.char, held.data.targets, held.data.confidence,
+    candidates = {"": state.char, "_ssd": chars["_ssd"].char,
+                  "_k0": fit.replace(state.char, offsets=np.zeros_like(state.char.offsets))}
+    figures |= heldout_figures(job.model, candidates, held.data.targets, held.data.confidence,
                                np.stack([poses[i].q for i in held.scan_ids]), arm_mask(job.bundle))
+    figures["train_rms_mm_ssd"] = train_figures(job.model, job.data, chars["_ssd"].char)["train_rms_mm"]
     v = state.var
-    figures |= {"seconds": seconds, "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+    figures |= {"seconds": seconds[""], "seconds_ssd": seconds["_ssd"], "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
                 "variances": {"sigma_v_mm": 1e3 * float(np.sqrt(v.v)), "sigma_b_mm": 1e3 * float(np.sqrt(v.b)),
                               "sigma_s": float(np.sqrt(v.s)), "sigma_k_mm": 1e3 * float(np.sqrt(v.k))},
                 "subject": subject.id, "n_train": len(job.scan_ids), "n_heldout": len(held.scan_ids)}
