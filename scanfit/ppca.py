@@ -432,7 +432,7 @@ def solve_bones(model: fit.Model, subjects: list[Subject], state: PpcaState, ite
 
 
 def solve_basis(model: fit.Model, subjects: list[Subject], state: PpcaState, chunk: int = 512,
-                only_if_lower: bool = True, offsets: bool = True, offset_iterations: int = 100,
+                only_if_lower: bool = True, offsets: bool = True, offset_iterations: int = 30,
                 offset_tolerance: float = 1e-4) -> Basis:
     """The dress and offset rows of [c̄ W] lowering E given x, q, b and s, mirror-symmetric and
     kept only if E drops (``only_if_lower``); ``offsets=False`` solves the dress rows alone.
@@ -568,7 +568,7 @@ def _offset_preconditioner(model: fit.Model, system: OffsetSystem, var: fit.Vari
 
 
 def solve_offset_rows(model: fit.Model, system: OffsetSystem, start: np.ndarray, var: fit.Variances,
-                      iterations: int = 100, tolerance: float = 1e-4, chunk: int = 512) -> np.ndarray:
+                      iterations: int = 30, tolerance: float = 1e-4, chunk: int = 512) -> np.ndarray:
     """The offset rows theta = [k̄ W_k] (Ko+1, N, 3) minimising E, the rest of the model fixed,
     mirror-symmetric (each theta_m mirrored as the character's offsets are).
 
@@ -653,14 +653,16 @@ class PPCA:
     latent_iterations, bone_iterations: Levenberg-Marquardt steps per subject / bone block and sweep;
     weight_iterations: L-BFGS-B iterations on the shared weights s per sweep (0: s kept);
     offset_iterations, offset_tolerance: conjugate-gradient iterations at most and relative
-    residual of the offset rows' solve per basis block (:func:`solve_offset_rows`);
+    residual of the offset rows' solve per basis block (:func:`solve_offset_rows`; on the small
+    world 25 iterations came within 0.02 % of 100's energy drop, 10 s against 21 s CPU, and
+    bench ppca gave train RMS 3.112 mm with 30 against 3.115 with 100);
     seed: for the components beyond the bones' rank.
     Fitted attributes: ``basis_``, ``latents_`` (S, K), ``poses_`` (T, Q), ``variances_``, ``log_``.
     """
 
     def __init__(self, n_components: int = 9, offset_components: int = 3, iterations: int = 3,
                  variance_iteration: int | None = None, latent_iterations: int = 4, bone_iterations: int = 2,
-                 weight_iterations: int = 10, offset_iterations: int = 100, offset_tolerance: float = 1e-4,
+                 weight_iterations: int = 10, offset_iterations: int = 30, offset_tolerance: float = 1e-4,
                  seed: int = 0):
         if not 0 <= offset_components <= n_components:
             raise ValueError("PPCA: offset_components must be within 0..n_components")
