@@ -76,7 +76,10 @@ def fit_section(world, iterations: tuple[int, ...] = (10, 20, 80, 100), subject:
     10 instead of 25 L-BFGS-B iterations were worse (3.11 vs 2.66 mm after the k stage). With the
     exact dress-and-offset solve, 100 instead of 40 iterations after the variance update (the
     fit still lowers the energy there): s01 train 2.78 vs 2.96 mm, held-out arm 12.19 vs 11.97
-    mm; s00 train 2.91 vs 3.03 mm, held-out arm 8.67 vs 8.68 mm."""
+    mm; s00 train 2.91 vs 3.03 mm, held-out arm 8.67 vs 8.68 mm. Against the SSD-alone
+    character (same schedule, k = 0 throughout) the held-out arm error falls only 16 % on s00
+    (8.67 vs 10.30 mm) and rises 2 % on s01 (12.19 vs 11.97) of the 08d1c74 chain, and falls 9 %
+    on s00 (5.79 vs 6.35) of the chain rebuilt with 8829251's IK joint ranges."""
     import resource
     import time
     from pathlib import Path
