@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field
+from functools import cached_property
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -529,9 +530,8 @@ def canonical_shoulders(skeleton: Skeleton, q: np.ndarray, sides: tuple[str, ...
     for side in sides:
         cols = [names.index(f"shoulder_{side}.{role}") for role in ("elevation", "abduction", "twist")]
         a, b, c = q[:, cols].T
-        wrap = lambda x: np.pi - np.mod(np.pi - x, 2.0 * np.pi)               # noqa: E731
-        first = np.stack([wrap(a), wrap(b), wrap(c)], axis=1)
-        second = np.stack([wrap(a + np.pi), wrap(np.pi - b), wrap(c + np.pi)], axis=1)
+        first = _wrapped(np.stack([a, b, c], axis=1))
+        second = _wrapped(np.stack([a + np.pi, np.pi - b, c + np.pi], axis=1))
         pick = ((second ** 2).sum(axis=1) < (first ** 2).sum(axis=1))[:, None]
         q[:, cols] = np.where(pick, second, first)
     return q
@@ -572,6 +572,11 @@ class _Problem:
     @property
     def sizes(self) -> tuple[int, int, int]:
         return self.skeleton.n_bone_dofs, self.measured.shape[0], self.measured.shape[1]
+
+    @cached_property
+    def ranges(self) -> tuple[np.ndarray, np.ndarray]:
+        """:func:`joint_ranges` of the skeleton, once per problem rather than per evaluation."""
+        return joint_ranges(self.skeleton)
 
     def split(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         n_b, n_s, n_m = self.sizes
@@ -659,7 +664,7 @@ def _terms(p: _Problem, x: np.ndarray, active: np.ndarray) -> _Terms:
     scalar_r.append((q[:, angles] * inv).ravel())
     scalar_c.append((col_q + np.arange(n_s)[:, None] * n_q + angles).ravel())
     scalar_v.append(np.tile(inv, n_s))
-    low, high = joint_ranges(sk)
+    low, high = p.ranges
     bounded = np.flatnonzero(np.isfinite(low))
     excess = q[:, bounded] - np.clip(q[:, bounded], low[bounded], high[bounded])           # (S, n)
     scalar_r.append((excess / st.range_sigma_rad).ravel())
@@ -837,6 +842,11 @@ def _place_scans(skeleton: Skeleton, model: MarkerModel, rest_markers: np.ndarra
         q[s, :3] = scale * rot @ root + t - root
         placements.append((scale, rot, t))
     return q, placements
+
+
+def _wrapped(angles: np.ndarray) -> np.ndarray:
+    """Angles (radians) in (-pi, pi]."""
+    return np.pi - np.mod(np.pi - angles, 2.0 * np.pi)
 
 
 def _with_canonical_shoulders(p: _Problem, x: np.ndarray) -> np.ndarray:
