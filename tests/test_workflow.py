@@ -213,10 +213,14 @@ def test_slurm_time_limit_cuts_the_fit_which_resubmits_and_resumes(tiny_world: P
         cut = [p for p in (tmp_path / ".snakemake" / "slurm_logs" / "rule_fit" / subject).glob("*.log")
                if re.search(r"CANCELLED AT \S+ DUE TO TIME LIMIT", p.read_text())]
         assert cut, log[-3000:]
-        assert "SLURM status is: 'TIMEOUT'" in log and "Trying to restart job" in log
-        assert log.count("has been submitted with SLURM jobid") == len(cut) + 1
+        assert "Trying to restart job" in log
+        # Every resubmission followed a time limit. On a loaded machine a job can also reach
+        # its limit after the fit inside it has finished (in Snakemake's wrap-up; seen once,
+        # its log then has no CANCELLED line), which costs one more, idle, submission.
+        submitted = log.count("has been submitted with SLURM jobid")
+        assert log.count("SLURM status is: 'TIMEOUT'") == submitted - 1 >= len(cut), log[-3000:]
         stage_log = (out / "characters" / f"{subject}.checkpoint.h5.log").read_text()
-        assert stage_log.count("fit: stopped by signal 15") == len(cut), stage_log
+        assert 1 <= stage_log.count("fit: stopped by signal 15") <= submitted - 1, stage_log
         assert "resuming at stage" in stage_log.partition("fit: stopped by signal 15")[2], stage_log
         assert read_artifact(character, "character").attributes["status"] == "complete"
         assert by_hand.wait(timeout=600) == 0, by_hand.stderr.read()[-3000:]
