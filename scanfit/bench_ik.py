@@ -71,6 +71,7 @@ def segment_rotation_errors(bundle, skeletons, world_dir: Path, assets, min_weig
     scan's true correspondences (in the world frame: the truth's placement applied)."""
     import h5py
 
+    from .ik import _kabsch
     from .regions import split_joint_weights
 
     skeleton, template = bundle.skeleton, bundle.template
@@ -88,17 +89,12 @@ def segment_rotation_errors(bundle, skeletons, world_dir: Path, assets, min_weig
             truth, placement = h5["correspondence"][()], h5["placement"][()]
         angles = []
         for g, v in enumerate(members):
-            true = placement[:3, :3] @ _kabsch(template.vertices[v], (truth[v] - placement[:3, 3]) @ placement[:3, :3])
+            rest_to_truth = _kabsch(template.vertices[v], (truth[v] - placement[:3, 3]) @ placement[:3, :3], False)[1]
+            true = placement[:3, :3] @ rest_to_truth
             cos = (np.trace(true.T @ fitted[g]) - 1.0) / 2.0
             angles.append(np.arccos(np.clip(cos, -1.0, 1.0)))
         out[str(scan_id)] = np.array(angles)
     return out
-
-
-def _kabsch(source: np.ndarray, target: np.ndarray) -> np.ndarray:
-    """(3, 3) rotation R minimising |R (source - mean) - (target - mean)|^2 over (N, 3) points."""
-    u, _, vt = np.linalg.svd((target - target.mean(axis=0)).T @ (source - source.mean(axis=0)))
-    return u @ np.diag([1.0, 1.0, np.sign(np.linalg.det(u @ vt))]) @ vt
 
 
 def _rms_mm(errors: list[np.ndarray]) -> float:
