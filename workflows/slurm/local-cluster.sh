@@ -14,12 +14,35 @@ env_lines() {
     echo "export SLURM_CONF=$state/slurm.conf"
 }
 
+# True when LINKED (where the system config links to) is another local cluster's config whose
+# daemons no longer run: a run killed before its stop leaves exactly that behind.
+abandoned_link() {
+    local linked="$1" dir pidfile pid
+    [ -n "$linked" ] || return 1
+    [ ! -e "$linked" ] && return 0
+    grep -q '^ClusterName=scanfit-local$' "$linked" || return 1
+    dir="$(dirname "$linked")"
+    for pidfile in "$dir/slurmctld.pid" "$dir/slurmd.pid" "$dir/munge/munged.pid"; do
+        [ -f "$pidfile" ] || continue
+        pid="$(cat "$pidfile")"
+        # By name too: after a reboot the pid may belong to something else.
+        case "$(cat "/proc/$pid/comm" 2>/dev/null)" in slurmctld | slurmd | munged) return 1 ;; esac
+    done
+    return 0
+}
+
 case "$action" in
 start)
     # Checked before any daemon starts, so that a refusal leaves nothing running.
-    if [ -e "$SYSTEM_CONF" ] && [ "$(readlink "$SYSTEM_CONF")" != "$state/slurm.conf" ]; then
-        echo "local-cluster: $SYSTEM_CONF exists and is not ours; refusing to replace it" >&2
-        exit 1
+    if [ -e "$SYSTEM_CONF" ] || [ -L "$SYSTEM_CONF" ]; then
+        linked="$(readlink "$SYSTEM_CONF" || true)"
+        if [ "$linked" != "$state/slurm.conf" ]; then
+            if ! abandoned_link "$linked"; then
+                echo "local-cluster: $SYSTEM_CONF exists and is not ours; refusing to replace it" >&2
+                exit 1
+            fi
+            echo "local-cluster: replacing $SYSTEM_CONF, left by a cluster whose daemons are gone ($linked)" >&2
+        fi
     fi
     mkdir -p "$state"/{ctld,spool,munge}
     chmod 700 "$state/munge"
