@@ -71,7 +71,7 @@ def segment_rotation_errors(bundle, skeletons, world_dir: Path, assets, min_weig
     scan's true correspondences (in the world frame: the truth's placement applied)."""
     import h5py
 
-    from .ik import _kabsch
+    from .ik import kabsch
     from .regions import split_joint_weights
 
     skeleton, template = bundle.skeleton, bundle.template
@@ -89,7 +89,7 @@ def segment_rotation_errors(bundle, skeletons, world_dir: Path, assets, min_weig
             truth, placement = h5["correspondence"][()], h5["placement"][()]
         angles = []
         for g, v in enumerate(members):
-            rest_to_truth = _kabsch(template.vertices[v], (truth[v] - placement[:3, 3]) @ placement[:3, :3], False)[1]
+            rest_to_truth = kabsch(template.vertices[v], (truth[v] - placement[:3, 3]) @ placement[:3, :3], False)[1]
             true = placement[:3, :3] @ rest_to_truth
             cos = (np.trace(true.T @ fitted[g]) - 1.0) / 2.0
             angles.append(np.arccos(np.clip(cos, -1.0, 1.0)))

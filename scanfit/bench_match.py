@@ -151,8 +151,7 @@ def bench_figures(template_path: str | Path, weights_path: str | Path, skeletons
     all) into ``work`` and return the nested ``match`` figures (see the module)."""
     from stages import match as stage
 
-    from .assets import default_assets
-    from .world.build import _triangles
+    from .world.novel import body_triangles
 
     world_dir, work = Path(world_dir), Path(work)
     bundle = load_template(template_path)
@@ -160,7 +159,7 @@ def bench_figures(template_path: str | Path, weights_path: str | Path, skeletons
     entries, known = stage.scan_entries(world_dir / "project.yaml", None)
     entries = [e for e in entries if not scan_ids or e.id in scan_ids]
     ids = tuple(e.id for e in entries)
-    triangles = _triangles(default_assets())
+    triangles = body_triangles()
 
     def ours_on(subset: tuple[str, ...]) -> dict:
         same = _figures({k: v for k, v in ours.items() if k in subset}, world_dir, triangles, source_vertex)

@@ -23,7 +23,7 @@ from .skeleton import Skeleton, forward_kinematics, forward_kinematics_jacobian,
 from .skinning import lbs, rigid_inverse
 
 
-def _kabsch(source: np.ndarray, target: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def kabsch(source: np.ndarray, target: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Rotation (3, 3) and translation (3,) minimising ||R source + t - target||, points (N, 3)."""
     cs, ct = source.mean(axis=0), target.mean(axis=0)
     u, _, vt = np.linalg.svd((source - cs).T @ (target - ct))
@@ -42,7 +42,7 @@ def fit_pose(skeleton: Skeleton, bones: np.ndarray, dress: np.ndarray, weights: 
     from scipy.spatial.transform import Rotation
 
     q = skeleton.zero_pose()
-    rot, trans = _kabsch(dress, target)
+    rot, trans = kabsch(dress, target)
     x, y, z, w = Rotation.from_matrix(rot).as_quat()
     quat = np.array([w, x, y, z]) * (1.0 if w >= 0 else -1.0)  # w >= 0: far from (1 + d0) = 0
     centre = skeleton.root_position

@@ -30,7 +30,7 @@ import scipy.sparse as sp
 
 from . import correctives as cv
 from .errors import ScanfitError
-from .skeleton import Skeleton, _quaternion_offset, fk_layout, forward_kinematics
+from .skeleton import Skeleton, quaternion_offset, fk_layout, forward_kinematics
 from .skinning import rigid_inverse
 
 # Poses whose kinematics and RBF values are computed together (numpy overhead amortised, the
@@ -327,8 +327,8 @@ def _quaternion_map() -> np.ndarray:
     d = np.eye(4) - np.array([1.0, 0.0, 0.0, 0.0])
     pairs = [(k, l) for k in range(4) for l in range(4)]
     mixed = np.stack([(np.eye(4)[k] + np.eye(4)[l]) / np.sqrt(2.0) - [1.0, 0, 0, 0] for k, l in pairs])
-    single = _quaternion_offset(d)[0]
-    polar = _quaternion_offset(mixed)[0].reshape(4, 4, 3, 3) - 0.5 * (single[:, None] + single[None, :])
+    single = quaternion_offset(d)[0]
+    polar = quaternion_offset(mixed)[0].reshape(4, 4, 3, 3) - 0.5 * (single[:, None] + single[None, :])
     m = np.where(np.eye(4, dtype=bool)[:, :, None, None], single[:, None], polar)
     return np.rint(m).reshape(16, 9)
 

@@ -417,7 +417,7 @@ def check_scan(markers: np.ndarray, settings: IkSettings) -> str | None:
     return None
 
 
-def _kabsch(model: np.ndarray, data: np.ndarray, scale: bool) -> tuple[float, np.ndarray, np.ndarray]:
+def kabsch(model: np.ndarray, data: np.ndarray, scale: bool) -> tuple[float, np.ndarray, np.ndarray]:
     """Similarity (s, R, t) minimising |s R model + t - data|^2 over (K, 3) point pairs (Umeyama)."""
     mu_m, mu_d = model.mean(axis=0), data.mean(axis=0)
     a, b = model - mu_m, data - mu_d
@@ -429,10 +429,10 @@ def _kabsch(model: np.ndarray, data: np.ndarray, scale: bool) -> tuple[float, np
 
 
 def _robust_placement(model: np.ndarray, data: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
-    """:func:`_kabsch` with scale, refitted twice without pairs far off the fit (mislabels)."""
+    """:func:`kabsch` with scale, refitted twice without pairs far off the fit (mislabels)."""
     keep = np.ones(len(model), dtype=bool)
     for _ in range(3):
-        s, rot, t = _kabsch(model[keep], data[keep], scale=True)
+        s, rot, t = kabsch(model[keep], data[keep], scale=True)
         err = np.linalg.norm(s * model @ rot.T + t - data, axis=1)
         keep = err <= max(3.0 * np.median(err), 0.02)
     return s, rot, t
@@ -879,7 +879,7 @@ def segment_targets(skeleton: Skeleton, marker_joint: np.ndarray, rest_markers: 
         idx = np.flatnonzero(marker_joint == j)
         for s in np.flatnonzero(active[:, idx].sum(axis=1) >= 3):
             use = idx[active[s, idx]]
-            _, rot, t = _kabsch(model[use], measured[s, use], scale=False)
+            _, rot, t = kabsch(model[use], measured[s, use], scale=False)
             rms = np.sqrt(((model[use] @ rot.T + t - measured[s, use])**2).sum(axis=1).mean())
             if rms <= max_rms_m:
                 out_s.append(s)

@@ -375,7 +375,7 @@ def _skew(axis: np.ndarray) -> np.ndarray:
     return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
 
 
-def _quaternion_offset(d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def quaternion_offset(d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Rotation of the normalised quaternion (1 + d0, d1, d2, d3).
 
     d: (P, 4). Returns R (P, 3, 3) and dR/dd (P, 4, 3, 3), normalisation included.
@@ -571,7 +571,7 @@ def _local_rotations(table: _Rotations, x: np.ndarray, derivatives: bool):
     # Quaternions, then axis rotations (either may be absent from a subset of the joints).
     parts, d_parts = [np.broadcast_to(np.eye(3), (n_p, 1, 3, 3))], []
     if len(table.quat_dofs):
-        quat, d_quat = _quaternion_offset(x[:, table.quat_dofs].reshape(-1, 4))
+        quat, d_quat = quaternion_offset(x[:, table.quat_dofs].reshape(-1, 4))
         parts.append(quat.reshape(n_p, -1, 3, 3))
         d_parts.append(d_quat.reshape(n_p, -1, 3, 3))
     if len(table.axis_column):

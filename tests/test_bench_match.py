@@ -52,10 +52,10 @@ def _body(world: Path, scan_id: str) -> tuple[np.ndarray, np.ndarray]:
 def test_figures_match_the_truth_computed_independently(bench):
     figures, world, work = bench["figures"], bench["world"], bench["work"]
     bundle = load_template(bench["paths"]["template"])
+    from scanfit.world.build import hm08_triangles
     from scanfit.assets import default_assets
-    from scanfit.world.build import _triangles
 
-    triangles = _triangles(default_assets())
+    triangles = hm08_triangles(default_assets())
     ids = sorted(p.stem for p in (work / "matched").glob("*.h5"))
     assert len(ids) == 2 and figures["n_scans"] == 2 and figures["n_failed"] == 0
     corr, surface = [], []

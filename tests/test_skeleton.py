@@ -86,7 +86,7 @@ def reference_fk(skel, q, b):
             mats, derivs = [], []                            # derivs: [(column, dR_factor)]
             for f in factors:
                 if f.axis is None:
-                    r, dr = sk._quaternion_offset(x[None, list(f.dofs)])
+                    r, dr = sk.quaternion_offset(x[None, list(f.dofs)])
                     mats.append(r[0])
                     derivs.append([(k, dr[0, i]) for i, k in enumerate(f.dofs)])
                 else:

@@ -111,7 +111,8 @@ def prepare_directory(path: Path, force: bool) -> None:
     path.mkdir(parents=True, exist_ok=True)
 
 
-def _triangles(assets: MakeHumanAssets) -> np.ndarray:
+def hm08_triangles(assets: MakeHumanAssets) -> np.ndarray:
+    """(T, 3) int64 triangles of the HM08 body: its quads split along their first diagonal."""
     quads = assets.body_faces
     return np.concatenate([quads[:, [0, 1, 2]], quads[:, [0, 2, 3]]])
 
@@ -313,7 +314,7 @@ def build_world(folder: str | Path, preset: Preset | str = "small", seed: int = 
     root = Path(folder)
     prepare_directory(root, force)
     assets = assets or default_assets()
-    ctx = WorldContext(assets, build_template(assets), _triangles(assets), preset.scanner)
+    ctx = WorldContext(assets, build_template(assets), hm08_triangles(assets), preset.scanner)
 
     poses_per_subject = list(preset.many_pose) + [2] * preset.two_pose
     seeds = np.random.SeedSequence(seed).spawn(len(poses_per_subject))

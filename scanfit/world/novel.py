@@ -45,10 +45,10 @@ def body_triangles() -> np.ndarray:
     """(T, 3) int64 triangles of the HM08 body (its quads split), over its 13380 vertices: the
     true surface of :attr:`NovelPose.body` and of the truth's ``hm08_body``."""
     from ..assets import default_assets
-    from .build import _triangles
+    from .build import hm08_triangles
 
     # The world builder's own split, so the surface is the one the scans were sampled from.
-    return _triangles(default_assets())
+    return hm08_triangles(default_assets())
 
 
 class _Subject:
