@@ -142,6 +142,35 @@ def test_local_workflow_killed_during_fit_resumes_to_the_same_character(tiny_wor
     assert (out / "skeletons.h5").stat().st_mtime_ns == stamp
 
 
+def test_local_cluster_replaces_only_an_abandoned_system_config(tmp_path):
+    """start links /etc/slurm/slurm.conf to its own config; a link a killed run left behind
+    (its daemons gone, or its folder deleted) is replaced, anything else is refused."""
+    def abandoned(conf: Path) -> bool:
+        return subprocess.run(["bash", str(CLUSTER), "abandoned", str(conf)], capture_output=True).returncode == 0
+
+    left = tmp_path / "left"
+    left.mkdir()
+    (left / "slurm.conf").write_text("ClusterName=scanfit-local\nSlurmctldHost=localhost\n")
+    dead = subprocess.Popen(["true"])
+    dead.wait()
+    (left / "slurmctld.pid").write_text(f"{dead.pid}\n")
+    assert abandoned(left / "slurm.conf")
+    assert abandoned(tmp_path / "deleted" / "slurm.conf")
+    # A live daemon (a process by that name) keeps the link: another cluster is running.
+    daemon = tmp_path / "slurmd"
+    shutil.copy(shutil.which("sleep"), daemon)
+    live = subprocess.Popen([str(daemon), "30"])
+    try:
+        (left / "slurmd.pid").write_text(f"{live.pid}\n")
+        assert not abandoned(left / "slurm.conf")
+    finally:
+        live.kill()
+        live.wait()
+    foreign = tmp_path / "site.conf"
+    foreign.write_text("ClusterName=production\n")
+    assert not abandoned(foreign)
+
+
 @pytest.fixture(scope="module")
 def slurm_cluster(tmp_path_factory) -> dict:
     """A one-node Slurm on localhost for this module's tests, or the running cluster whose

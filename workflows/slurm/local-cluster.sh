@@ -3,10 +3,11 @@
 #   local-cluster.sh start STATE_DIR   configure munge + slurmctld + slurmd under STATE_DIR, start them
 #   local-cluster.sh stop STATE_DIR    stop every daemon started there, by its pid
 #   local-cluster.sh env STATE_DIR     print the environment clients need (eval it)
+#   local-cluster.sh abandoned CONF    exit 0 if start would replace a system config linked to CONF
 # Needs Debian's slurmctld, slurmd, slurm-client and munge (installed by scripts/install-slurm.sh),
 # and root (slurmd runs jobs as their user). No systemd or cgroups: proctrack/linuxproc, task/none.
 set -euo pipefail
-action="${1:?usage: local-cluster.sh start|stop|env STATE_DIR}"
+action="${1:?usage: local-cluster.sh start|stop|env STATE_DIR | abandoned CONF}"
 state="$(realpath -m "${2:?state dir required}")"
 SYSTEM_CONF=/etc/slurm/slurm.conf
 
@@ -118,8 +119,11 @@ stop)
 env)
     env_lines
     ;;
+abandoned)
+    abandoned_link "${2:?config path required}"
+    ;;
 *)
-    echo "usage: local-cluster.sh start|stop|env STATE_DIR" >&2
+    echo "usage: local-cluster.sh start|stop|env STATE_DIR | abandoned CONF" >&2
     exit 2
     ;;
 esac
