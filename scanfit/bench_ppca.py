@@ -172,7 +172,7 @@ def ppca_section(world, iterations: int = 4) -> dict:
     run_job(job, folder / "model.h5", restart=True, echo=lambda _m: None)
     figures = model_figures(world, folder / "model.h5")
     return figures | {"train_seconds": time.perf_counter() - start - figures["evaluation_seconds"],
-                      "n_components": est.n_components, "offset_components": est.offset_components,
+                      "n_components": est.n_components, "offset_components": est.offset_components_of(job.subjects),
                       "iterations": iterations, "character": None if character is None else str(character)}
 
 

@@ -34,7 +34,9 @@ The EM alternates blocks (§4.2.1), each kept only if it lowers E:
   (:func:`fit_latent`).
 
 x is initialised by PCA of the subjects' (IK) bone DOFs, each DOF standardised (§4.2.2); only
-the first ``offset_components`` columns of W carry offsets k (§4.2.3: 3 of 9). The variances
+the first ``offset_components`` columns of W carry offsets k (§4.2.3: 3 of 9, because the
+paper's six pose-dense subjects over-fitted six; by default here half the pose-dense subjects,
+at most 3: :func:`offset_components_for`). The variances
 start as the many-pose character's eq. 12 estimates (§4.2.3: the rest of c̄ starts as the
 single-person variables; without a character the paper's initial ones) and may be re-estimated in closed form (eq. 12) once, at the start of
 a chosen sweep (:class:`PPCA`; by default not: pooled over k̄ and the offset components,
@@ -640,10 +642,30 @@ def bone_latents(bones: np.ndarray, n_components: int, seed: int = 0) -> np.ndar
     return x
 
 
+# At most this many components carry offsets (§4.2.3), and only one per two pose-dense subjects:
+# the paper found six over-fitted with its six and kept 3. On the small world (two pose-dense
+# subjects, bench ppca on one set of matched scans) 3 components put the two-pose subjects'
+# novel poses 0.8 % above SSD alone (12.67 against 12.57 mm), 1 component 4.7 % below (11.98),
+# 0 components (every subject the mean offsets) 6.2 % below (11.76); train RMS 1.85, 2.19, 2.57 mm.
+MAX_OFFSET_COMPONENTS = 3
+
+
+def pose_dense(subjects: list[Subject]) -> int:
+    """How many subjects were scanned in more poses than a standing and a seated one."""
+    return sum(len(s.poses) > 2 for s in subjects)
+
+
+def offset_components_for(subjects: list[Subject], n_components: int) -> int:
+    """The default number of offset components: half the pose-dense subjects, at most
+    :data:`MAX_OFFSET_COMPONENTS` and ``n_components``."""
+    return min(MAX_OFFSET_COMPONENTS, pose_dense(subjects) // 2, n_components)
+
+
 class PPCA:
     """Winner-take-all EM for c = W x + c̄ (module docstring), scikit-learn style.
 
-    n_components: K (the paper's 9); offset_components: leading components carrying k (3);
+    n_components: K (the paper's 9); offset_components: leading components carrying k (None:
+    :func:`offset_components_for` the training subjects, see :meth:`offset_components_of`);
     iterations: EM sweeps over :data:`STEPS`; variance_iteration: the sweep at whose start
     eq. 12 re-estimates the variances (negative: counted from the end, -1 the last sweep;
     None: never, the default: starting from the many-pose character's variances, re-estimating
@@ -660,11 +682,11 @@ class PPCA:
     Fitted attributes: ``basis_``, ``latents_`` (S, K), ``poses_`` (T, Q), ``variances_``, ``log_``.
     """
 
-    def __init__(self, n_components: int = 9, offset_components: int = 3, iterations: int = 3,
+    def __init__(self, n_components: int = 9, offset_components: int | None = None, iterations: int = 3,
                  variance_iteration: int | None = None, latent_iterations: int = 4, bone_iterations: int = 2,
                  weight_iterations: int = 10, offset_iterations: int = 30, offset_tolerance: float = 1e-4,
                  seed: int = 0):
-        if not 0 <= offset_components <= n_components:
+        if offset_components is not None and not 0 <= offset_components <= n_components:
             raise ValueError("PPCA: offset_components must be within 0..n_components")
         self.n_components, self.offset_components = n_components, offset_components
         self.iterations, self.variance_iteration = iterations, variance_iteration
@@ -672,6 +694,12 @@ class PPCA:
         self.weight_iterations = weight_iterations
         self.offset_iterations, self.offset_tolerance = offset_iterations, offset_tolerance
         self.seed = seed
+
+    def offset_components_of(self, subjects: list[Subject]) -> int:
+        """The number of components carrying offsets when learning from ``subjects``."""
+        if self.offset_components is not None:
+            return self.offset_components
+        return offset_components_for(subjects, self.n_components)
 
     def initial_state(self, model: fit.Model, subjects: list[Subject], weights: np.ndarray,
                       offsets: np.ndarray | None = None, var: fit.Variances = fit.Variances()) -> PpcaState:
@@ -684,7 +712,7 @@ class PPCA:
         reg = np.diag(np.r_[0.0, np.full(self.n_components, 1e-6)])
         bone_rows = np.linalg.solve(z.T @ z + reg, z.T @ bones)
         n_v, n_n = len(model.mirror), model.correctives.n_offsets
-        k0 = np.zeros((self.offset_components + 1, n_n, 3))
+        k0 = np.zeros((self.offset_components_of(subjects) + 1, n_n, 3))
         if offsets is not None:
             k0[0] = offsets
         basis = Basis(np.zeros((self.n_components + 1, n_v, 3)), bone_rows, k0)

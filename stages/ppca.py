@@ -149,7 +149,7 @@ def run_job(job: PpcaJob, out: str | Path, checkpoint_every: float = 60.0, resta
     est = job.estimator
     with LongRun(out, echo, checkpoint_every) as run:
         run.say(f"ppca: {len(job.subjects)} subjects, {len(job.scan_ids)} scans, K = {est.n_components} "
-                f"({est.offset_components} with offsets), {job.model.correctives.n_keys} keys"
+                f"({est.offset_components_of(job.subjects)} with offsets), {job.model.correctives.n_keys} keys"
                 + (f", resuming at iteration {resumed[0].iteration} step {resumed[0].step}" if resumed else ""))
         if resumed:
             state = resumed[0]
@@ -181,8 +181,9 @@ def run_job(job: PpcaJob, out: str | Path, checkpoint_every: float = 60.0, resta
               help="The many-pose subject's character (scanfit fit): its weights, keys and offsets start the model.")
 @click.option("--out", type=click.Path(dir_okay=False), required=True, help="Model artifact to write.")
 @click.option("--components", type=click.IntRange(0), default=9, show_default=True, help="Latent dimensions K.")
-@click.option("--offset-components", type=click.IntRange(0), default=3, show_default=True,
-              help="Leading components that carry corrective offsets k.")
+@click.option("--offset-components", type=click.IntRange(0), default=None,
+              help="Leading components that carry corrective offsets k [default: half the subjects "
+                   "scanned in more than two poses, at most 3 (paper §4.2.3)].")
 @click.option("--iterations", type=click.IntRange(1), default=3, show_default=True, help="EM sweeps.")
 @click.option("--holdout-subject", multiple=True, help="Leave this subject out of training (repeatable).")
 @click.option("--checkpoint-every", type=float, default=60.0, show_default=True, help="Seconds between checkpoints.")
@@ -190,7 +191,7 @@ def run_job(job: PpcaJob, out: str | Path, checkpoint_every: float = 60.0, resta
 def command(project, template_path, weights_path, skeletons_path, matched_dir, character, out, components,
             offset_components, iterations, holdout_subject, checkpoint_every, restart) -> None:
     """Learn the multi-identity model c = W x + c̄ from every subject's matched scans (paper §4.2)."""
-    if offset_components > components:
+    if offset_components is not None and offset_components > components:
         raise click.BadParameter("cannot exceed --components", param_hint="--offset-components")
     # Without a character the variances start at the paper's guesses (1 mm sigma_v): eq. 12 then
     # re-estimates them once, at the start of sweep 1 (:class:`scanfit.ppca.PPCA`).

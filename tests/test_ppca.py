@@ -198,6 +198,21 @@ def test_initial_state_keeps_the_starting_offsets(pop):
     assert np.abs(state.basis.dress[0] - basis.dress[0]).max() < 0.05
 
 
+def test_default_offset_components_follow_the_pose_dense_subjects(pop):
+    # §4.2.3: 3 offset components for the paper's six pose-dense subjects; one per two here.
+    model, basis, x, weights, subjects, *_ = pop
+    dense = subjects[0]                                       # the population's 3-scan subject
+    assert ppca.pose_dense(subjects) == 1
+    assert ppca.offset_components_for(subjects, 9) == 0
+    assert ppca.offset_components_for([dense] * 4 + subjects[1:], 9) == 2
+    assert ppca.offset_components_for([dense] * 9, 9) == ppca.MAX_OFFSET_COMPONENTS
+    assert ppca.offset_components_for([dense] * 9, 2) == 2
+    est = ppca.PPCA(n_components=2, iterations=1, variance_iteration=None)
+    state = est.initial_state(model, [dense] * 2 + subjects[1:], weights, offsets=basis.offsets[0])
+    assert state.basis.offset_components == est.offset_components_of([dense] * 2 + subjects[1:]) == 1
+    assert ppca.PPCA(n_components=2, offset_components=2).offset_components_of(subjects) == 2
+
+
 def test_offset_prior_enters_the_energy_and_bounds_the_basis_step(pop, monkeypatch):
     model, basis, x, weights, subjects, truth, qs = pop
     state = ppca.PpcaState(1, 0, basis, x, np.concatenate(qs), weights, fit.Variances())
