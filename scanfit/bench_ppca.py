@@ -15,7 +15,9 @@ variables") when one is there: the workflow's ``characters/<id>.h5``, else the f
   training subjects put in poses none of their scans has, against the truth, after fitting
   only the pose of each variant (IK start, then Levenberg-Marquardt to the true
   correspondences): ours = the subject's k(x); ssd = k = 0; single_person = the many-pose
-  subject's k transferred as it is (the subject's own v̄ and b). ``*_arm``: the arm regions.
+  subject's k transferred as it is (the subject's own v̄ and b); single_character = the same
+  with the k of the many-pose subject's own character fit (§4.1, the ``character`` the model
+  started from) instead of the model's k(x) for it. ``*_arm``: the arm regions.
   The poses are those the many-pose subject was scanned in (:func:`novel_pose_scans`: the
   truth's per-bone rotations, :func:`scanfit.world.novel.transferred_poses`) but its standard
   one and the two-pose subjects' own kinds (standing, seated). Why: the paper's Fig. 5 poses
@@ -85,8 +87,9 @@ def _linear_parts(structure, bones: np.ndarray, weights: np.ndarray, poses: np.n
 
 
 def novel_pose_figures(body, structure, bundle, subjects: list[PosedSubject], many_id: str,
-                       iterations: int = 10) -> dict:
-    """RMS (mm) of ours / ssd / single_person in the novel poses (module docstring), all
+                       iterations: int = 10, character_offsets: np.ndarray | None = None) -> dict:
+    """RMS (mm) of ours / ssd / single_person (and single_character, given the many-pose
+    character's offsets (N, 3)) in the novel poses (module docstring), all
     vertices and arms: against the true correspondences (``novel_pose_rms_mm``), their
     pose-dependent change from the subject's standing pose (``novel_pose_change_rms_mm``), in
     the subject's standing scan (``standing_rms_mm``), the distance to the true posed surface
@@ -101,7 +104,9 @@ def novel_pose_figures(body, structure, bundle, subjects: list[PosedSubject], ma
     weights = pattern_weights(structure, body.weights)
     _, _, k_many = body.character(body.subject(many_id))
     rest = bundle.template.markers.positions(bundle.template.vertices)
-    names = ("ours", "ssd", "single_person")
+    # Offsets every subject borrows as they are; ours and ssd are the subject's own.
+    borrowed = {"single_person": k_many} | ({} if character_offsets is None else {"single_character": character_offsets})
+    names = ("ours", "ssd", *borrowed)
     figures = {key: {name: [] for name in names} for key in (
         "novel_pose_rms_mm", "novel_pose_change_rms_mm", "novel_pose_surface_rms_mm", "standing_rms_mm",
         "standing_surface_rms_mm")}
@@ -122,7 +127,7 @@ def novel_pose_figures(body, structure, bundle, subjects: list[PosedSubject], ma
         surfaces = [subj.standard_body] + [p.body for p in subj.novel]
         truth_change += [((p.correspondence - p.enveloped) ** 2).sum(axis=-1) for p in subj.novel]
         data = fit.FitData(truth, np.ones(truth.shape[:2]), None)
-        for name, offsets in (("ours", k_own), ("ssd", np.zeros_like(k_own)), ("single_person", k_many)):
+        for name, offsets in ({"ours": k_own, "ssd": np.zeros_like(k_own)} | borrowed).items():
             char = fit.Character(dress, bones, q0, weights, offsets)
             char = fit.solve_poses(structure, data, char, fit.Variances(), iterations, trust_standard=False)
             model = fit.posed(structure, char)                                   # (1 + P, V, 3)
@@ -170,15 +175,16 @@ def ppca_section(world, iterations: int = 4) -> dict:
     job = load_ppca_job(world.project, *needed[:3], folder / "matched", est, character,
                         holdout_subjects=tuple(s.id for s in held))
     run_job(job, folder / "model.h5", restart=True, echo=lambda _m: None)
-    figures = model_figures(world, folder / "model.h5")
+    figures = model_figures(world, folder / "model.h5", character)
     return figures | {"train_seconds": time.perf_counter() - start - figures["evaluation_seconds"],
                       "n_components": est.n_components, "offset_components": est.offset_components_of(job.subjects),
                       "iterations": iterations, "character": None if character is None else str(character)}
 
 
-def model_figures(world, model_path) -> dict:
+def model_figures(world, model_path, character_path=None) -> dict:
     """Every figure but the training time of the model in ``model_path`` (trained on the world's
-    subjects but the :data:`HOLDOUT` last two-pose ones)."""
+    subjects but the :data:`HOLDOUT` last two-pose ones); ``character_path``: the many-pose
+    subject's character, for the single_character variant (None: without it)."""
     import time
     from pathlib import Path
 
@@ -187,7 +193,7 @@ def model_figures(world, model_path) -> dict:
     from stages.fit_subject import run as fit_new_subject
     from stages.match import scan_markers
 
-    from .artifacts import load_model, load_template
+    from .artifacts import load_character, load_model, load_template
     from .inputs import read_project
     from .landmarks import CAESAR_LANDMARKS
     from .subject_fit import fit_structure
@@ -228,7 +234,12 @@ def model_figures(world, model_path) -> dict:
              for s in trained]
     figures = {"train_rms_mm": train_rms, "novel_subject_rms_mm": _rms_mm(sq_match),
                "novel_subject_truth_rms_mm": _rms_mm(sq_truth)}
-    figures |= novel_pose_figures(body, structure, bundle, posed, many.id)
+    character_offsets = None
+    if character_path is not None:
+        character_offsets = load_character(character_path, bundle)[1].char.offsets
+        if character_offsets.shape != (body.correctives.n_offsets, 3):
+            character_offsets = None                 # another key layout than the model's
+    figures |= novel_pose_figures(body, structure, bundle, posed, many.id, character_offsets=character_offsets)
     pose = figures["novel_pose_rms_mm"]
     return figures | {"novel_pose_ours_below_ssd_pct": 100.0 * (1.0 - pose["ours"] / pose["ssd"]),
                       "model_status": status, "evaluation_seconds": time.perf_counter() - start,
