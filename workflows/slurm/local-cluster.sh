@@ -15,8 +15,8 @@ env_lines() {
     echo "export SLURM_CONF=$state/slurm.conf"
 }
 
-# True when LINKED (where the system config links to) is another local cluster's config whose
-# daemons no longer run: a run killed before its stop leaves exactly that behind.
+# True when LINKED (where the system config links to) no longer exists, or is another local
+# cluster's config whose daemons no longer run: what a run killed before its stop leaves behind.
 abandoned_link() {
     local linked="$1" dir pidfile pid
     [ -n "$linked" ] || return 1
