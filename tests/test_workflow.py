@@ -144,7 +144,8 @@ def test_local_workflow_killed_during_fit_resumes_to_the_same_character(tiny_wor
 
 def test_local_cluster_replaces_only_an_abandoned_system_config(tmp_path):
     """start links /etc/slurm/slurm.conf to its own config; a link a killed run left behind
-    (its daemons gone, or its folder deleted) is replaced, anything else is refused."""
+    (its daemons gone, its starter gone, or its folder deleted) is taken over, anything else
+    is refused."""
     def abandoned(conf: Path) -> bool:
         return subprocess.run(["bash", str(CLUSTER), "abandoned", str(conf)], capture_output=True).returncode == 0
 
@@ -156,13 +157,19 @@ def test_local_cluster_replaces_only_an_abandoned_system_config(tmp_path):
     (left / "slurmctld.pid").write_text(f"{dead.pid}\n")
     assert abandoned(left / "slurm.conf")
     assert abandoned(tmp_path / "deleted" / "slurm.conf")
-    # A live daemon (a process by that name) keeps the link: another cluster is running.
+    # A live daemon (a process by that name) keeps the link: another cluster is running,
+    # unless the process that started it (its owner file: pid and start time) is gone.
     daemon = tmp_path / "slurmd"
     shutil.copy(shutil.which("sleep"), daemon)
     live = subprocess.Popen([str(daemon), "30"])
     try:
         (left / "slurmd.pid").write_text(f"{live.pid}\n")
         assert not abandoned(left / "slurm.conf")
+        started = Path(f"/proc/{os.getpid()}/stat").read_text().rsplit(") ", 1)[1].split()[19]
+        (left / "owner").write_text(f"{os.getpid()} {started}\n")
+        assert not abandoned(left / "slurm.conf")
+        (left / "owner").write_text(f"{dead.pid} {started}\n")
+        assert abandoned(left / "slurm.conf")
     finally:
         live.kill()
         live.wait()

@@ -3,7 +3,7 @@
 #   local-cluster.sh start STATE_DIR   configure munge + slurmctld + slurmd under STATE_DIR, start them
 #   local-cluster.sh stop STATE_DIR    stop every daemon started there, by its pid
 #   local-cluster.sh env STATE_DIR     print the environment clients need (eval it)
-#   local-cluster.sh abandoned CONF    exit 0 if start would replace a system config linked to CONF
+#   local-cluster.sh abandoned CONF    exit 0 if start would take over a system config linked to CONF
 # Needs Debian's slurmctld, slurmd, slurm-client and munge (installed by scripts/install-slurm.sh),
 # and root (slurmd runs jobs as their user). No systemd or cgroups: proctrack/linuxproc, task/none.
 set -euo pipefail
@@ -15,21 +15,54 @@ env_lines() {
     echo "export SLURM_CONF=$state/slurm.conf"
 }
 
-# True when LINKED (where the system config links to) no longer exists, or is another local
-# cluster's config whose daemons no longer run: what a run killed before its stop leaves behind.
+PIDFILES=(slurmd.pid slurmctld.pid munge/munged.pid)
+
+# "pid start-time" of a running process (start time in clock ticks since boot, field 22 of
+# /proc/PID/stat), which a reused pid does not repeat; nothing if it is not running.
+process_id() {
+    [ -r "/proc/$1/stat" ] && echo "$1 $(sed 's/^.*) //' "/proc/$1/stat" | cut -d' ' -f20)"
+}
+
+# The pid in PIDFILE if a daemon of ours runs under it (by name too: after a reboot the pid may
+# belong to something else).
+daemon_pid() {
+    local pid
+    [ -f "$1" ] || return 1
+    pid="$(cat "$1")"
+    case "$(cat "/proc/$pid/comm" 2>/dev/null)" in slurmctld | slurmd | munged) echo "$pid" ;; *) return 1 ;; esac
+}
+
+daemons_alive() {
+    local f
+    for f in "${PIDFILES[@]}"; do daemon_pid "$1/$f" > /dev/null && return 0; done
+    return 1
+}
+
+# True when LINKED (where the system config links to) is what a run killed before its stop
+# leaves behind: a deleted folder, or another local cluster's config whose daemons are gone or
+# whose starter (the process that ran start, recorded in its folder's owner file) is.
 abandoned_link() {
-    local linked="$1" dir pidfile pid
+    local linked="$1" dir
     [ -n "$linked" ] || return 1
-    [ ! -e "$linked" ] && return 0
+    [ -e "$linked" ] || return 0
     grep -q '^ClusterName=scanfit-local$' "$linked" || return 1
     dir="$(dirname "$linked")"
-    for pidfile in "$dir/slurmctld.pid" "$dir/slurmd.pid" "$dir/munge/munged.pid"; do
-        [ -f "$pidfile" ] || continue
-        pid="$(cat "$pidfile")"
-        # By name too: after a reboot the pid may belong to something else.
-        case "$(cat "/proc/$pid/comm" 2>/dev/null)" in slurmctld | slurmd | munged) return 1 ;; esac
+    daemons_alive "$dir" || return 0
+    [ -f "$dir/owner" ] && [ "$(process_id "$(cut -d' ' -f1 "$dir/owner")")" != "$(cat "$dir/owner")" ]
+}
+
+# Stop every daemon started in DIR and unlink the system config if it is DIR's.
+stop_cluster() {
+    local f pid
+    for f in "${PIDFILES[@]}"; do
+        if pid="$(daemon_pid "$1/$f")"; then
+            kill "$pid" 2>/dev/null || true
+            for _ in $(seq 20); do kill -0 "$pid" 2>/dev/null || break; sleep 0.25; done
+            kill -9 "$pid" 2>/dev/null || true
+        fi
+        rm -f "$1/$f"
     done
-    return 0
+    if [ "$(readlink "$SYSTEM_CONF" 2>/dev/null)" = "$1/slurm.conf" ]; then rm -f "$SYSTEM_CONF"; fi
 }
 
 case "$action" in
@@ -42,10 +75,14 @@ start)
                 echo "local-cluster: $SYSTEM_CONF exists and is not ours; refusing to replace it" >&2
                 exit 1
             fi
-            echo "local-cluster: replacing $SYSTEM_CONF, left by a cluster whose daemons are gone ($linked)" >&2
+            echo "local-cluster: replacing $SYSTEM_CONF, left by an abandoned cluster ($linked)" >&2
+            stop_cluster "$(dirname "$linked")"
         fi
     fi
     mkdir -p "$state"/{ctld,spool,munge}
+    # Whoever ran start (a test session, a shell) owns the cluster: once it is gone, a later
+    # start may stop the cluster and take the system config over.
+    process_id "$PPID" > "$state/owner"
     chmod 700 "$state/munge"
     [ -f "$state/munge/munge.key" ] || { dd if=/dev/urandom of="$state/munge/munge.key" bs=1024 count=1 status=none; chmod 400 "$state/munge/munge.key"; }
     munged --force --key-file="$state/munge/munge.key" --socket="$state/munge/munge.socket" \
@@ -105,16 +142,7 @@ CONF
     exit 1
     ;;
 stop)
-    for pidfile in "$state/slurmd.pid" "$state/slurmctld.pid" "$state/munge/munged.pid"; do
-        if [ -f "$pidfile" ]; then
-            pid=$(cat "$pidfile")
-            kill "$pid" 2>/dev/null || true
-            for _ in $(seq 20); do kill -0 "$pid" 2>/dev/null || break; sleep 0.25; done
-            kill -9 "$pid" 2>/dev/null || true
-            rm -f "$pidfile"
-        fi
-    done
-    if [ "$(readlink "$SYSTEM_CONF" 2>/dev/null)" = "$state/slurm.conf" ]; then rm -f "$SYSTEM_CONF"; fi
+    stop_cluster "$state"
     ;;
 env)
     env_lines
