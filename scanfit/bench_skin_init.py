@@ -19,17 +19,9 @@ from pathlib import Path
 import numpy as np
 import scipy.sparse as sp
 
+from .ik import kabsch
 from .skeleton import Skeleton, forward_kinematics, forward_kinematics_jacobian, joint_centres
 from .skinning import lbs, rigid_inverse
-
-
-def kabsch(source: np.ndarray, target: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Rotation (3, 3) and translation (3,) minimising ||R source + t - target||, points (N, 3)."""
-    cs, ct = source.mean(axis=0), target.mean(axis=0)
-    u, _, vt = np.linalg.svd((source - cs).T @ (target - ct))
-    d = np.sign(np.linalg.det(vt.T @ u.T))
-    r = vt.T @ np.diag([1.0, 1.0, d]) @ u.T
-    return r, ct - r @ cs
 
 
 def fit_pose(skeleton: Skeleton, bones: np.ndarray, dress: np.ndarray, weights: sp.csr_matrix,
@@ -42,7 +34,7 @@ def fit_pose(skeleton: Skeleton, bones: np.ndarray, dress: np.ndarray, weights: 
     from scipy.spatial.transform import Rotation
 
     q = skeleton.zero_pose()
-    rot, trans = kabsch(dress, target)
+    _, rot, trans = kabsch(dress, target, scale=False)
     x, y, z, w = Rotation.from_matrix(rot).as_quat()
     quat = np.array([w, x, y, z]) * (1.0 if w >= 0 else -1.0)  # w >= 0: far from (1 + d0) = 0
     centre = skeleton.root_position
