@@ -11,6 +11,13 @@ with the same markers):
 ``seconds_per_scan``   mean matching time per scan on one core (processor time, single-threaded
                        numerical libraries), and ``wall_seconds_per_scan`` its wall-clock time.
 
+``marker_floor`` is what markers and smoothness can tell at best (:func:`marker_floor`): the
+skinned initialisation carried by the thin-plate warp onto the *true*, noise-free positions of
+every marker and then projected onto the true body surface. It meets every marker and the
+surface exactly, so what is left of its ``corr_rms_mm`` is the tangential placement between
+markers that no marker-and-smoothness matching can see; ``corr_rms_mm_rest`` is the same on the
+subjects' true rest bodies from the rigidly aligned template (identity alone, no pose).
+
 Every method's per-scan results are cached under the work folder (``matched/``,
 ``matched-standard/``: the stage's own artifacts, skipped when up to date; ``matched-nricp/``),
 so a rerun only computes what is missing. nricp takes minutes per scan, so by default it runs
@@ -31,7 +38,7 @@ from pathlib import Path
 import numpy as np
 
 from . import matching, mesh
-from .artifacts import atomic_output, file_hash, load_template, read_artifact
+from .artifacts import atomic_output, file_hash, load_template, load_weights, read_artifact
 
 POSED_DEG = 60.0
 NRICP_SCANS = 6
@@ -122,6 +129,40 @@ def _figures(results: dict[str, tuple[np.ndarray, np.ndarray, float, float]], wo
             "n_scans": len(results), "n_posed": len(posed)}
 
 
+def marker_floor(bundle, weights, poses: dict, world_dir: Path, ids: tuple[str, ...],
+                 triangles: np.ndarray) -> dict[str, float]:
+    """The ``marker_floor`` figures (see the module) over the scans ``ids``, from the template
+    ``bundle``, its initial ``weights`` (V, J) and the IK ``poses`` (scan id -> Pose)."""
+    import h5py
+
+    from .ik import kabsch
+    from .inputs import read_project
+
+    template = bundle.template
+
+    def warped_onto_truth(start: np.ndarray, body: np.ndarray, truth: np.ndarray) -> np.ndarray:
+        warped = matching.marker_warp(start, template.faces, template.markers.face, template.markers.bary,
+                                      template.markers.positions(truth))
+        return matching.ScanSurface(body, triangles, np.ones(len(body)), neighbours=8).closest(warped).points
+
+    posed, rest = [], []
+    for scan_id in ids:
+        truth = _truth(world_dir, scan_id, template.source_vertex)
+        start = matching.skinned_initialisation(template.vertices, weights, bundle.skeleton,
+                                                poses[scan_id].q, poses[scan_id].b)
+        floor = warped_onto_truth(start, truth["body"], truth["correspondence"])
+        posed.append(np.linalg.norm(floor - truth["correspondence"], axis=1))
+    for subject in read_project(world_dir / "project.yaml").subjects:
+        with h5py.File(world_dir / "truth" / "subjects" / f"{subject.id}.h5", "r") as h5:
+            body = h5["rest_hm08_body"][()].astype(np.float64)
+        truth = body[template.source_vertex]
+        scale, rotation, shift = kabsch(template.vertices, truth, False)
+        floor = warped_onto_truth(scale * template.vertices @ rotation.T + shift, body, truth)
+        rest.append(np.linalg.norm(floor - truth, axis=1))
+    return {"corr_rms_mm": _rms_mm(posed), "corr_rms_mm_rest": _rms_mm(rest), "n_scans": len(posed),
+            "n_subjects": len(rest)}
+
+
 def _compatible_confidence(vertices: np.ndarray, faces: np.ndarray, entry, settings: matching.MatchSettings
                            ) -> np.ndarray:
     """Our confidence rule (final stage) applied to another method's matched vertices (V, 3)."""
@@ -180,6 +221,8 @@ def bench_figures(template_path: str | Path, weights_path: str | Path, skeletons
 
     ours, failed = matched("skinned", work / "matched", ids)
     out: dict = _figures(ours, world_dir, triangles, source_vertex) | {"n_failed": failed}
+    out["marker_floor"] = marker_floor(bundle, load_weights(weights_path, bundle),
+                                       stage.read_poses(skeletons_path, bundle), world_dir, tuple(ours), triangles)
     subset = spread(ids, standard_scans)
     if subset:
         results, failed = matched("standard", work / "matched-standard", subset)

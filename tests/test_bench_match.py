@@ -98,3 +98,32 @@ def test_a_rerun_reads_every_method_from_its_cache(bench):
     assert json.dumps(again, sort_keys=True) == json.dumps(bench["figures"], sort_keys=True)  # NaN == NaN
     assert sorted(work.glob("matched*/*")) == cached
     assert [p.stat().st_mtime_ns for p in cached] == stamps
+
+
+def test_marker_floor_is_the_true_markers_warp_projected_onto_the_true_surface(bench):
+    from scanfit.artifacts import load_weights
+    from scanfit.assets import default_assets
+    from scanfit.world.build import hm08_triangles
+    from stages.match import read_poses
+
+    floor, paths, world = bench["figures"]["marker_floor"], bench["paths"], bench["world"]
+    assert floor["n_scans"] == 2 and floor["n_subjects"] == 1
+    bundle = load_template(paths["template"])
+    t = bundle.template
+    weights, poses = load_weights(paths["weights"], bundle), read_poses(paths["skeletons"], bundle)
+    triangles = hm08_triangles(default_assets())
+    errors, starts = [], []
+    for scan_id in sorted(p.stem for p in (bench["work"] / "matched").glob("*.h5")):
+        body, _ = _body(world, scan_id)
+        truth = body[t.source_vertex]
+        start = matching.skinned_initialisation(t.vertices, weights, bundle.skeleton, poses[scan_id].q, poses[scan_id].b)
+        warped = matching.marker_warp(start, t.faces, t.markers.face, t.markers.bary, t.markers.positions(truth))
+        # the warp meets the true markers to well under their spacing
+        assert np.abs(t.markers.positions(warped) - t.markers.positions(truth)).max() < 0.005
+        on_body, _, _ = trimesh.proximity.closest_point(trimesh.Trimesh(body, triangles, process=False), warped)
+        errors.append(np.linalg.norm(on_body - truth, axis=1))
+        starts.append(np.linalg.norm(start - truth, axis=1))
+    rms = lambda v: 1000 * np.sqrt(np.mean(np.concatenate(v) ** 2))  # noqa: E731
+    assert floor["corr_rms_mm"] == pytest.approx(rms(errors), rel=1e-3)
+    assert floor["corr_rms_mm"] < rms(starts)
+    assert 0 < floor["corr_rms_mm_rest"] < floor["corr_rms_mm"] + 20
