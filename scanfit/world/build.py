@@ -87,6 +87,9 @@ PRESETS = {
     # A smoke-test world for the workflow tests: one subject in four poses, one in two, coarse scans.
     "tiny": Preset("tiny", (4,), 1, ScannerConfig(edge_m=0.015, surface_samples_per_m2=100_000.0)),
     "small": Preset("small", (10, 10), 8),
+    # The paper's structure at a fraction of its size: six pose-dense subjects, so that the
+    # three offset components of §4.2.3 have subjects to learn an identity dependence from.
+    "medium": Preset("medium", (12, 8, 8, 8, 8, 8), 10),
     "paper": Preset("paper", (69, 16, 16, 16, 16, 16), 44),  # §1.2: 1 × 69, 5 × 16, 44 × 2
 }
 
