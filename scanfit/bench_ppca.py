@@ -33,7 +33,10 @@ variables") when one is there: the workflow's ``characters/<id>.h5``, else the f
   ``novel_pose_change_rms_mm`` the error of the change from the standing pose (each vertex's
   standing residual carried into the pose by the model's skinning, then subtracted).
   ``truth_pose_dependent_rms_mm``: the size of the truth's pose-dependent targets in these
-  poses (the most any corrective can add to enveloping, DQS's volume keeping aside).
+  poses (the most any corrective can add to enveloping, DQS's volume keeping aside), and its
+  ``identity`` (``identity_arm``) part: how far those targets' effect is from the many-pose
+  subject's own in the same poses, the most a model of their identity dependence can gain
+  over single_person.
 Reads ``truth/`` — for benchmarking only.
 """
 from __future__ import annotations
@@ -86,15 +89,27 @@ def _linear_parts(structure, bones: np.ndarray, weights: np.ndarray, poses: np.n
     return np.stack([np.asarray(w @ r).reshape(-1, 3, 3) for r in rot])
 
 
+def pose_dependent_difference(novel: list, reference: list) -> list[np.ndarray]:
+    """Squared distances (V,) per pose between the truth's pose-dependent deformations
+    (``correspondence - enveloped``) of two subjects in the same poses (NovelPose lists)."""
+    return [(((p.correspondence - p.enveloped) - (r.correspondence - r.enveloped)) ** 2).sum(axis=-1)
+            for p, r in zip(novel, reference, strict=True)]
+
+
 def novel_pose_figures(body, structure, bundle, subjects: list[PosedSubject], many_id: str,
-                       iterations: int = 10, character_offsets: np.ndarray | None = None) -> dict:
+                       iterations: int = 10, character_offsets: np.ndarray | None = None,
+                       many_novel: list | None = None) -> dict:
     """RMS (mm) of ours / ssd / single_person (and single_character, given the many-pose
     character's offsets (N, 3)) in the novel poses (module docstring), all
     vertices and arms: against the true correspondences (``novel_pose_rms_mm``), their
     pose-dependent change from the subject's standing pose (``novel_pose_change_rms_mm``), in
     the subject's standing scan (``standing_rms_mm``), the distance to the true posed surface
     (``novel_pose_surface_rms_mm``, ``standing_surface_rms_mm``), and the truth's own
-    pose-dependent deformation (``truth_pose_dependent_rms_mm``)."""
+    pose-dependent deformation (``truth_pose_dependent_rms_mm``). Given ``many_novel``, the
+    many-pose subject in the same poses (NovelPose list), also
+    ``truth_pose_dependent_rms_mm.identity``: how far each subject's true pose-dependent
+    deformation is from the many-pose subject's in the same pose, the most that learning its
+    identity dependence can gain over transferring one person's exactly."""
     from . import fit, ik, mesh
     from .bench_fit import arm_mask
     from .subject_fit import pattern_weights
@@ -117,7 +132,7 @@ def novel_pose_figures(body, structure, bundle, subjects: list[PosedSubject], ma
         return np.stack([((mesh.closest_points(b, triangles, x)[0] - x) ** 2).sum(axis=-1)
                          for b, x in zip(surfaces, points)])
 
-    truth_change = []
+    truth_change, identity_change = [], []
     for subj in subjects:
         dress, bones, k_own = body.character(body.subject(subj.id))
         measured = np.stack([subj.standard_markers] + [p.markers for p in subj.novel])
@@ -126,6 +141,8 @@ def novel_pose_figures(body, structure, bundle, subjects: list[PosedSubject], ma
         truth = np.stack([subj.standard_truth] + [p.correspondence for p in subj.novel])
         surfaces = [subj.standard_body] + [p.body for p in subj.novel]
         truth_change += [((p.correspondence - p.enveloped) ** 2).sum(axis=-1) for p in subj.novel]
+        if many_novel is not None:
+            identity_change += pose_dependent_difference(subj.novel, many_novel)
         data = fit.FitData(truth, np.ones(truth.shape[:2]), None)
         for name, offsets in ({"ours": k_own, "ssd": np.zeros_like(k_own)} | borrowed).items():
             char = fit.Character(dress, bones, q0, weights, offsets)
@@ -145,8 +162,10 @@ def novel_pose_figures(body, structure, bundle, subjects: list[PosedSubject], ma
     out = {key: {name: _rms_mm(sq) for name, sq in per.items()}
            | {f"{name}_arm": _rms_mm([s[:, arm] for s in sq]) for name, sq in per.items()}
            for key, per in figures.items()}
-    return out | {"truth_pose_dependent_rms_mm": {"all": _rms_mm(truth_change),
-                                                  "arm": _rms_mm([s[arm] for s in truth_change])}}
+    truth = {"all": _rms_mm(truth_change), "arm": _rms_mm([s[arm] for s in truth_change])}
+    if many_novel is not None:
+        truth |= {"identity": _rms_mm(identity_change), "identity_arm": _rms_mm([s[arm] for s in identity_change])}
+    return out | {"truth_pose_dependent_rms_mm": truth}
 
 
 def ppca_section(world, iterations: int = 4) -> dict:
@@ -239,7 +258,9 @@ def model_figures(world, model_path, character_path=None) -> dict:
         character_offsets = load_character(character_path, bundle)[1].char.offsets
         if character_offsets.shape != (body.correctives.n_offsets, 3):
             character_offsets = None                 # another key layout than the model's
-    figures |= novel_pose_figures(body, structure, bundle, posed, many.id, character_offsets=character_offsets)
+    many_novel = transferred_poses(world.folder, index[many.id], bundle.template, pose_scans)
+    figures |= novel_pose_figures(body, structure, bundle, posed, many.id, character_offsets=character_offsets,
+                                  many_novel=many_novel)
     pose = figures["novel_pose_rms_mm"]
     return figures | {"novel_pose_ours_below_ssd_pct": 100.0 * (1.0 - pose["ours"] / pose["ssd"]),
                       "model_status": status, "evaluation_seconds": time.perf_counter() - start,

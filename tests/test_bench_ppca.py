@@ -69,6 +69,10 @@ def test_transferred_poses_reproduce_the_worlds_own_scans(world):
         # The template vertices lie on the posed body's own surface.
         closest = mesh.closest_points(pose.body, body_triangles(), pose.correspondence[:200])[0]
         np.testing.assert_allclose(closest, pose.correspondence[:200], atol=1e-9)
+    # Their pose-dependent deformations differ (the bulges scale with identity), and not at all
+    # from themselves.
+    assert all(d.max() == 0 for d in bp.pose_dependent_difference(own, own))
+    assert all(d.max() > 1e-6 for d in bp.pose_dependent_difference(other, own))
 
 
 def test_scanned_pose_of_a_missing_scan_is_a_clear_error(world):
