@@ -15,6 +15,8 @@
 """
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 
 from . import fit
@@ -66,10 +68,11 @@ def train_figures(model: fit.Model, data: fit.FitData, char: fit.Character,
 HELDOUT = ("pose05-bent-elbows", "pose09-any")  # pose names of the many-pose subject kept out
 
 
-def fit_section(world, iterations: tuple[int, ...] = (10, 20, 80, 100), subject: str | None = None) -> dict:
+def fit_section(world, iterations: tuple[int, ...] = (10, 20, 80, 100), subject: str | None = None,
+                folder: Path | None = None) -> dict:
     """Bench section: fit the world's first many-pose subject (or ``subject``) from the
-    artifacts the earlier sections left under ``world.folder/work/bench`` (template, weights,
-    skeletons, matched/), holding out the scans named in :data:`HELDOUT`; skipped when an
+    artifacts the earlier sections left under ``world.folder/work/bench`` (or ``folder``: template,
+    weights, skeletons, matched/), holding out the scans named in :data:`HELDOUT`; skipped when an
     input is missing. Settings are tuned on another many-pose subject than the reported one:
     on s01 of the small world, 80 + 40 iterations in the k stages instead of 40 + 20 gave train
     RMS 3.05 instead of 3.29 mm (held-out arm 9.7 vs 9.6 mm) in 1.7 times the time; rounds of
@@ -82,7 +85,6 @@ def fit_section(world, iterations: tuple[int, ...] = (10, 20, 80, 100), subject:
     on s00 (5.79 vs 6.35) of the chain rebuilt with 8829251's IK joint ranges."""
     import resource
     import time
-    from pathlib import Path
 
     import h5py
 
@@ -92,7 +94,7 @@ def fit_section(world, iterations: tuple[int, ...] = (10, 20, 80, 100), subject:
     from .artifacts import load_character
     from .inputs import read_project
 
-    folder = Path(world.folder) / "work" / "bench"
+    folder = Path(world.folder) / "work" / "bench" if folder is None else Path(folder)
     needed = [folder / n for n in ("template.h5", "weights.h5", "skeletons.h5")]
     subjects = read_project(world.project).subjects
     subject = (max(subjects, key=lambda s: len(s.scans)) if subject is None

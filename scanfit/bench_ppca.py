@@ -42,6 +42,7 @@ Reads ``truth/`` — for benchmarking only.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -168,17 +169,17 @@ def novel_pose_figures(body, structure, bundle, subjects: list[PosedSubject], ma
     return out | {"truth_pose_dependent_rms_mm": truth}
 
 
-def ppca_section(world, iterations: int = 4) -> dict:
-    """Bench section (module docstring); skipped when an earlier section's artifact is missing."""
+def ppca_section(world, iterations: int = 4, folder: Path | None = None) -> dict:
+    """Bench section (module docstring) on the artifacts under ``world.folder/work/bench`` (or
+    ``folder``); skipped when an earlier section's artifact is missing."""
     import time
-    from pathlib import Path
 
     from stages.ppca import load_ppca_job, run_job
 
     from .inputs import read_project
     from .ppca import PPCA
 
-    folder = Path(world.folder) / "work" / "bench"
+    folder = Path(world.folder) / "work" / "bench" if folder is None else Path(folder)
     proj = read_project(world.project)
     needed = [folder / n for n in ("template.h5", "weights.h5", "skeletons.h5")]
     needed += [folder / "matched" / f"{e.id}.h5" for s in proj.subjects for e in s.scans]
@@ -194,18 +195,18 @@ def ppca_section(world, iterations: int = 4) -> dict:
     job = load_ppca_job(world.project, *needed[:3], folder / "matched", est, character,
                         holdout_subjects=tuple(s.id for s in held))
     run_job(job, folder / "model.h5", restart=True, echo=lambda _m: None)
-    figures = model_figures(world, folder / "model.h5", character)
+    figures = model_figures(world, folder / "model.h5", character, folder)
     return figures | {"train_seconds": time.perf_counter() - start - figures["evaluation_seconds"],
                       "n_components": est.n_components, "offset_components": est.offset_components_of(job.subjects),
                       "iterations": iterations, "character": None if character is None else str(character)}
 
 
-def model_figures(world, model_path, character_path=None) -> dict:
+def model_figures(world, model_path, character_path=None, folder: Path | None = None) -> dict:
     """Every figure but the training time of the model in ``model_path`` (trained on the world's
     subjects but the :data:`HOLDOUT` last two-pose ones); ``character_path``: the many-pose
-    subject's character, for the single_character variant (None: without it)."""
+    subject's character, for the single_character variant (None: without it); ``folder``: where
+    the template is (``world.folder/work/bench`` by default)."""
     import time
-    from pathlib import Path
 
     import h5py
 
@@ -219,7 +220,7 @@ def model_figures(world, model_path, character_path=None) -> dict:
     from .world.novel import transferred_poses
 
     start = time.perf_counter()
-    folder = Path(world.folder) / "work" / "bench"
+    folder = Path(world.folder) / "work" / "bench" if folder is None else Path(folder)
     proj = read_project(world.project)
     bundle = load_template(folder / "template.h5")
     body = load_model(model_path, bundle.hash)

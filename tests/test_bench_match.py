@@ -127,3 +127,23 @@ def test_marker_floor_is_the_true_markers_warp_projected_onto_the_true_surface(b
     assert floor["corr_rms_mm"] == pytest.approx(rms(errors), rel=1e-3)
     assert floor["corr_rms_mm"] < rms(starts)
     assert 0 < floor["corr_rms_mm_rest"] < floor["corr_rms_mm"] + 20
+
+
+def test_oracle_matches_hold_the_true_correspondences_with_the_real_holes(bench, tmp_path):
+    from scanfit import bench_oracle
+    from scanfit.bench import World
+
+    work, world = bench["work"], bench["world"]
+    ids = bench_oracle.write_oracle_matches(work, tmp_path / "oracle", world / "truth")
+    assert ids == sorted(p.stem for p in (work / "matched").glob("*.h5"))
+    bundle = load_template(tmp_path / "oracle" / "template.h5")
+    for scan_id in ids:
+        real = read_artifact(work / "matched" / f"{scan_id}.h5", "matched", template_hash=bundle.hash)
+        oracle = read_artifact(tmp_path / "oracle" / "matched" / f"{scan_id}.h5", "matched", template_hash=bundle.hash)
+        body, _ = _body(world, scan_id)
+        np.testing.assert_array_equal(oracle["vertices"], body[bundle.template.source_vertex])
+        np.testing.assert_array_equal(oracle["confidence"], real["confidence"])
+        assert oracle.attributes["init"] == "truth"
+    # Without the real chain's artifacts the section says what is missing instead of running.
+    empty = World(tmp_path / "empty", {})
+    assert "missing inputs" in bench_oracle.oracle_section(empty)["skipped"]
