@@ -50,7 +50,10 @@ SHOULDER_RADIUS = 0.3  # rad: the shoulder's looser spacing (§2.3)
 # exp(-(0.25 / 0.4)^2) = 0.7, and every held-out arm joint of s00 and s01 but one (s01's right
 # shoulder in pose09, 1.04 rad) is within 0.65 rad of a key (20 of 32 within 0.25: the keys
 # include the mirror side's rotations), so the held-out poses do get corrections (sums of
-# |omega| over a joint's non-zero keys 0.35-2.2).
+# |omega| over a joint's non-zero keys 0.35-2.2). Rechecked on the fd3c253 small world (bench fit,
+# held-out arm RMS, mm, tuned on s01 and not on the reported s00): s01 5.95 at 2, 6.43 at 3,
+# 6.47 at 4, 6.62 at 6 (SSD alone 6.59); s00 would have preferred 3 (5.52 at 1.5, 5.79 at 2,
+# 4.79 at 3, 4.82 at 4; SSD alone 6.35). Two held-out poses per subject cannot settle it.
 WIDTH_FACTOR = 2.0
 _MIRROR = np.diag([-1.0, 1.0, 1.0])
 
