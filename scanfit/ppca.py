@@ -68,6 +68,12 @@ STEPS = ("basis", "bones", "weights", "latents")
 # Prior standard deviations tau of the components' entries, by part (metres, metres / radians,
 # metres): weak beside the data (a 1 mm noise weighs 1e6 per observation against 1e2 here).
 TAU = {"dress": 0.1, "bones": 0.1, "offsets": 0.01}
+TAU_MEAN_OFFSETS = 0.01  # k̄'s zero-mean Gaussian (metres)
+
+
+def offset_ridge(n_rows: int) -> np.ndarray:
+    """(Ko+1,) Gaussian-prior precisions of the offset rows [k̄ W_k] (1 / metres^2)."""
+    return np.r_[1.0 / TAU_MEAN_OFFSETS ** 2, np.full(n_rows - 1, 1.0 / TAU["offsets"] ** 2)]
 
 
 @dataclass(frozen=True, eq=False)
@@ -183,7 +189,7 @@ def _basis_prior(model: fit.Model, basis: Basis, var: fit.Variances) -> float:
     smooth = sum(float(((model.smoothness @ o) ** 2).sum()) for o in basis.offsets)
     return (0.5 * smooth / var.k + 0.5 * sum(float((getattr(basis, part)[1:] ** 2).sum()) / tau ** 2
                                              for part, tau in TAU.items())
-            + 0.5 * float((basis.offsets[0] ** 2).sum()) / TAU["offsets"] ** 2)
+            + 0.5 * float((basis.offsets[0] ** 2).sum()) / TAU_MEAN_OFFSETS ** 2)
 
 
 def weight_prior(model: fit.Model, weights: np.ndarray, var: fit.Variances) -> float:
@@ -545,12 +551,12 @@ def _offset_preconditioner(model: fit.Model, system: OffsetSystem, var: fit.Vari
     diag = model.offset_gram.diagonal()
     alpha = np.trace(system.mass, axis1=2, axis2=3) / 3.0                         # (T, V)
     zo, n_e = system.zo, system.zo.shape[1]
-    ridge = 1.0 / TAU["offsets"] ** 2
+    ridge = offset_ridge(n_e)
     blocks = []
     for b in corr.blocks:
         n, n_r = len(b.keys), len(b.region)
         phi = (system.omega[:, b.keys, None] * zo[:, None, :]).reshape(len(zo), n * n_e)   # (T, n e)
-        prior = np.repeat(diag[b.rows].reshape(n, n_r).T / var.k, n_e, axis=1) + ridge     # (R, n e)
+        prior = np.repeat(diag[b.rows].reshape(n, n_r).T / var.k, n_e, axis=1) + np.tile(ridge, n)  # (R, n e)
         inverses = []
         for start in range(0, n_r, chunk):
             vs = b.region[start:start + chunk]
@@ -585,7 +591,7 @@ def solve_offset_rows(model: fit.Model, system: OffsetSystem, start: np.ndarray,
 
     corr, m = model.correctives, model.mirrors["offsets"]
     gram, n_e, shape = model.offset_gram, len(start), start.shape
-    ridge = 1.0 / TAU["offsets"] ** 2
+    ridge = offset_ridge(n_e)[:, None, None]
     # The mirror map as a sparse (3N, P) matrix B: theta_m = B p_m for every part at once.
     mirror = sp.csr_matrix((m.sign, (np.arange(len(m.source)), m.source)), shape=(len(m.source), m.n_params))
     count = np.asarray(mirror.multiply(mirror).sum(axis=0)).ravel()

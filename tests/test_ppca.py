@@ -218,8 +218,12 @@ def test_offset_prior_enters_the_energy_and_bounds_the_basis_step(pop, monkeypat
     state = ppca.PpcaState(1, 0, basis, x, np.concatenate(qs), weights, fit.Variances())
     free = ppca.solve_basis(model, subjects, state, only_if_lower=False)
     e_free = ppca.total_energy(model, subjects, state)[0]
+    # E carries the components' |W_k|^2 / (2 tau_W^2) and |k̄|^2 / (2 tau_k̄^2), each its own.
     monkeypatch.setitem(ppca.TAU, "offsets", 1e-5)
-    # E carries |k̄|^2 / (2 tau_k^2) and the components' |W_k|^2 / (2 tau_k^2).
+    e_components = ppca.total_energy(model, subjects, state)[0]
+    np.testing.assert_allclose(e_components - e_free, 0.5 * float((basis.offsets[1:] ** 2).sum()) * (1e10 - 1e4),
+                               rtol=1e-9)
+    monkeypatch.setattr(ppca, "TAU_MEAN_OFFSETS", 1e-5)
     e_tight = ppca.total_energy(model, subjects, state)[0]
     sq = float((basis.offsets ** 2).sum())
     np.testing.assert_allclose(e_tight - e_free, 0.5 * sq * (1e10 - 1e4), rtol=1e-9)
