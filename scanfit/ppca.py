@@ -15,9 +15,10 @@ smooth offsets to everyone), not on each subject's k(x): on k(x) it would pull t
 towards whatever x makes the components cancel the mean's roughness, against the data (eq. 12
 gives it far more Gaussians than the data has). The last term is a weak Gaussian prior on the
 components, one tau per part of c so that no unit dominates: with fewer subjects than
-components the MAP W is otherwise not unique. The mean offsets k̄ have the same zero-mean
-Gaussian as the offset components (tau_k = TAU["offsets"], 1 cm: correctives are a few cm):
-eq. 11 alone leaves a key's offsets free to grow wherever only small or cancelling RBF
+components the MAP W is otherwise not unique. The mean offsets k̄ have a zero-mean Gaussian
+as wide as the offset components' (TAU_MEAN_OFFSETS = TAU["offsets"] = 1 cm: correctives are a
+few cm; on the medium world's true correspondences a 2 mm tau for the components alone moved
+the novel-pose RMS only from 6.72 to 6.48 mm, single_person 5.37): eq. 11 alone leaves a key's offsets free to grow wherever only small or cancelling RBF
 weights (the interpolating RBF weights reach -0.3..2.2) of a few scans see them.
 
 The EM alternates blocks (§4.2.1), each kept only if it lowers E:
