@@ -18,8 +18,9 @@ components, one tau per part of c so that no unit dominates: with fewer subjects
 components the MAP W is otherwise not unique. The mean offsets k̄ have a zero-mean Gaussian
 as wide as the offset components' (TAU_MEAN_OFFSETS = TAU["offsets"] = 1 cm: correctives are a
 few cm; on the medium world's true correspondences a 2 mm tau for the components alone moved
-the novel-pose RMS only from 6.72 to 6.48 mm, single_person 5.37): eq. 11 alone leaves a key's offsets free to grow wherever only small or cancelling RBF
-weights (the interpolating RBF weights reach -0.3..2.2) of a few scans see them.
+the novel-pose RMS only from 6.72 to 6.48 mm, single_person 5.37): eq. 11 alone leaves a
+key's offsets free to grow wherever only small or cancelling RBF weights (the interpolating
+RBF weights reach -0.3..2.2) of a few scans see them.
 
 The EM alternates blocks (§4.2.1), each kept only if it lowers E:
 
