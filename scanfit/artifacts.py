@@ -317,6 +317,10 @@ class Artifact:
         except KeyError:
             raise ScanfitError(f"{self.path}: {self.schema} artifact has no dataset {name!r}") from None
 
+    def names(self, name: str) -> tuple[str, ...]:
+        """A string dataset as a tuple of plain ``str`` (not numpy's ``str_``)."""
+        return tuple(str(v) for v in self[name])
+
 
 _ROOT_ATTRS = ("schema", "schema_version", "template_hash", "scanfit_version", "parameters", "inputs")
 
@@ -458,7 +462,7 @@ def load_weights(path: str | os.PathLike, bundle: TemplateBundle):
     import scipy.sparse as sp
 
     art = read_artifact(path, "weights", template_hash=bundle.hash)
-    names = tuple(art["weights/joint_names"])
+    names = art.names("weights/joint_names")
     if names != bundle.influence_names:
         raise ScanfitError(f"{art.path}: weights are for joints {', '.join(names[:3])}..., "
                            f"not the template's {len(bundle.influence_names)} skinning frames")
@@ -478,7 +482,7 @@ def load_template(path: str | os.PathLike) -> TemplateBundle:
 
     art = read_artifact(path, "template")
     faces = art["mesh/faces"].astype(np.int64)
-    markers = Markers(tuple(art["markers/names"]), art["markers/face"].astype(np.int64),
+    markers = Markers(art.names("markers/names"), art["markers/face"].astype(np.int64),
                       art["markers/bary"].astype(np.float64), faces)
     template = Template(art["mesh/vertices"].astype(np.float64), faces,
                         art["mesh/mirror"].astype(np.int64), art["mesh/source_vertex"].astype(np.int64),
@@ -492,9 +496,9 @@ def load_template(path: str | os.PathLike) -> TemplateBundle:
         template=template,
         skeleton=skeleton,
         influence=art["regions/influence"].astype(bool),
-        influence_names=tuple(art["regions/influence_names"]),
+        influence_names=art.names("regions/influence_names"),
         deformation=art["regions/deformation"].astype(bool),
-        deformation_names=tuple(art["regions/deformation_names"]),
+        deformation_names=art.names("regions/deformation_names"),
         markers=MarkerModel.from_datasets(art.datasets, skeleton),
     )
 
@@ -530,9 +534,9 @@ def load_character(path: str | os.PathLike, bundle: TemplateBundle):
     from .fit import Character, FitState, Variances
 
     art = read_artifact(path, "character", template_hash=bundle.hash)
-    if tuple(art["weights/joint_names"]) != bundle.influence_names:
+    if art.names("weights/joint_names") != bundle.influence_names:
         raise ScanfitError(f"{art.path}: character weights are not on the template's skinning frames")
-    joints = tuple(art["correctives/joints"])
+    joints = art.names("correctives/joints")
     try:
         skeleton = bundle.skeleton
         correctives = Correctives(joints, np.array([skeleton.index(j) for j in joints], dtype=np.int64),
@@ -549,7 +553,7 @@ def load_character(path: str | os.PathLike, bundle: TemplateBundle):
     log = [tuple(row) for row in art["fit/log"].tolist()]
     state = FitState(int(art["fit/stage"]), int(art["fit/spent"]), char, Variances(*art["variances"].tolist()),
                      [(int(a), int(b), c, d) for a, b, c, d in log])
-    return correctives, state, tuple(art["scans/ids"]), str(art.attributes.get("status", "complete"))
+    return correctives, state, art.names("scans/ids"), str(art.attributes.get("status", "complete"))
 
 
 # --- the model artifact <-> library objects ---------------------------------------------------
@@ -587,11 +591,11 @@ def load_model(path: str | os.PathLike, template_hash: str | None = None):
     try:
         skeleton = Skeleton.from_joint_centres(dict(zip(art["skeleton/joint_centre_names"],
                                                         art["skeleton/joint_centres"].astype(np.float64))))
-        joints = tuple(art["correctives/joints"])
+        joints = art.names("correctives/joints")
         correctives = Correctives(joints, np.array([skeleton.index(j) for j in joints], dtype=np.int64),
                                   **{name: art[f"correctives/{name}"] for name in _CORRECTIVE_FIELDS})
         n_v = len(art["weights/indptr"]) - 1
-        names = tuple(art["weights/joint_names"])
+        names = art.names("weights/joint_names")
         weights = sp.csr_matrix((art["weights/data"].astype(np.float64), art["weights/indices"],
                                  art["weights/indptr"]), shape=(n_v, len(names)))
         faces = art["faces"].astype(np.int64)
@@ -600,7 +604,7 @@ def load_model(path: str | os.PathLike, template_hash: str | None = None):
         components = art["components"].astype(np.float64)
         return BodyModel(skeleton, faces, weights, names, correctives, art["mean"].astype(np.float64),
                          components.reshape(len(components), -1), int(art["offset_components"]),
-                         art["variances"].astype(np.float64), tuple(art["subjects/ids"]),
+                         art["variances"].astype(np.float64), art.names("subjects/ids"),
                          art["subjects/latents"].astype(np.float64).reshape(len(art["subjects/ids"]), -1),
                          art["subjects/height"].astype(np.float64), art["subjects/weight"].astype(np.float64),
                          art.template_hash)

@@ -48,17 +48,36 @@ STANDARD_SCANS = 8
 NRICP_DISTANCE_M = 0.05
 
 
-def _truth(world_dir: Path, scan_id: str, source_vertex: np.ndarray) -> dict:
-    """The true body (hm08 vertices, (H, 3) m), the correspondences (V, 3) of the template
-    vertices made from ``source_vertex`` (V,) and whether the scan counts as posed."""
-    import h5py
+class TruthScans:
+    """Each scan's truth, read once per bench and shared by every method and the floor.
 
-    with h5py.File(world_dir / "truth" / "scans" / f"{scan_id}.h5", "r") as h5:
-        names = [n.decode() if isinstance(n, bytes) else str(n) for n in h5["pose/angle_names"][()]]
-        angles = dict(zip(names, np.degrees(h5["pose/angles"][()])))
-        body = h5["hm08_body"][()].astype(np.float64)
-        return {"correspondence": body[source_vertex], "body": body,
+    ``of(scan_id)``: the true body (hm08 vertices, (H, 3) m), the correspondences (V, 3) of the
+    template vertices made from ``source_vertex`` (V,), whether the scan counts as posed, and
+    ``surface``, the body's :class:`scanfit.matching.ScanSurface` (built once: its KD-tree is
+    most of the cost)."""
+
+    def __init__(self, world_dir: Path, triangles: np.ndarray, source_vertex: np.ndarray):
+        self.world_dir, self.triangles, self.source_vertex = Path(world_dir), triangles, source_vertex
+        self._read: dict[str, dict] = {}
+
+    def surface(self, body: np.ndarray) -> matching.ScanSurface:
+        """A true body's surface (vertices (H, 3) on the hm08 triangles)."""
+        # The body mesh's edges are far from uniform: look at more triangles than on a scan
+        # (8 nearest vertices' triangles agree with trimesh's exact closest points).
+        return matching.ScanSurface(body, self.triangles, np.ones(len(body)), neighbours=8)
+
+    def of(self, scan_id: str) -> dict:
+        if scan_id not in self._read:
+            import h5py
+
+            with h5py.File(self.world_dir / "truth" / "scans" / f"{scan_id}.h5", "r") as h5:
+                names = [n.decode() if isinstance(n, bytes) else str(n) for n in h5["pose/angle_names"][()]]
+                angles = dict(zip(names, np.degrees(h5["pose/angles"][()])))
+                body = h5["hm08_body"][()].astype(np.float64)
+            self._read[scan_id] = {
+                "correspondence": body[self.source_vertex], "body": body, "surface": self.surface(body),
                 "posed": max(v for k, v in angles.items() if k.startswith(("elbow", "knee"))) > POSED_DEG}
+        return self._read[scan_id]
 
 
 def nricp_match(bundle, entry, known: tuple[str, ...]) -> tuple[np.ndarray, float, float]:
@@ -105,18 +124,15 @@ def _rms_mm(values: list[np.ndarray]) -> float:
     return float(np.sqrt(np.mean(v ** 2)) * 1000) if len(v) else float("nan")
 
 
-def _figures(results: dict[str, tuple[np.ndarray, np.ndarray, float, float]], world_dir: Path,
-             triangles: np.ndarray, source_vertex: np.ndarray) -> dict[str, float]:
+def _figures(results: dict[str, tuple[np.ndarray, np.ndarray, float, float]], truths: TruthScans
+             ) -> dict[str, float]:
     """Figures of one method from scan id -> (vertices (V, 3), confidence (V,), wall seconds,
     processor seconds)."""
     surface, corr, posed, seconds, cpu = [], [], [], [], []
     for scan_id, (vertices, confidence, secs, cpu_secs) in results.items():
-        truth = _truth(world_dir, scan_id, source_vertex)
-        # The body mesh's edges are far from uniform: look at more triangles than on a scan
-        # (8 nearest vertices' triangles agree with trimesh's exact closest points).
-        body = matching.ScanSurface(truth["body"], triangles, np.ones(len(truth["body"])), neighbours=8)
+        truth = truths.of(scan_id)
         kept = vertices[confidence > 0]
-        surface.append(np.linalg.norm(body.closest(kept).points - kept, axis=1))
+        surface.append(np.linalg.norm(truth["surface"].closest(kept).points - kept, axis=1))
         error = np.linalg.norm(vertices - truth["correspondence"], axis=1)
         corr.append(error)
         if truth["posed"]:
@@ -129,8 +145,7 @@ def _figures(results: dict[str, tuple[np.ndarray, np.ndarray, float, float]], wo
             "n_scans": len(results), "n_posed": len(posed)}
 
 
-def marker_floor(bundle, weights, poses: dict, world_dir: Path, ids: tuple[str, ...],
-                 triangles: np.ndarray) -> dict[str, float]:
+def marker_floor(bundle, weights, poses: dict, truths: TruthScans, ids: tuple[str, ...]) -> dict[str, float]:
     """The ``marker_floor`` figures (see the module) over the scans ``ids``, from the template
     ``bundle``, its initial ``weights`` (V, J) and the IK ``poses`` (scan id -> Pose)."""
     import h5py
@@ -140,24 +155,24 @@ def marker_floor(bundle, weights, poses: dict, world_dir: Path, ids: tuple[str, 
 
     template = bundle.template
 
-    def warped_onto_truth(start: np.ndarray, body: np.ndarray, truth: np.ndarray) -> np.ndarray:
+    def warped_onto_truth(start: np.ndarray, surface: matching.ScanSurface, truth: np.ndarray) -> np.ndarray:
         warped = matching.marker_warp(start, template.faces, template.markers.face, template.markers.bary,
                                       template.markers.positions(truth))
-        return matching.ScanSurface(body, triangles, np.ones(len(body)), neighbours=8).closest(warped).points
+        return surface.closest(warped).points
 
     posed, rest = [], []
     for scan_id in ids:
-        truth = _truth(world_dir, scan_id, template.source_vertex)
+        truth = truths.of(scan_id)
         start = matching.skinned_initialisation(template.vertices, weights, bundle.skeleton,
                                                 poses[scan_id].q, poses[scan_id].b)
-        floor = warped_onto_truth(start, truth["body"], truth["correspondence"])
+        floor = warped_onto_truth(start, truth["surface"], truth["correspondence"])
         posed.append(np.linalg.norm(floor - truth["correspondence"], axis=1))
-    for subject in read_project(world_dir / "project.yaml").subjects:
-        with h5py.File(world_dir / "truth" / "subjects" / f"{subject.id}.h5", "r") as h5:
+    for subject in read_project(truths.world_dir / "project.yaml").subjects:
+        with h5py.File(truths.world_dir / "truth" / "subjects" / f"{subject.id}.h5", "r") as h5:
             body = h5["rest_hm08_body"][()].astype(np.float64)
         truth = body[template.source_vertex]
         scale, rotation, shift = kabsch(template.vertices, truth, False)
-        floor = warped_onto_truth(scale * template.vertices @ rotation.T + shift, body, truth)
+        floor = warped_onto_truth(scale * template.vertices @ rotation.T + shift, truths.surface(body), truth)
         rest.append(np.linalg.norm(floor - truth, axis=1))
     return {"corr_rms_mm": _rms_mm(posed), "corr_rms_mm_rest": _rms_mm(rest), "n_scans": len(posed),
             "n_subjects": len(rest)}
@@ -196,14 +211,13 @@ def bench_figures(template_path: str | Path, weights_path: str | Path, skeletons
 
     world_dir, work = Path(world_dir), Path(work)
     bundle = load_template(template_path)
-    source_vertex = bundle.template.source_vertex
     entries, known = stage.scan_entries(world_dir / "project.yaml", None)
     entries = [e for e in entries if not scan_ids or e.id in scan_ids]
     ids = tuple(e.id for e in entries)
-    triangles = body_triangles()
+    truths = TruthScans(world_dir, body_triangles(), bundle.template.source_vertex)
 
     def ours_on(subset: tuple[str, ...]) -> dict:
-        same = _figures({k: v for k, v in ours.items() if k in subset}, world_dir, triangles, source_vertex)
+        same = _figures({k: v for k, v in ours.items() if k in subset}, truths)
         return {"scans": " ".join(subset),
                 "ours": {k: same[k] for k in ("surface_rms_mm", "corr_rms_mm", "corr_rms_mm_posed", "n_scans")}}
 
@@ -220,13 +234,13 @@ def bench_figures(template_path: str | Path, weights_path: str | Path, skeletons
         return results, len(summary["failed"])
 
     ours, failed = matched("skinned", work / "matched", ids)
-    out: dict = _figures(ours, world_dir, triangles, source_vertex) | {"n_failed": failed}
+    out: dict = _figures(ours, truths) | {"n_failed": failed}
     out["marker_floor"] = marker_floor(bundle, load_weights(weights_path, bundle),
-                                       stage.read_poses(skeletons_path, bundle), world_dir, tuple(ours), triangles)
+                                       stage.read_poses(skeletons_path, bundle), truths, tuple(ours))
     subset = spread(ids, standard_scans)
     if subset:
         results, failed = matched("standard", work / "matched-standard", subset)
-        out["standard"] = (_figures(results, world_dir, triangles, source_vertex) | {"n_failed": failed}
+        out["standard"] = (_figures(results, truths) | {"n_failed": failed}
                            | ours_on(subset))
     subset = spread(ids, nricp_scans)
     if subset:
@@ -235,7 +249,7 @@ def bench_figures(template_path: str | Path, weights_path: str | Path, skeletons
             vertices, seconds, cpu_seconds = _nricp_cached(work / "matched-nricp", bundle, entry, known)
             results[entry.id] = (vertices, _compatible_confidence(vertices, bundle.template.faces, entry, settings),
                                  seconds, cpu_seconds)
-        out["nricp"] = _figures(results, world_dir, triangles, source_vertex) | ours_on(subset)
+        out["nricp"] = _figures(results, truths) | ours_on(subset)
     return out
 
 

@@ -17,7 +17,9 @@ variables") when one is there: the workflow's ``characters/<id>.h5``, else the f
   correspondences): ours = the subject's k(x); ssd = k = 0; single_person = the many-pose
   subject's k transferred as it is (the subject's own v̄ and b); single_character = the same
   with the k of the many-pose subject's own character fit (§4.1, the ``character`` the model
-  started from) instead of the model's k(x) for it. ``*_arm``: the arm regions.
+  started from) instead of the model's k(x) for it (left out, with the reason in
+  ``single_character_skipped``, when that character's key layout is not the model's).
+  ``*_arm``: the arm regions.
   The poses are those the many-pose subject was scanned in (:func:`novel_pose_scans`: the
   truth's per-bone rotations, :func:`scanfit.world.novel.transferred_poses`) but its standard
   one and the two-pose subjects' own kinds (standing, seated). Why: the paper's Fig. 5 poses
@@ -258,7 +260,10 @@ def model_figures(world, model_path, character_path=None, folder: Path | None = 
     if character_path is not None:
         character_offsets = load_character(character_path, bundle)[1].char.offsets
         if character_offsets.shape != (body.correctives.n_offsets, 3):
-            character_offsets = None                 # another key layout than the model's
+            figures["single_character_skipped"] = (
+                f"{character_path}: {len(character_offsets)} offset rows, the model has "
+                f"{body.correctives.n_offsets} (another key layout)")
+            character_offsets = None
     many_novel = transferred_poses(world.folder, index[many.id], bundle.template, pose_scans)
     figures |= novel_pose_figures(body, structure, bundle, posed, many.id, character_offsets=character_offsets,
                                   many_novel=many_novel)

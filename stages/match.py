@@ -54,7 +54,7 @@ class Pose:
 def read_poses(path: str | Path, bundle: TemplateBundle) -> dict[str, Pose]:
     """Scan id -> :class:`Pose` from a ``skeletons`` artifact made for ``bundle``'s template."""
     art = read_artifact(path, "skeletons", template_hash=bundle.hash)
-    if tuple(art["pose_dof_names"]) != bundle.skeleton.pose_dof_names:
+    if art.names("pose_dof_names") != bundle.skeleton.pose_dof_names:
         raise ScanfitError(f"{art.path}: poses are for another skeleton than the template's")
     bones = art["subjects/bones"]
     return {str(s): Pose(q, bones[k]) for s, q, k in zip(art["scans/ids"], art["scans/poses"], art["scans/subject"])}

@@ -30,6 +30,8 @@ def test_round_trip(toy_schema, tmp_path: Path):
     art = read_artifact(write_toy(tmp_path / "t.h5", attributes={"energy": 1.5}), "toy", HASH)
     np.testing.assert_array_equal(art["data/x"], np.arange(5.0))
     assert list(art["names"]) == ["Rt. Acromion", "Crotch"]
+    names = art.names("names")
+    assert names == ("Rt. Acromion", "Crotch") and all(type(n) is str for n in names)
     assert art.parameters == {"iterations": 7}
     assert art.inputs == {"scan.ply": "f" * 64}
     assert art.attributes["energy"] == 1.5
