@@ -10,6 +10,9 @@
   with k, so this is not an SSD fit: it shows how much of the shape the offsets carry);
 - ``*_arm``: each of the three restricted to the arm regions (the influence regions of the
   shoulder, elbow, forearm and wrist frames);
+- ``heldout_per_scan``: each held-out scan's arm RMS of the three, and the corrective joint of
+  its pose farthest from that joint's keys (``farthest_joint``, ``farthest_key_deg``): a pose
+  far outside the training poses (beyond the RBF width, 23-34 degrees) gets no correction there;
 - ``truth_rms_mm``: the model's posed vertices against the true correspondences of the
   training scans (all vertices, holes included) — reads ``truth/``, for benchmarking only.
 """
@@ -19,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
+from . import correctives as cv
 from . import fit
 
 ARM_PREFIXES = ("shoulder", "elbow", "forearm", "wrist")
@@ -36,21 +40,34 @@ def _rms_mm(diff: np.ndarray, seen: np.ndarray) -> float:
 
 def heldout_figures(model: fit.Model, chars: dict[str, fit.Character], targets: np.ndarray,
                     confidence: np.ndarray, poses: np.ndarray, arm: np.ndarray,
-                    iterations: int = 10) -> dict[str, float]:
+                    scan_ids: tuple[str, ...] | None = None, iterations: int = 10) -> dict:
     """Held-out RMS (mm) of each character of ``chars`` (key suffix -> character), fitting only
-    the poses of the held-out scans, over observed and over arm vertices.
+    the poses of the held-out scans, over observed and over arm vertices; given ``scan_ids``
+    (H,), also ``heldout_per_scan``: each scan's arm RMS per character and how far its fitted
+    pose (the first character's) is from the correctives' keys (the farthest corrective joint
+    and its angle to its nearest key, degrees).
 
     targets (H, V, 3), confidence (H, V), poses (H, Q) starting poses; arm (V,) bool.
     """
     data = fit.FitData(targets, confidence, None)
     seen = data.data_weights(False) > 0
-    out = {}
+    out, per_scan, fitted = {}, {}, []
     for suffix, char in chars.items():
         held = fit.replace(char, poses=np.asarray(poses, float))
         held = fit.solve_poses(model, data, held, fit.Variances(), iterations, trust_standard=False)
+        fitted.append(held.poses)
         diff = fit.posed(model, held) - np.nan_to_num(targets)
         out[f"heldout_rms_mm{suffix}"] = _rms_mm(diff, seen)
         out[f"heldout_rms_mm{suffix}_arm"] = _rms_mm(diff, seen & arm[None])
+        for h, scan_id in enumerate(scan_ids or ()):
+            per_scan.setdefault(scan_id, {})[f"rms_mm{suffix}_arm"] = _rms_mm(diff[h], seen[h] & arm)
+    if scan_ids:
+        corr = model.correctives
+        angles = np.degrees(cv.nearest_key_angles(corr, model.skeleton, fitted[0]))
+        for h, scan_id in enumerate(scan_ids):
+            d = int(np.argmax(angles[h]))
+            per_scan[scan_id] |= {"farthest_joint": corr.joints[d], "farthest_key_deg": float(angles[h, d])}
+        out["heldout_per_scan"] = per_scan
     return out
 
 
@@ -125,7 +142,7 @@ def fit_section(world, iterations: tuple[int, ...] = (10, 20, 80, 100), subject:
     candidates = {"": state.char, "_ssd": chars["_ssd"].char,
                   "_k0": fit.replace(state.char, offsets=np.zeros_like(state.char.offsets))}
     figures |= heldout_figures(job.model, candidates, held.data.targets, held.data.confidence,
-                               np.stack([poses[i].q for i in held.scan_ids]), arm_mask(job.bundle))
+                               np.stack([poses[i].q for i in held.scan_ids]), arm_mask(job.bundle), held.scan_ids)
     figures["train_rms_mm_ssd"] = train_figures(job.model, job.data, chars["_ssd"].char)["train_rms_mm"]
     v = state.var
     figures |= {"seconds": seconds[""], "seconds_ssd": seconds["_ssd"], "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,

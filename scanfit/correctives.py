@@ -262,6 +262,19 @@ def rbf_weights(corr: Correctives, skeleton: Skeleton, q: np.ndarray, derivative
     return phi @ corr.interpolation, d_omega
 
 
+def nearest_key_angles(corr: Correctives, skeleton: Skeleton, q: np.ndarray) -> np.ndarray:
+    """(P, D) radians: each corrective joint's rotation in poses q (P, Q) to its nearest key.
+
+    Far beyond the RBF width (:attr:`Correctives.width`) a joint's weights fade and its
+    offsets do not act: the pose is outside what the correctives learned."""
+    rel = local_rotations(skeleton, np.atleast_2d(np.asarray(q, dtype=np.float64)))
+    out = np.zeros((len(rel), len(corr.joints)))
+    for d, j in enumerate(corr.joint_index):
+        keys = corr.key_rotations[corr.key_joint == d]
+        out[:, d] = chordal_angles(rel[:, j, None], keys).min(axis=1)
+    return out
+
+
 def corrected_dress(corr: Correctives, dress: np.ndarray, offsets: np.ndarray, omega: np.ndarray
                     ) -> np.ndarray:
     """Eq. 2: corrected dress shapes (P, V, 3) from dress (V, 3), offsets (N, 3), omega (P, C)."""

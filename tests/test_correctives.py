@@ -57,6 +57,27 @@ def test_every_observed_pose_is_near_a_key_and_the_shoulder_is_looser(setup):
         assert np.isclose(corr.width[d], cv.WIDTH_FACTOR * radius)
 
 
+def test_nearest_key_angles(setup):
+    bundle, poses, corr = setup
+    skel = bundle.skeleton
+    within = cv.nearest_key_angles(corr, skel, poses)
+    radius = np.array([0.3 if "shoulder" in n else 0.2 for n in corr.joints])
+    assert within.shape == (len(poses), len(corr.joints)) and np.all(within <= radius + 1e-12)
+    # The rest pose is the zero key of every joint.
+    np.testing.assert_allclose(cv.nearest_key_angles(corr, skel, np.zeros(skel.n_pose_dofs)), 0.0, atol=1e-7)
+    # Turning one elbow far beyond every key: the angle to its nearest key, checked directly;
+    # the other joints keep theirs.
+    far = poses[:1].copy()
+    d = corr.joints.index("elbow_l")
+    far[0, skel.pose_dof_names.index("elbow_l.flexion")] += 1.5
+    angles = cv.nearest_key_angles(corr, skel, far)[0]
+    keys = corr.key_rotations[corr.key_joint == d]
+    rot = local_rotations(skel, far)[0, corr.joint_index[d]]
+    assert np.isclose(angles[d], cv.chordal_angles(rot[None], keys).min())
+    assert angles[d] > radius[d]
+    np.testing.assert_allclose(np.delete(angles, d), np.delete(within[0], d))
+
+
 def test_left_keys_mirror_the_right_ones_and_offsets_pair_mirror_vertices(setup):
     bundle, _, corr = setup
     flip = np.diag([-1.0, 1.0, 1.0])
