@@ -13,14 +13,21 @@ subjects, plus the latent prior::
 Eq. 11 is a prior on the mean offsets and on each offset component k_m (a smooth basis gives
 smooth offsets to everyone), not on each subject's k(x): on k(x) it would pull the latents
 towards whatever x makes the components cancel the mean's roughness, against the data (eq. 12
-gives it far more Gaussians than the data has). The last term is a weak Gaussian prior on the
-components, one tau per part of c so that no unit dominates: with fewer subjects than
-components the MAP W is otherwise not unique. The mean offsets k̄ have a zero-mean Gaussian
-as wide as the offset components' (TAU_MEAN_OFFSETS = TAU["offsets"] = 1 cm: correctives are a
-few cm; on the medium world's true correspondences a 2 mm tau for the components alone moved
-the novel-pose RMS only from 6.72 to 6.48 mm, single_person 5.37): eq. 11 alone leaves a
-key's offsets free to grow wherever only small or cancelling RBF weights (the interpolating
-RBF weights reach -0.3..2.2) of a few scans see them.
+gives it far more Gaussians than the data has). The last terms are Gaussian priors on the
+components, one tau per part of c so that no unit dominates (with fewer subjects than
+components the MAP W is otherwise not unique), and on the mean offsets k̄. The offset
+components' is tight, TAU["offsets"] = 1 mm, the size of the truth's identity-dependent part of
+the pose-dependent deformation (0.6 mm, 1.0 mm on the arms, bench ppca
+``truth_pose_dependent_rms_mm.identity``): with two to six pose-dense subjects each column of
+W_k otherwise fits their noise (5-14 mm RMS per subject at 1 cm on the medium world's true
+correspondences). Measured against 1 cm (bench ppca novel poses, ours / single_person, mm):
+small world 11.83 / 11.77 against 11.98 / 11.77, on its true correspondences 4.39 / 4.10
+against 5.01 / 4.23; medium world 12.14 / 12.17 against 12.36 / 12.22, true correspondences
+6.23 / 5.38 against 6.72 / 5.36; the training RMS rises 0.05-0.2 mm. k̄'s (TAU_MEAN_OFFSETS =
+1 cm: correctives are a few cm) only bounds it: eq. 11 alone leaves a key's offsets free to
+grow wherever only small or cancelling RBF weights (the interpolating RBF weights reach
+-0.3..2.2) of a few scans see them; 10 cm instead changed the small world's novel poses by
+under 0.05 mm.
 
 The EM alternates blocks (§4.2.1), each kept only if it lowers E:
 
@@ -69,7 +76,7 @@ from .skinning import kinematics
 STEPS = ("basis", "bones", "weights", "latents")
 # Prior standard deviations tau of the components' entries, by part (metres, metres / radians,
 # metres): weak beside the data (a 1 mm noise weighs 1e6 per observation against 1e2 here).
-TAU = {"dress": 0.1, "bones": 0.1, "offsets": 0.01}
+TAU = {"dress": 0.1, "bones": 0.1, "offsets": 0.001}
 TAU_MEAN_OFFSETS = 0.01  # k̄'s zero-mean Gaussian (metres)
 
 

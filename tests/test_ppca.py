@@ -219,14 +219,15 @@ def test_offset_prior_enters_the_energy_and_bounds_the_basis_step(pop, monkeypat
     free = ppca.solve_basis(model, subjects, state, only_if_lower=False)
     e_free = ppca.total_energy(model, subjects, state)[0]
     # E carries the components' |W_k|^2 / (2 tau_W^2) and |k̄|^2 / (2 tau_k̄^2), each its own.
+    precision_w, precision_mean = ppca.TAU["offsets"] ** -2, ppca.TAU_MEAN_OFFSETS ** -2
     monkeypatch.setitem(ppca.TAU, "offsets", 1e-5)
     e_components = ppca.total_energy(model, subjects, state)[0]
-    np.testing.assert_allclose(e_components - e_free, 0.5 * float((basis.offsets[1:] ** 2).sum()) * (1e10 - 1e4),
-                               rtol=1e-9)
+    sq_w, sq_mean = float((basis.offsets[1:] ** 2).sum()), float((basis.offsets[0] ** 2).sum())
+    np.testing.assert_allclose(e_components - e_free, 0.5 * sq_w * (1e10 - precision_w), rtol=1e-9)
     monkeypatch.setattr(ppca, "TAU_MEAN_OFFSETS", 1e-5)
     e_tight = ppca.total_energy(model, subjects, state)[0]
-    sq = float((basis.offsets ** 2).sum())
-    np.testing.assert_allclose(e_tight - e_free, 0.5 * sq * (1e10 - 1e4), rtol=1e-9)
+    np.testing.assert_allclose(e_tight - e_free, 0.5 * sq_w * (1e10 - precision_w) + 0.5 * sq_mean * (1e10 - precision_mean),
+                               rtol=1e-9)
     tight = ppca.solve_basis(model, subjects, state, only_if_lower=False)
     # Without the tight prior the step has offsets of at least the true size (3 mm); with it k̄
     # and the component shrink.
@@ -269,15 +270,16 @@ def test_offset_system_is_eq2_of_each_subjects_offsets_and_its_adjoint_the_trans
 
 def _offset_gradient(model, basis, state, subjects):
     """dE / d[k̄ W_k] (Ko+1, N, 3) from fit.energy's analytic gradients (each subject's data
-    term through k(x) = k̄ + W_k x), eq. 11 on every part and the Gaussian prior."""
+    term through k(x) = k̄ + W_k x), eq. 11 on every part and the Gaussian priors (k̄'s and
+    the components')."""
     var, n_e = state.var, basis.offset_components + 1
     grad = np.zeros_like(basis.offsets)
     for s, seg, xs in zip(subjects, ppca._segments(subjects), state.latents):
         char = ppca.subject_character(basis, xs, state.poses[seg], state.weights)
         g = fit.energy(model, s.data, char, var)[1]["offsets"] - model.offset_gram @ char.offsets / var.k
         grad += np.r_[1.0, xs[:n_e - 1]][:, None, None] * g[None]
-    return grad + np.stack([model.offset_gram @ o for o in basis.offsets]) / var.k + basis.offsets / ppca.TAU[
-        "offsets"] ** 2
+    return (grad + np.stack([model.offset_gram @ o for o in basis.offsets]) / var.k
+            + basis.offsets * ppca.offset_ridge(n_e)[:, None, None])
 
 
 def test_offset_step_minimises_the_energy_in_the_offsets_and_recovers_them(small):
