@@ -5,7 +5,8 @@ values); the poses are q vectors from a file (``--q``: .npy, .txt or .csv, one p
 or every frame of a BVH motion retargeted to the skeleton (``--bvh``, see :mod:`scanfit.bvh`).
 Writes one mesh per frame (``--out-dir``, OBJ or PLY) and the whole sequence as one
 ``posed_sequence`` artifact (``--sequence``). Every file is written atomically, and nothing
-is written when an input is refused.
+is written when an input is refused. Poses that take a joint farther from its corrective keys
+than their RBF width (outside the poses the model learned from) are named in a note.
 """
 from __future__ import annotations
 
@@ -16,6 +17,7 @@ import numpy as np
 from tqdm import tqdm
 
 from scanfit import bvh
+from scanfit import correctives as cv
 from scanfit.artifacts import atomic_output, file_hash, load_model, write_artifact
 from scanfit.body_model import BodyModel
 from scanfit.errors import ScanfitError
@@ -54,6 +56,21 @@ def parse_mapping(items: tuple[str, ...]) -> dict[str, str | None]:
     return out
 
 
+def beyond_keys(model: BodyModel, q: np.ndarray) -> str | None:
+    """A note on the poses q (P, Q) with a corrective joint farther from all its keys than its
+    RBF width (there its correctives fade and the mesh is enveloping alone), or None."""
+    corr = model.correctives
+    excess = cv.nearest_key_angles(corr, model.skeleton, q) / corr.width             # (P, D)
+    far = excess > 1.0
+    if not far.any():
+        return None
+    p, d = np.unravel_index(np.argmax(excess), excess.shape)
+    angle = np.degrees(excess[p, d] * corr.width[d])
+    return (f"{int(far.any(axis=1).sum())} of {len(q)} poses have a joint beyond its correctives' keys, where "
+            f"they fade to plain skinning (farthest: {corr.joints[d]} in pose {p}, {angle:.0f} deg from a key, "
+            f"RBF width {np.degrees(corr.width[d]):.0f} deg)")
+
+
 def run(model_path: str | Path, out_dir: str | Path | None, sequence: str | Path | None,
         subject: str | None = None, x_path: str | Path | None = None, q_path: str | Path | None = None,
         bvh_path: str | Path | None = None, mapping: dict[str, str | None] | None = None,
@@ -82,6 +99,9 @@ def run(model_path: str | Path, out_dir: str | Path | None, sequence: str | Path
         echo(f"pose: {motion.n_frames} frames of {bvh_path}, {result.scale:.4g} m per unit, "
              f"largest retarget error {np.degrees(error.max()):.2f} deg")
     vertices = model.identity(x).pose(q)
+    outside = beyond_keys(model, q)
+    if outside:
+        echo(f"pose: {outside}")
     if out_dir is not None:
         import trimesh
 

@@ -49,6 +49,21 @@ def test_q_file_gives_the_fit_posing(setup, tmp_path):
     np.testing.assert_array_equal(mesh.faces, model.faces)
 
 
+def test_poses_beyond_the_keys_get_a_note(setup, tmp_path):
+    syn, model, path, _ = setup
+    q = syn.truth.poses.copy()
+    np.savetxt(tmp_path / "q.csv", q, delimiter=",")
+    result = _invoke(path, "--subject", "s07", "--q", tmp_path / "q.csv", "--sequence", tmp_path / "a.h5")
+    assert result.exit_code == 0 and "beyond its correctives' keys" not in result.output
+    # The training poses are within the keys; an elbow bent 1.5 rad further is not.
+    q[1, model.skeleton.pose_dof_names.index("elbow_l.flexion")] += 1.5
+    np.savetxt(tmp_path / "q.csv", q, delimiter=",")
+    result = _invoke(path, "--subject", "s07", "--q", tmp_path / "q.csv", "--sequence", tmp_path / "b.h5")
+    assert result.exit_code == 0, result.output
+    assert "1 of 3 poses have a joint beyond its correctives' keys" in result.output
+    assert "farthest: elbow_l in pose 1" in result.output
+
+
 def test_bvh_motion_and_x_file(setup, tmp_path):
     _, model, path, _ = setup
     np.save(tmp_path / "x.npy", np.zeros(0))
