@@ -21,7 +21,7 @@ the pose-dependent deformation (0.6 mm, 1.0 mm on the arms, bench ppca
 ``truth_pose_dependent_rms_mm.identity``): with two to six pose-dense subjects each column of
 W_k otherwise fits their noise (5-14 mm RMS per subject at 1 cm on the medium world's true
 correspondences). Measured against 1 cm (bench ppca novel poses, ours / single_person, mm):
-small world 11.83 / 11.77 against 11.98 / 11.77, on its true correspondences 4.39 / 4.10
+small world 11.77 / 11.73 against 11.98 / 11.77, on its true correspondences 4.42 / 4.12
 against 5.01 / 4.23; medium world 12.14 / 12.17 against 12.36 / 12.22, true correspondences
 6.23 / 5.38 against 6.72 / 5.36; the training RMS rises 0.05-0.2 mm. k̄'s (TAU_MEAN_OFFSETS =
 1 cm: correctives are a few cm) only bounds it: eq. 11 alone leaves a key's offsets free to
