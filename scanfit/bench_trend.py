@@ -9,6 +9,8 @@ character is measured in the standard pose:
 - ``weight_error_pct``: the largest |measured weight change - EDIT_KG| as a percentage of
   EDIT_KG (mean in ``weight_error_pct_mean``);
 - ``held.*``: the same with ``hold_height`` (the height direction corrects the measured height);
+- ``exact.*``: the same with ``hold_height`` and ``exact_weight`` (the weight step is scaled to
+  the measured change too);
 - ``subjects``: per subject id, its measured height/weight and the two changes.
 
 Skipped without ``<world>/work/bench/model.h5`` or when it has no latent dimensions.
@@ -22,14 +24,14 @@ import numpy as np
 EDIT_KG = 10.0
 
 
-def _edits(model, trend, hold_height: bool) -> dict:
+def _edits(model, trend, hold_height: bool, exact_weight: bool = False) -> dict:
     from .trends import edit_weight, measure
 
     rows = {}
     for sid in trend.subjects:
         x = model.subject(sid)
         h0, w0 = measure(model, x)
-        h1, w1 = measure(model, edit_weight(model, trend, x, EDIT_KG, hold_height))
+        h1, w1 = measure(model, edit_weight(model, trend, x, EDIT_KG, hold_height, exact_weight))
         rows[sid] = {"height_m": h0, "weight_kg": w0, "height_change_mm": 1e3 * (h1 - h0),
                      "weight_change_kg": w1 - w0}
     dh = np.array([abs(r["height_change_mm"]) for r in rows.values()])
@@ -55,10 +57,12 @@ def trend_section(world) -> dict:
     figures = _edits(model, trend, hold_height=False)
     held = _edits(model, trend, hold_height=True)
     held.pop("subjects")
+    exact = _edits(model, trend, hold_height=True, exact_weight=True)
+    exact.pop("subjects")
     measured = np.array([[r["height_m"], r["weight_kg"]] for r in figures["subjects"].values()])
     metadata = np.column_stack([model.subject_height, model.subject_weight])[
         [model.subject_ids.index(s) for s in trend.subjects]]
-    return figures | {"held": held, "edit_kg": EDIT_KG, "n_subjects": len(trend.subjects),
+    return figures | {"held": held, "exact": exact, "edit_kg": EDIT_KG, "n_subjects": len(trend.subjects),
                       "n_latent": model.n_latent, "latent_rms": float(trend.rms.mean()),
                       "measured_minus_metadata": {
                           "height_mm_mean": float(1e3 * (measured[:, 0] - metadata[:, 0]).mean()),

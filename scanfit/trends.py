@@ -5,7 +5,9 @@ The trend is the least-squares linear map x ≈ a_h h + a_w w + a_0 over the tra
 with metadata. Editing a subject's weight by Δw at constant height moves x along a_w (the
 partial derivative at fixed h): x' = x + Δw a_w. With ``hold_height`` the edit also moves along
 a_h so that the height measured on the model's mesh stays exactly the subject's (the trend
-alone keeps the *regressed* height, not the measured one).
+alone keeps the *regressed* height, not the measured one); with ``exact_weight`` the step
+along a_w is scaled so that the measured weight changes by exactly Δw (the trend's regressed
+weight change can be half again as large or small on the mesh).
 
 Measurements (:func:`measure`) are taken on the character's dress shape (the standard pose
 q = 0, where the correctives vanish): height is the vertical extent, weight the enclosed
@@ -25,6 +27,7 @@ from .errors import ScanfitError
 DENSITY_KG_M3 = 1010.0
 
 HEIGHT_TOLERANCE_M = 1e-5   # hold_height stops within this of the original height
+WEIGHT_TOLERANCE_KG = 1e-3  # exact_weight stops within this of the asked change
 
 
 @dataclass(frozen=True)
@@ -77,27 +80,36 @@ def measure(model: BodyModel, x: np.ndarray) -> tuple[float, float]:
 
 
 def edit_weight(model: BodyModel, trend: Trend, x: np.ndarray, delta_kg: float, hold_height: bool = False,
-                iterations: int = 20) -> np.ndarray:
-    """(K,) x moved by ``delta_kg`` along the trend's weight direction at constant height (see
-    the module doc for ``hold_height``, solved by the secant method along a_h)."""
+                exact_weight: bool = False) -> np.ndarray:
+    """(K,) x moved by ``delta_kg`` along the trend's weight direction at constant height.
+
+    hold_height: also move along a_h so that the mesh's measured height stays the subject's;
+    exact_weight: scale the step along a_w so that the measured weight changes by exactly
+    ``delta_kg`` (the trend alone gives the regressed change, which the mesh need not follow).
+    Either or both are solved by :func:`scipy.optimize.root` on the steps along a_w and a_h,
+    to :data:`HEIGHT_TOLERANCE_M` and :data:`WEIGHT_TOLERANCE_KG`; raises
+    :class:`ScanfitError` when the directions cannot reach them."""
+    from scipy.optimize import root
+
     x = np.asarray(x, dtype=np.float64)
-    edited = x + delta_kg * trend.per_kg
-    if not hold_height:
-        return edited
-    target = measure(model, x)[0]
+    if not (hold_height or exact_weight):
+        return x + delta_kg * trend.per_kg
+    height0, weight0 = measure(model, x)
 
-    def miss(step: float) -> float:
-        return measure(model, edited + step * trend.per_metre)[0] - target
+    def edited(steps: np.ndarray) -> np.ndarray:
+        along_kg = steps[0] if exact_weight else delta_kg
+        return x + along_kg * trend.per_kg + (steps[-1] * trend.per_metre if hold_height else 0.0)
 
-    a, fa = 0.0, miss(0.0)
-    b = -fa              # a_h moves the regressed height one metre per unit: a first guess
-    fb = miss(b)
-    for _ in range(iterations):
-        if abs(fb) < HEIGHT_TOLERANCE_M or fb == fa:
-            break
-        a, fa, b = b, fb, b - fb * (b - a) / (fb - fa)
-        fb = miss(b)
-    if abs(fb) >= HEIGHT_TOLERANCE_M:
-        raise ScanfitError(f"trend: could not hold the height (still {1e3 * fb:.2f} mm off); "
-                           "the height direction of the trend does not change the measured height")
-    return edited + b * trend.per_metre
+    def miss(steps: np.ndarray) -> np.ndarray:
+        height, weight = measure(model, edited(steps))
+        # Millimetres and kilograms: residuals of like size for the solver.
+        return np.array([weight - weight0 - delta_kg] * exact_weight + [1e3 * (height - height0)] * hold_height)
+
+    start = np.array([delta_kg] * exact_weight + [0.0] * hold_height)
+    steps = root(miss, start, method="hybr").x
+    left = miss(steps)
+    off_weight, off_height = (left[0] if exact_weight else 0.0), (1e-3 * left[-1] if hold_height else 0.0)
+    if abs(off_weight) >= WEIGHT_TOLERANCE_KG or abs(off_height) >= HEIGHT_TOLERANCE_M:
+        raise ScanfitError(f"trend: the edit missed its targets (height {1e3 * off_height:+.2f} mm, weight "
+                           f"{off_weight:+.3f} kg off): the trend's directions do not move the measured mesh enough")
+    return edited(steps)

@@ -32,12 +32,12 @@ def write_vector(path: str | Path, x: np.ndarray) -> None:
 
 
 def run(model_path: str | Path, subject: str, weight_change_kg: float, out: str | Path,
-        hold_height: bool = False, echo=click.echo) -> np.ndarray:
+        hold_height: bool = False, exact_weight: bool = False, echo=click.echo) -> np.ndarray:
     """Edit ``subject``'s weight by ``weight_change_kg``; writes and returns the new x (K,)."""
     model = load_model(model_path)
     trend = trends.fit_trend(model)
     x = model.subject(subject)
-    edited = trends.edit_weight(model, trend, x, weight_change_kg, hold_height)
+    edited = trends.edit_weight(model, trend, x, weight_change_kg, hold_height, exact_weight)
     (h0, w0), (h1, w1) = trends.measure(model, x), trends.measure(model, edited)
     write_vector(out, edited)
     echo(f"trend: fitted on {len(trend.subjects)} subjects (x residual RMS {trend.rms.mean():.3g})")
@@ -52,7 +52,9 @@ def run(model_path: str | Path, subject: str, weight_change_kg: float, out: str 
 @click.option("--weight-change", type=float, required=True, help="Weight change, kg (e.g. 10).")
 @click.option("--hold-height", is_flag=True,
               help="Also move along the height trend so that the mesh's measured height stays the same.")
+@click.option("--exact-weight", is_flag=True,
+              help="Scale the edit so that the mesh's measured weight changes by exactly the asked amount.")
 @click.option("--out", type=click.Path(dir_okay=False), required=True, help="Edited x (.npy, .txt or .csv).")
-def command(model, subject, weight_change, hold_height, out) -> None:
+def command(model, subject, weight_change, hold_height, exact_weight, out) -> None:
     """Edit a subject's weight at constant height using the model's height/weight trend."""
-    run(model, subject, weight_change, out, hold_height)
+    run(model, subject, weight_change, out, hold_height, exact_weight)

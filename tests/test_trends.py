@@ -2,6 +2,7 @@
 height on a synthetic model whose latents stretch and widen the body, and ``scanfit trend``."""
 from __future__ import annotations
 
+import re
 from dataclasses import replace
 
 import numpy as np
@@ -78,6 +79,19 @@ def test_weight_edit_keeps_height(model):
     assert abs(h1 - h0) < 5e-3 and abs(w1 - w0 - 10.0) < 2.0, (h1 - h0, w1 - w0)
     h2, w2 = trends.measure(model, trends.edit_weight(model, trend, x, 10.0, hold_height=True))
     assert abs(h2 - h0) < trends.HEIGHT_TOLERANCE_M and abs(w2 - w0 - 10.0) < 2.0, (h2 - h0, w2 - w0)
+    # Exact weight: the measured change is the asked one, alone or with the height held.
+    h3, w3 = trends.measure(model, trends.edit_weight(model, trend, x, 10.0, exact_weight=True))
+    assert abs(w3 - w0 - 10.0) < trends.WEIGHT_TOLERANCE_KG and abs(h3 - h0) < 5e-3, (h3 - h0, w3 - w0)
+    h4, w4 = trends.measure(model, trends.edit_weight(model, trend, x, -7.0, hold_height=True, exact_weight=True))
+    assert abs(w4 - w0 + 7.0) < trends.WEIGHT_TOLERANCE_KG and abs(h4 - h0) < trends.HEIGHT_TOLERANCE_M
+
+
+def test_an_edit_the_directions_cannot_reach_is_refused(model):
+    # A trend with no weight direction cannot reach 10 kg.
+    trend = trends.fit_trend(model)
+    flat = replace(trend, coefficients=np.array([trend.per_metre, np.zeros(3), trend.coefficients[2]]))
+    with pytest.raises(ScanfitError, match="the edit missed its targets"):
+        trends.edit_weight(model, flat, model.subject("s04"), 10.0, exact_weight=True)
 
 
 def test_no_latents_or_metadata_is_refused(model):
@@ -98,6 +112,10 @@ def test_trend_stage_writes_the_edited_identity(model, tmp_path):
     expected = trends.edit_weight(model, trends.fit_trend(model), model.subject("s02"), 10.0, hold_height=True)
     np.testing.assert_allclose(x, expected, rtol=1e-15)
     assert "s02 height" in result.output and "kg of +10)" in result.output
+    exact = CliRunner().invoke(main, ["trend", str(path), "--subject", "s02", "--weight-change", "10",
+                                      "--hold-height", "--exact-weight", "--out", str(tmp_path / "x.npy")])
+    assert exact.exit_code == 0, exact.output
+    assert "(+10.00 kg of +10)" in exact.output and re.search(r"\([+-]0\.00 mm\)", exact.output), exact.output
     bad = CliRunner().invoke(main, ["trend", str(path), "--subject", "s02", "--weight-change", "10",
                                     "--out", str(tmp_path / "x.h5")])
     assert bad.exit_code == 2 and "must be .npy, .txt or .csv" in bad.output and not (tmp_path / "x.h5").exists()
