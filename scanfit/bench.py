@@ -38,6 +38,11 @@ class World:
     def truth(self) -> Path:
         return self.folder / "truth"
 
+    @property
+    def bench(self) -> Path:
+        """Where the bench sections keep the artifacts they make and reuse."""
+        return self.folder / "work" / "bench"
+
 
 def read_world_summary(folder: Path) -> dict | None:
     """The build summary in ``folder/truth/world.h5``, or None if there is no complete world."""

@@ -111,7 +111,7 @@ def fit_section(world, iterations: tuple[int, ...] = (10, 20, 80, 100), subject:
     from .artifacts import load_character
     from .inputs import read_project
 
-    folder = Path(world.folder) / "work" / "bench" if folder is None else Path(folder)
+    folder = world.bench if folder is None else Path(folder)
     needed = [folder / n for n in ("template.h5", "weights.h5", "skeletons.h5")]
     subjects = read_project(world.project).subjects
     subject = (max(subjects, key=lambda s: len(s.scans)) if subject is None

@@ -192,7 +192,7 @@ def ik_section(world) -> dict:
     from .ik import IkSettings
     from .inputs import read_project
 
-    folder = Path(world.folder) / "work" / "bench"
+    folder = world.bench
     template_path = folder / "template.h5"
     try:
         load_template(template_path)

@@ -259,7 +259,7 @@ def match_section(world) -> dict:
     (nricp on its default subset)."""
     from stages import ik, skin_init, template
 
-    folder = Path(world.folder) / "work" / "bench"
+    folder = world.bench
     template_path, weights_path = folder / "template.h5", folder / "weights.h5"
     skeletons_path = folder / "skeletons.h5"
     if not template_path.is_file():

@@ -57,7 +57,7 @@ def oracle_section(world) -> dict:
     from .bench_fit import fit_section
     from .bench_ppca import ppca_section
 
-    bench = Path(world.folder) / "work" / "bench"
+    bench = world.bench
     missing = [n for n in INPUTS if not (bench / n).is_file()]
     if missing or not any((bench / "matched").glob("*.h5")):
         return {"skipped": f"missing inputs under {bench}: {', '.join(missing) or 'matched/'}"}

@@ -110,7 +110,7 @@ def pose_section(world) -> dict:
     """Bench section: posing speed and memory at the template's size (see the module doc)."""
     import os
 
-    folder = Path(world.folder) / "work" / "bench"
+    folder = world.bench
     try:
         model, source, poses = bench_model(folder)
     except FileNotFoundError as exc:

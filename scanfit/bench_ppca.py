@@ -181,7 +181,7 @@ def ppca_section(world, iterations: int = 4, folder: Path | None = None) -> dict
     from .inputs import read_project
     from .ppca import PPCA
 
-    folder = Path(world.folder) / "work" / "bench" if folder is None else Path(folder)
+    folder = world.bench if folder is None else Path(folder)
     proj = read_project(world.project)
     needed = [folder / n for n in ("template.h5", "weights.h5", "skeletons.h5")]
     needed += [folder / "matched" / f"{e.id}.h5" for s in proj.subjects for e in s.scans]
@@ -222,7 +222,7 @@ def model_figures(world, model_path, character_path=None, folder: Path | None = 
     from .world.novel import transferred_poses
 
     start = time.perf_counter()
-    folder = Path(world.folder) / "work" / "bench" if folder is None else Path(folder)
+    folder = world.bench if folder is None else Path(folder)
     proj = read_project(world.project)
     bundle = load_template(folder / "template.h5")
     body = load_model(model_path, bundle.hash)

@@ -148,7 +148,7 @@ def skin_init_section(world) -> dict[str, float]:
     ``world.folder/work/bench`` (ignored by git in the sample project) and score them."""
     from stages import skin_init, template
 
-    folder = Path(world.folder) / "work" / "bench"
+    folder = world.bench
     template_path, weights_path = folder / "template.h5", folder / "weights.h5"
     template.run(template_path)
     skin_init.run(template_path, weights_path)

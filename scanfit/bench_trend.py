@@ -17,8 +17,6 @@ Skipped without ``<world>/work/bench/model.h5`` or when it has no latent dimensi
 """
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 
 EDIT_KG = 10.0
@@ -46,7 +44,7 @@ def trend_section(world) -> dict:
     from .errors import ScanfitError
     from .trends import fit_trend
 
-    path = Path(world.folder) / "work" / "bench" / "model.h5"
+    path = world.bench / "model.h5"
     if not path.is_file():
         return {"skipped": f"missing inputs: {path} (the ppca section's model)"}
     model = load_model(path)
