@@ -100,16 +100,22 @@ def edit_weight(model: BodyModel, trend: Trend, x: np.ndarray, delta_kg: float, 
         along_kg = steps[0] if exact_weight else delta_kg
         return x + along_kg * trend.per_kg + (steps[-1] * trend.per_metre if hold_height else 0.0)
 
-    def miss(steps: np.ndarray) -> np.ndarray:
-        height, weight = measure(model, edited(steps))
-        # Millimetres and kilograms: residuals of like size for the solver.
-        return np.array([weight - weight0 - delta_kg] * exact_weight + [1e3 * (height - height0)] * hold_height)
+    def misses(y: np.ndarray) -> tuple[float, float]:
+        """(kg, m): how far the measured weight change and height of y (K,) are from the targets."""
+        height, weight = measure(model, y)
+        return weight - weight0 - delta_kg, height - height0
 
-    start = np.array([delta_kg] * exact_weight + [0.0] * hold_height)
-    steps = root(miss, start, method="hybr").x
-    left = miss(steps)
-    off_weight, off_height = (left[0] if exact_weight else 0.0), (1e-3 * left[-1] if hold_height else 0.0)
-    if abs(off_weight) >= WEIGHT_TOLERANCE_KG or abs(off_height) >= HEIGHT_TOLERANCE_M:
-        raise ScanfitError(f"trend: the edit missed its targets (height {1e3 * off_height:+.2f} mm, weight "
-                           f"{off_weight:+.3f} kg off): the trend's directions do not move the measured mesh enough")
+    def residual(steps: np.ndarray) -> np.ndarray:
+        weight_miss, height_miss = misses(edited(steps))
+        # Kilograms and millimetres: residuals of like size for the solver.
+        return np.array(([weight_miss] if exact_weight else []) + ([1e3 * height_miss] if hold_height else []))
+
+    start = np.array(([delta_kg] if exact_weight else []) + ([0.0] if hold_height else []))
+    steps = root(residual, start, method="hybr").x
+    weight_miss, height_miss = misses(edited(steps))
+    missed = ([f"height {1e3 * height_miss:+.2f} mm"] if hold_height and abs(height_miss) >= HEIGHT_TOLERANCE_M else []) \
+        + ([f"weight {weight_miss:+.3f} kg"] if exact_weight and abs(weight_miss) >= WEIGHT_TOLERANCE_KG else [])
+    if missed:
+        raise ScanfitError(f"trend: the edit missed its targets ({', '.join(missed)} off): the trend's directions "
+                           "do not move the measured mesh enough")
     return edited(steps)

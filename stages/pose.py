@@ -60,15 +60,16 @@ def beyond_keys(model: BodyModel, q: np.ndarray) -> str | None:
     """A note on the poses q (P, Q) with a corrective joint farther from all its keys than its
     RBF width (there its correctives fade and the mesh is enveloping alone), or None."""
     corr = model.correctives
-    excess = cv.nearest_key_angles(corr, model.skeleton, q) / corr.width             # (P, D)
+    angles = cv.nearest_key_angles(corr, model.skeleton, q)                          # (P, D)
+    excess = angles / corr.width
     far = excess > 1.0
     if not far.any():
         return None
+    # Farthest relative to its joint's width: the joint whose correctives have faded most.
     p, d = np.unravel_index(np.argmax(excess), excess.shape)
-    angle = np.degrees(excess[p, d] * corr.width[d])
     return (f"{int(far.any(axis=1).sum())} of {len(q)} poses have a joint beyond its correctives' keys, where "
-            f"they fade to plain skinning (farthest: {corr.joints[d]} in pose {p}, {angle:.0f} deg from a key, "
-            f"RBF width {np.degrees(corr.width[d]):.0f} deg)")
+            f"they fade to plain skinning (farthest: {corr.joints[d]} in pose {p}, {np.degrees(angles[p, d]):.0f} "
+            f"deg from a key, RBF width {np.degrees(corr.width[d]):.0f} deg)")
 
 
 def run(model_path: str | Path, out_dir: str | Path | None, sequence: str | Path | None,
