@@ -121,7 +121,7 @@ def fit_section(world, iterations: tuple[int, ...] = (10, 20, 80, 100), subject:
     missing = [str(p) for p in needed if not p.is_file()]
     if missing:
         return {"skipped": f"missing inputs: {', '.join(missing[:3])}{' ...' if len(missing) > 3 else ''}"}
-    chars, seconds = {}, {}
+    chars, models, seconds = {}, {}, {}
     for suffix, correctives in (("", True), ("_ssd", False)):
         start = time.perf_counter()
         settings = fit.FitSettings(iterations=iterations, correctives=correctives)
@@ -130,20 +130,24 @@ def fit_section(world, iterations: tuple[int, ...] = (10, 20, 80, 100), subject:
         out = folder / f"character_{subject.id}{suffix}.h5"
         run_job(job, out, restart=True, echo=lambda _m: None)
         seconds[suffix] = time.perf_counter() - start
-        chars[suffix] = load_character(out, job.bundle)[1]
-    state = chars[""]
+        corr, chars[suffix], _, _ = load_character(out, job.bundle)
+        models[suffix] = fit.template_model(job.bundle, corr)
+    state, model = chars[""], models[""]
     truth = []
     for scan_id in job.scan_ids:
         with h5py.File(Path(world.truth) / "scans" / f"{scan_id}.h5", "r") as h5:
             truth.append(h5["correspondence"][()])
-    figures = train_figures(job.model, job.data, state.char, np.stack(truth))
+    figures = train_figures(model, job.data, state.char, np.stack(truth))
     held = load_job(*args, holdout=tuple(i for i in job.scan_ids))
     poses = read_poses(needed[2], job.bundle)
-    candidates = {"": state.char, "_ssd": chars["_ssd"].char,
-                  "_k0": fit.replace(state.char, offsets=np.zeros_like(state.char.offsets))}
-    figures |= heldout_figures(job.model, candidates, held.data.targets, held.data.confidence,
+    # The SSD-alone character's offsets are zero throughout: on the corrective character's keys
+    # (chosen from its own fitted poses) they are zero too.
+    no_offsets = np.zeros_like(state.char.offsets)
+    candidates = {"": state.char, "_ssd": fit.replace(chars["_ssd"].char, offsets=no_offsets),
+                  "_k0": fit.replace(state.char, offsets=no_offsets)}
+    figures |= heldout_figures(model, candidates, held.data.targets, held.data.confidence,
                                np.stack([poses[i].q for i in held.scan_ids]), arm_mask(job.bundle), held.scan_ids)
-    figures["train_rms_mm_ssd"] = train_figures(job.model, job.data, chars["_ssd"].char)["train_rms_mm"]
+    figures["train_rms_mm_ssd"] = train_figures(models["_ssd"], job.data, chars["_ssd"].char)["train_rms_mm"]
     v = state.var
     figures |= {"seconds": seconds[""], "seconds_ssd": seconds["_ssd"], "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
                 "variances": {"sigma_v_mm": 1e3 * float(np.sqrt(v.v)), "sigma_b_mm": 1e3 * float(np.sqrt(v.b)),

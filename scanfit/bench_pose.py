@@ -61,7 +61,7 @@ def bench_model(folder: Path) -> tuple[BodyModel, str, np.ndarray]:
     else:
         corr = cv.build_correctives(bundle.skeleton, poses, bundle.deformation, bundle.deformation_names, t.mirror)
         char, source = None, "template + weights, zero offsets"
-    fit_model = fit.build_model(bundle.skeleton, t.faces, t.mirror, bundle.influence, t.umbrella, corr)
+    fit_model = fit.template_model(bundle, corr)
     if char is None:
         weights = load_weights(needed[1], bundle)
         rows = np.repeat(np.arange(t.n_vertices), np.diff(fit_model.pattern.indptr))

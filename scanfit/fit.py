@@ -18,7 +18,9 @@ Optimiser: L-BFGS-B (weights bounded to [0, 1]) run in segments of a fixed numbe
 iterations, each starting with a fresh memory, so that a run stopped between segments and
 resumed gives the same iterates as an uninterrupted one (:class:`Fitter`). The schedule of
 §4.2.3: q and v̄, then s and b too, then k too; then the variances are re-estimated in closed
-form (eq. 12) and everything is optimised further.
+form (eq. 12) and everything is optimised further. Where the caller gives the :class:`Fitter`
+a way to rebuild the model, the corrective keys are re-chosen from the fitted poses as k enters
+(:attr:`FitSettings.keys_from_fitted_poses`).
 
 Shapes: S scans, V vertices, J skinning frames, Q pose DOFs, B bone DOFs, C prior joints,
 N offset rows, Z weight non-zeros. Metres and radians.
@@ -160,6 +162,13 @@ def build_model(skeleton: Skeleton, faces: np.ndarray, mirror: np.ndarray, influ
     umbrella = sp.csr_matrix(umbrella)
     return Model(skeleton, np.asarray(mirror, dtype=np.int64), pattern, (umbrella @ umbrella).tocsr(), correctives,
                  cv.smoothness_operator(correctives, faces, n_v), mirrors)
+
+
+def template_model(bundle, correctives: cv.Correctives, skeleton: Skeleton | None = None) -> Model:
+    """:func:`build_model` on a template bundle (:class:`scanfit.artifacts.TemplateBundle`) with
+    ``correctives`` (``skeleton``: an artifact's own, default the template's)."""
+    t = bundle.template
+    return build_model(skeleton or bundle.skeleton, t.faces, t.mirror, bundle.influence, t.umbrella, correctives)
 
 
 @dataclass(frozen=True, eq=False)
@@ -711,6 +720,11 @@ class FitSettings:
     trust_standard: bool = True
     block_solvers: bool = True
     correctives: bool = True
+    # The fitted poses of the small world's s00 end up to 48 degrees from the keys chosen at its
+    # IK poses (clavicles, shoulders), leaving keys with no scan near them. Chosen again from the
+    # fitted poses, the bench's held-out arm RMS fell from 5.79 to 5.15 mm (SSD alone 6.35 mm);
+    # train RMS 1.90 -> 2.00 mm.
+    keys_from_fitted_poses: bool = True
 
 
 @dataclass
@@ -731,11 +745,29 @@ class FitState:
 
 class Fitter:
     """Runs the schedule one segment at a time (:meth:`step`), so that a caller can checkpoint
-    the :class:`FitState` between segments and resume it identically."""
+    the :class:`FitState` between segments and resume it identically.
 
-    def __init__(self, model: Model, data: FitData, state: FitState, settings: FitSettings = FitSettings()):
+    rekey: builds the model whose corrective keys come from poses (S, Q); with
+    ``settings.keys_from_fitted_poses`` it is called with the fitted poses as a stage with
+    offsets begins while the offsets are still all zero (the first such stage, in practice), and
+    the offsets are laid out anew. A caller resuming a saved state passes the model of the
+    correctives saved with it.
+    """
+
+    def __init__(self, model: Model, data: FitData, state: FitState, settings: FitSettings = FitSettings(),
+                 rekey: Callable[[np.ndarray], Model] | None = None):
         self.model, self.data, self.state, self.settings = model, data, state, settings
+        self.rekey = rekey
         self.terms: dict[str, float] = {}  # energy terms after the last round
+
+    def _rekeyed(self, s: FitState) -> FitState:
+        """``s`` on a model keyed at its poses if it is where the keys are chosen again, else ``s``."""
+        cfg = self.settings
+        if (self.rekey is None or not (cfg.keys_from_fitted_poses and cfg.correctives) or s.spent
+                or "offsets" not in SCHEDULE[s.stage] or np.any(s.char.offsets)):
+            return s
+        self.model = self.rekey(s.char.poses)
+        return replace(s, char=replace(s.char, offsets=np.zeros((self.model.correctives.n_offsets, 3))))
 
     def step(self, interrupt: Callable[[], bool] | None = None) -> FitState:
         """One segment of the current stage; moves to the next stage when the budget is spent
@@ -745,6 +777,7 @@ class Fitter:
         s, cfg = self.state, self.settings
         if s.done:
             return s
+        s = self.state = self._rekeyed(s)
         budget = min(cfg.segment, cfg.iterations[s.stage] - s.spent)
         if budget <= 0:
             self.state = replace(s, stage=s.stage + 1, spent=0)

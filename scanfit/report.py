@@ -54,13 +54,6 @@ def rms(values: np.ndarray) -> float:
     return float(np.sqrt(np.mean(v ** 2))) if v.size else float("nan")
 
 
-def character_model(bundle, correctives, skeleton=None) -> fit.Model:
-    """The fit structure of a character or model stored with ``correctives`` on ``bundle``'s
-    template (``skeleton``: the artifact's own, default the template's)."""
-    t = bundle.template
-    return fit.build_model(skeleton or bundle.skeleton, t.faces, t.mirror, bundle.influence, t.umbrella, correctives)
-
-
 def fitted_errors_mm(model: fit.Model, char: fit.Character, targets: np.ndarray, confidence: np.ndarray
                      ) -> tuple[np.ndarray, np.ndarray]:
     """Posed character f(c, s, q) (S, V, 3) and its per-vertex distance (S, V) in mm to the
@@ -94,7 +87,7 @@ def model_section(fit_model: fit.Model, body_model, subjects: list[tuple[str, li
     subjects: per training subject (id, scan ids, targets (S, V, 3), confidence (S, V), start
     poses (S, Q) from IK); each subject's character c = W x + c̄ is posed by solving only its
     poses (Gauss-Newton, ``pose_iterations``), as the paper reconstructs its training scans.
-    fit_model: :func:`character_model` of the model's correctives and skeleton.
+    fit_model: fit.template_model of the model's correctives and skeleton.
     """
     section = Section("Correlated model (PPCA): reconstruction of the matched scans")
     if not subjects:

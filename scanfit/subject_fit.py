@@ -32,10 +32,9 @@ class SubjectFit:
 def fit_structure(body: BodyModel, bundle) -> fit.Model:
     """The :class:`fit.Model` of ``body`` on the template ``bundle`` it was made for (mirror map,
     influence pattern, eq. 11 operator), for the block solvers."""
-    t = bundle.template
     if body.template_hash != bundle.hash:
         raise ValueError("fit_structure: the model was made for another template")
-    return fit.build_model(body.skeleton, t.faces, t.mirror, bundle.influence, t.umbrella, body.correctives)
+    return fit.template_model(bundle, body.correctives, body.skeleton)
 
 
 def pattern_weights(structure: fit.Model, weights) -> np.ndarray:

@@ -6,7 +6,9 @@ the output file (status 'checkpoint') at most every ``--checkpoint-every`` secon
 atomically; SIGTERM or SIGINT writes a checkpoint and exits with status 75 (EX_TEMPFAIL).
 Rerunning the same command continues from the checkpoint and gives the same iterates as an
 uninterrupted run; ``--restart`` ignores it. Progress goes to the terminal and to
-``<out>.log``.
+``<out>.log``. The corrective keys are chosen from the IK poses and chosen again from the
+fitted poses when the offsets enter the schedule (``--keys-from ik`` keeps the IK ones); the
+artifact stores the keys it was fitted with.
 """
 from __future__ import annotations
 
@@ -42,18 +44,27 @@ class FitJob:
     parameters: dict
 
 
+def keyed_model(bundle: TemplateBundle, poses: np.ndarray) -> fit.Model:
+    """The fit structure of a character on ``bundle``'s template whose corrective keys are
+    chosen from poses (S, Q), radians."""
+    t = bundle.template
+    return fit.template_model(bundle, cv.build_correctives(bundle.skeleton, poses, bundle.deformation,
+                                                        bundle.deformation_names, t.mirror))
+
+
 def make_job(bundle: TemplateBundle, targets: np.ndarray, confidence: np.ndarray, scan_ids: tuple[str, ...],
              standard: int | None, poses: np.ndarray, bones: np.ndarray, weights, settings: fit.FitSettings,
              prior_joints: np.ndarray | None = None, prior_centres: np.ndarray | None = None,
              inputs: dict | None = None) -> FitJob:
-    """The fit of one character: keys from its (IK) poses, dress from its standard scan.
+    """The fit of one character: keys from its (IK) poses (chosen again from the fitted ones
+    as the offsets enter, see :class:`scanfit.fit.Fitter`), dress from its standard scan.
 
     targets (S, V, 3) and confidence (S, V) of the matched scans; poses (S, Q), bones (B,);
     weights (V, J) sparse initial weights (zero outside the influence regions).
     """
-    t, skel = bundle.template, bundle.skeleton
-    corr = cv.build_correctives(skel, poses, bundle.deformation, bundle.deformation_names, t.mirror)
-    model = fit.build_model(skel, t.faces, t.mirror, bundle.influence, t.umbrella, corr)
+    t = bundle.template
+    model = keyed_model(bundle, poses)
+    corr = model.correctives
     rows = np.repeat(np.arange(t.n_vertices), np.diff(model.pattern.indptr))
     w = np.asarray(weights[rows, model.pattern.indices]).ravel()
     data = fit.FitData(np.asarray(targets, float), np.asarray(confidence, float), standard,
@@ -67,24 +78,27 @@ def make_job(bundle: TemplateBundle, targets: np.ndarray, confidence: np.ndarray
     return FitJob(bundle, model, data, start, tuple(scan_ids), settings, dict(inputs or {}), parameters)
 
 
-def write_character(job: FitJob, out: Path, state: fit.FitState, status: str) -> None:
-    """Write ``state`` as the character artifact ``out`` (atomically) with ``status``."""
+def write_character(job: FitJob, out: Path, state: fit.FitState, status: str,
+                    correctives: cv.Correctives | None = None) -> None:
+    """Write ``state`` as the character artifact ``out`` (atomically) with ``status``, its
+    offsets laid out by ``correctives`` (default the job's)."""
     attributes = {"status": status}
     if state.log:
         attributes.update({"energy": state.log[-1][2], "rms_mm": state.log[-1][3]})
     write_artifact(out, "character",
-                   character_datasets(job.model.correctives, state, job.scan_ids, job.model.pattern,
+                   character_datasets(correctives or job.model.correctives, state, job.scan_ids, job.model.pattern,
                                       job.bundle.influence_names),
                    template_hash=job.bundle.hash, parameters=job.parameters, inputs=job.inputs,
                    attributes=attributes)
 
 
-def _resume_state(job: FitJob, out: Path) -> tuple[fit.FitState, str] | None:
-    """The saved state and status of a previous run of the same job, None if there is none."""
+def _resume_state(job: FitJob, out: Path) -> tuple[cv.Correctives, fit.FitState, str] | None:
+    """The saved correctives, state and status of a previous run of the same job, None if
+    there is none."""
     if not out.exists():
         return None
     try:
-        _, state, scan_ids, status = load_character(out, job.bundle)
+        correctives, state, scan_ids, status = load_character(out, job.bundle)
         art = read_artifact(out, "character", template_hash=job.bundle.hash)
     except ScanfitError as exc:
         raise ScanfitError(f"{out}: cannot resume from it ({exc}); rerun with --restart to start over") from None
@@ -93,7 +107,7 @@ def _resume_state(job: FitJob, out: Path) -> tuple[fit.FitState, str] | None:
     if not same:
         raise ScanfitError(f"{out}: was made from other inputs or settings; rerun with --restart "
                            "to replace it")
-    return state, status
+    return correctives, state, status
 
 
 def run_job(job: FitJob, out: str | Path, checkpoint_every: float = 60.0, restart: bool = False,
@@ -105,22 +119,31 @@ def run_job(job: FitJob, out: str | Path, checkpoint_every: float = 60.0, restar
     """
     out = Path(out)
     resumed = None if restart else _resume_state(job, out)
-    if resumed is not None and resumed[1] == "complete":
+    if resumed is not None and resumed[2] == "complete":
         echo(f"fit: {out} is complete (rerun with --restart to fit again)")
         return 0
-    state = resumed[0] if resumed else fit.FitState(0, 0, job.start, fit.Variances())
-    fitter = fit.Fitter(job.model, job.data, state, job.settings)
+    model, state = (fit.template_model(job.bundle, resumed[0]), resumed[1]) if resumed else (
+        job.model, fit.FitState(0, 0, job.start, fit.Variances()))
+    fitter = fit.Fitter(model, job.data, state, job.settings, rekey=lambda poses: keyed_model(job.bundle, poses))
+
+    def save(status: str) -> None:
+        write_character(job, out, fitter.state, status, fitter.model.correctives)
+
     with LongRun(out, echo, checkpoint_every) as run:
-        run.say(f"fit: {len(job.scan_ids)} scans, {job.model.correctives.n_keys} keys, "
-                f"{job.model.correctives.n_offsets} offset rows"
+        run.say(f"fit: {len(job.scan_ids)} scans, {model.correctives.n_keys} keys, "
+                f"{model.correctives.n_offsets} offset rows"
                 + (f", resuming at stage {state.stage} iteration {state.spent}" if resumed else ""))
         while not fitter.state.done:
+            keyed = fitter.model
             try:
                 fitter.step(interrupt=lambda: run.stopped_by is not None)
             except fit.Interrupted:
                 pass
+            if fitter.model is not keyed:
+                run.say(f"fit: keys chosen again from the fitted poses: {fitter.model.correctives.n_keys} keys, "
+                        f"{fitter.model.correctives.n_offsets} offset rows")
             if run.stopped_by is not None:
-                write_character(job, out, fitter.state, "checkpoint")
+                save("checkpoint")
                 run.say(f"fit: stopped by signal {run.stopped_by}; checkpoint at stage {fitter.state.stage} "
                         f"iteration {fitter.state.spent} in {out}; rerun to continue")
                 return INTERRUPTED
@@ -129,8 +152,8 @@ def run_job(job: FitJob, out: str | Path, checkpoint_every: float = 60.0, restar
             run.say(f"stage {stage} ({'+'.join(fit.SCHEDULE[stage])}) iteration {spent}: energy {energy:.6g} "
                     f"({terms}), rms {rms:.3f} mm")
             if not fitter.state.done and run.checkpoint_due():
-                write_character(job, out, fitter.state, "checkpoint")
-        write_character(job, out, fitter.state, "complete")
+                save("checkpoint")
+        save("complete")
         v = fitter.state.var
         run.say(f"fit: complete -> {out}; sigma_v {1e3 * np.sqrt(v.v):.3f} mm, sigma_b {1e3 * np.sqrt(v.b):.3f} mm, "
                 f"sigma_s {np.sqrt(v.s):.4g}, sigma_k {1e3 * np.sqrt(v.k):.3f} mm")
@@ -201,8 +224,11 @@ def load_job(project: str | Path, subject: str, template_path: str | Path, weigh
               help="L-BFGS-B iterations of the four schedule stages (q+v̄; +s+b; +k; after the variances).")
 @click.option("--checkpoint-every", type=float, default=60.0, show_default=True, help="Seconds between checkpoints.")
 @click.option("--restart", is_flag=True, help="Ignore an existing checkpoint and start over.")
+@click.option("--keys-from", type=click.Choice(["fitted", "ik"]), default="fitted", show_default=True,
+              help="Poses the corrective keys are chosen from: the fitted ones, as the offsets enter the "
+                   "schedule, or the IK poses throughout (the paper's choice).")
 def command(project, subject, template_path, weights_path, skeletons_path, matched_dir, out, holdout,
-            iterations, checkpoint_every, restart) -> None:
+            iterations, checkpoint_every, restart, keys_from) -> None:
     """Fit one character (v̄, b, s, k and q per scan) to its matched scans (paper §4.1)."""
     try:
         its = tuple(int(x) for x in iterations.split(","))
@@ -211,5 +237,5 @@ def command(project, subject, template_path, weights_path, skeletons_path, match
     if len(its) != len(fit.SCHEDULE):
         raise click.BadParameter(f"want {len(fit.SCHEDULE)} integers", param_hint="--iterations")
     job = load_job(project, subject, template_path, weights_path, skeletons_path, matched_dir,
-                   fit.FitSettings(iterations=its), tuple(holdout))
+                   fit.FitSettings(iterations=its, keys_from_fitted_poses=keys_from == "fitted"), tuple(holdout))
     raise SystemExit(run_job(job, out, checkpoint_every, restart, click.echo))

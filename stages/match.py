@@ -96,9 +96,7 @@ def read_character(path: str | Path, bundle: TemplateBundle) -> CharacterInit:
     correctives, state, _, status = load_character(path, bundle)
     if status != "complete":
         raise ScanfitError(f"{path}: character fit is not complete (status {status!r}); finish 'scanfit fit' first")
-    t = bundle.template
-    return CharacterInit(fit.build_model(bundle.skeleton, t.faces, t.mirror, bundle.influence, t.umbrella, correctives),
-                         state.char)
+    return CharacterInit(fit.template_model(bundle, correctives), state.char)
 
 
 def _inputs(entry: ScanEntry, template_path: Path, weights_path: Path | None, skeletons_path: Path | None,

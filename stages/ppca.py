@@ -82,7 +82,7 @@ def load_ppca_job(project: str | Path, template_path: str | Path, weights_path: 
     else:
         corr = cv.build_correctives(bundle.skeleton, np.concatenate([s.poses for s in subjects]),
                                     bundle.deformation, bundle.deformation_names, t.mirror)
-    model = fit.build_model(bundle.skeleton, t.faces, t.mirror, bundle.influence, t.umbrella, corr)
+    model = fit.template_model(bundle, corr)
     meta = {s.id: s for s in chosen}
     height = np.array([np.nan if meta[s.id].height_m is None else meta[s.id].height_m for s in subjects])
     mass = np.array([np.nan if meta[s.id].weight_kg is None else meta[s.id].weight_kg for s in subjects])

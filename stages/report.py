@@ -14,7 +14,7 @@ import click
 import numpy as np
 from tqdm import tqdm
 
-from scanfit import report
+from scanfit import fit, report
 from scanfit.artifacts import atomic_output, load_character, load_template, read_artifact
 from scanfit.errors import ScanfitError
 from scanfit.inputs import read_project, read_scan
@@ -54,7 +54,7 @@ def _characters(bundle, paths: list[Path], matched: dict, skeletons: Path) -> li
             sections.append(report.Section(f"Character {subject}",
                                            missing=f"matched scans {', '.join(absent[:3])} are missing"))
             continue
-        model = report.character_model(bundle, correctives)
+        model = fit.template_model(bundle, correctives)
         targets = np.stack([matched[i][0] for i in scan_ids])
         confidence = np.stack([matched[i][1] for i in scan_ids])
         novel_ids = [i for i in poses if i not in scan_ids]
@@ -89,7 +89,7 @@ def _model(bundle, path: Path, project, matched: dict, skeletons: Path) -> list[
         if ids:
             subjects.append((subject.id, ids, np.stack([matched[i][0] for i in ids]),
                              np.stack([matched[i][1] for i in ids]), np.stack([poses[i].q for i in ids])))
-    fit_model = report.character_model(bundle, body_model.correctives, body_model.skeleton)
+    fit_model = fit.template_model(bundle, body_model.correctives, body_model.skeleton)
     sections = [report.model_section(fit_model, body_model, subjects, bundle.template.vertices)]
     if subjects:  # Fig. 5 for the subject scanned in the fewest poses, in the other subjects' poses
         few = min(subjects, key=lambda s: len(s[1]))

@@ -22,8 +22,7 @@ def run(job: FitJob, character: str | Path) -> fit.Variances:
     if scan_ids != job.scan_ids:
         raise ScanfitError(f"{character}: was fitted to other scans than the ones given "
                            f"({len(scan_ids)} in the file, {len(job.scan_ids)} given; check --holdout)")
-    t = job.bundle.template
-    model = fit.build_model(job.bundle.skeleton, t.faces, t.mirror, job.bundle.influence, t.umbrella, correctives)
+    model = fit.template_model(job.bundle, correctives)
     var = variances.estimate(fit.residuals(model, job.data, state.char, job.settings.trust_standard), model, state.var)
     art = read_artifact(character, "character", template_hash=job.bundle.hash)
     write_character(replace(job, model=model, parameters=art.parameters, inputs=art.inputs), Path(character),

@@ -137,3 +137,46 @@ def test_fit_without_correctives_keeps_the_offsets_at_zero(syn):
             assert not fitter.state.char.offsets.any()
     assert np.abs(syn.truth.offsets).max() > 0
     assert ends[True] < ends[False], ends
+
+
+def test_keys_are_chosen_again_from_the_fitted_poses():
+    """Keys chosen at start poses 0.15 rad off (as IK's twists are) are chosen again, once, from
+    the poses as fitted when the offsets enter the schedule; the new keys cover those poses, the
+    energy keeps falling, and the fit ends nearer the truth than one keeping the start's keys."""
+    from scanfit import correctives as cv
+
+    bundle = fs.template_bundle()
+    syn = fs.make(bundle, n_scans=3, pose_error=0.15)
+    t = bundle.template
+
+    def keyed(poses):
+        return fit.template_model(bundle, cv.build_correctives(bundle.skeleton, poses, bundle.deformation,
+                                                               bundle.deformation_names, t.mirror))
+
+    calls = []
+
+    def rekey(poses):
+        calls.append(poses.copy())
+        return keyed(poses)
+
+    start_model = keyed(syn.start.poses)
+    start = fit.replace(syn.start, offsets=np.zeros((start_model.correctives.n_offsets, 3)))
+    clean = fit.posed(syn.model, syn.truth)
+    ends = {}
+    for again in (True, False):
+        settings = fit.FitSettings(iterations=(5, 10, 25, 10), segment=15, keys_from_fitted_poses=again)
+        fitter = fit.Fitter(start_model, syn.data, fit.FitState(0, 0, start, fit.Variances()), settings, rekey)
+        while not fitter.state.done:
+            fitter.step()
+        energies = [row[2] for row in fitter.state.log if row[0] < len(fit.SCHEDULE) - 1]
+        assert np.all(np.diff(energies) <= 1e-9 * abs(energies[0]))
+        ends[again] = 1e3 * np.sqrt(((fit.posed(fitter.model, fitter.state.char) - clean) ** 2).sum(-1).mean())
+        if again:
+            assert len(calls) == 1
+            corr = fitter.model.correctives
+            assert fitter.model is not start_model and fitter.state.char.offsets.shape == (corr.n_offsets, 3)
+            radius = np.array([cv.SHOULDER_RADIUS if "shoulder" in n else cv.RADIUS for n in corr.joints])
+            assert np.all(cv.nearest_key_angles(corr, bundle.skeleton, calls[0]) <= radius + 1e-9)
+        else:
+            assert len(calls) == 1 and fitter.model is start_model
+    assert ends[True] < ends[False], ends

@@ -109,7 +109,7 @@ def test_model_section_reconstructs_the_scans_of_its_subjects(synthetic):
     s = synthetic
     t = s.bundle.template
     body = BodyModel.from_character(s.model, s.truth, t.faces, s.bundle.influence_names, t.hash, subject_id="syn")
-    fit_model = report.character_model(s.bundle, body.correctives, body.skeleton)
+    fit_model = fit.template_model(s.bundle, body.correctives, body.skeleton)
     start = s.truth.poses + 0.01  # the model's own poses are solved again, from IK-like starts
     section = report.model_section(fit_model, body, [("syn", ["a", "b", "c"], s.data.targets, s.data.confidence,
                                                       start)], t.vertices)
@@ -121,7 +121,7 @@ def test_model_section_reconstructs_the_scans_of_its_subjects(synthetic):
 
 def test_novel_pose_comparison_shows_ssd_average_and_own_correctives(trend_model):
     bundle = fs.template_bundle()
-    fit_model = report.character_model(bundle, trend_model.correctives, trend_model.skeleton)
+    fit_model = fit.template_model(bundle, trend_model.correctives, trend_model.skeleton)
     poses = fit.normalised_quaternions(bundle.skeleton, np.random.default_rng(2).normal(
         scale=0.3, size=(3, bundle.skeleton.n_pose_dofs)))
     section = report.novel_pose_comparison_section(fit_model, trend_model, "s01", ["p0", "p1", "p2"], poses,

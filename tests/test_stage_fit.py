@@ -99,3 +99,33 @@ def test_corrupted_checkpoint_is_refused_and_restart_recovers(tmp_path):
                      syn.start.bones, fit.weight_matrix(syn.model, syn.start.weights), fit.FitSettings())
     with pytest.raises(ScanfitError, match="other inputs or settings"):
         run_job(other, out, echo=lambda _m: None)
+
+
+def test_a_checkpoint_after_the_keys_were_chosen_again_resumes_on_its_own_keys(tmp_path):
+    """The keys move from the IK poses to the fitted ones as the offsets enter: a checkpoint
+    written after that stores the new keys, and resuming from it gives the uninterrupted fit."""
+    from scanfit import fit
+    from stages.fit import keyed_model, make_job, run_job, write_character
+
+    syn = fs.make(fs.template_bundle(), n_scans=2, pose_error=0.15)
+    settings = fit.FitSettings(iterations=(1, 1, 3, 1), segment=1, pose_iterations=1)
+    job = make_job(syn.bundle, syn.data.targets, syn.data.confidence, ("a", "b"), 0, syn.start.poses,
+                   syn.start.bones, fit.weight_matrix(syn.model, syn.start.weights), settings)
+    whole, cut = tmp_path / "whole.h5", tmp_path / "cut.h5"
+    said = []
+    assert run_job(job, whole, echo=said.append) == 0
+    assert any("keys chosen again" in m for m in said)
+    fitter = fit.Fitter(job.model, job.data, fit.FitState(0, 0, job.start, fit.Variances()), settings,
+                        rekey=lambda poses: keyed_model(job.bundle, poses))
+    while fitter.state.stage <= 2 and not (fitter.state.stage == 2 and fitter.state.spent >= 1):
+        fitter.step()
+    assert fitter.model is not job.model
+    write_character(job, cut, fitter.state, "checkpoint", fitter.model.correctives)
+    said.clear()
+    assert run_job(job, cut, echo=said.append) == 0
+    assert any("resuming at stage 2" in m for m in said) and not any("keys chosen again" in m for m in said)
+    a, b = read_artifact(whole, "character"), read_artifact(cut, "character")
+    assert not np.array_equal(a["correctives/key_rotations"], job.model.correctives.key_rotations)
+    for key in ("dress", "bones", "scans/poses", "weights/data", "correctives/offsets", "correctives/key_rotations",
+                "variances"):
+        np.testing.assert_allclose(b[key], a[key], rtol=0, atol=1e-10, err_msg=key)
