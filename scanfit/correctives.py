@@ -53,7 +53,9 @@ SHOULDER_RADIUS = 0.3  # rad: the shoulder's looser spacing (§2.3)
 # |omega| over a joint's non-zero keys 0.35-2.2). Rechecked on the fd3c253 small world (bench fit,
 # held-out arm RMS, mm, tuned on s01 and not on the reported s00): s01 5.95 at 2, 6.43 at 3,
 # 6.47 at 4, 6.62 at 6 (SSD alone 6.59); s00 would have preferred 3 (5.52 at 1.5, 5.79 at 2,
-# 4.79 at 3, 4.82 at 4; SSD alone 6.35). Two held-out poses per subject cannot settle it.
+# 4.79 at 3, 4.82 at 4; SSD alone 6.35). Two held-out poses per subject cannot settle it. With
+# the fit's keys chosen again from its fitted poses (a02146f), s01 again prefers 2: 5.89 at 2,
+# 5.97 at 3, 6.18 at 4 (SSD alone 6.59).
 WIDTH_FACTOR = 2.0
 _MIRROR = np.diag([-1.0, 1.0, 1.0])
 
