@@ -41,7 +41,6 @@ def bench_model(folder: Path) -> tuple[BodyModel, str, np.ndarray]:
     ``folder`` (a world's work/bench); raises FileNotFoundError naming what is missing."""
     from stages.match import read_poses
 
-    from . import correctives as cv
     from . import fit
     from .artifacts import load_character, load_model, load_template, load_weights
 
@@ -57,17 +56,15 @@ def bench_model(folder: Path) -> tuple[BodyModel, str, np.ndarray]:
     characters = sorted(folder.glob("character_*.h5"))
     if characters:
         corr, state, _, _ = load_character(characters[0], bundle)
-        char, source = state.char, characters[0].name
+        fit_model, char, source = fit.template_model(bundle, corr), state.char, characters[0].name
     else:
-        corr = cv.build_correctives(bundle.skeleton, poses, bundle.deformation, bundle.deformation_names, t.mirror)
-        char, source = None, "template + weights, zero offsets"
-    fit_model = fit.template_model(bundle, corr)
+        fit_model, char, source = fit.keyed_model(bundle, poses), None, "template + weights, zero offsets"
     if char is None:
         weights = load_weights(needed[1], bundle)
         rows = np.repeat(np.arange(t.n_vertices), np.diff(fit_model.pattern.indptr))
         char = fit.Character(t.vertices, bundle.skeleton.rest_bones(), poses,
                              np.asarray(weights[rows, fit_model.pattern.indices]).ravel(),
-                             np.zeros((corr.n_offsets, 3)))
+                             np.zeros((fit_model.correctives.n_offsets, 3)))
     return (BodyModel.from_character(fit_model, char, t.faces, bundle.influence_names, bundle.hash),
             source, poses)
 

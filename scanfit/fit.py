@@ -171,6 +171,13 @@ def template_model(bundle, correctives: cv.Correctives, skeleton: Skeleton | Non
     return build_model(skeleton or bundle.skeleton, t.faces, t.mirror, bundle.influence, t.umbrella, correctives)
 
 
+def keyed_model(bundle, poses: np.ndarray) -> Model:
+    """:func:`template_model` whose corrective keys are chosen from poses (S, Q), radians, over
+    the bundle's deformation regions."""
+    return template_model(bundle, cv.build_correctives(bundle.skeleton, poses, bundle.deformation,
+                                                       bundle.deformation_names, bundle.template.mirror))
+
+
 @dataclass(frozen=True, eq=False)
 class Character:
     """Parameter values: dress (V, 3), bones (B,), poses (S, Q), weights (Z,) on the model's

@@ -44,14 +44,6 @@ class FitJob:
     parameters: dict
 
 
-def keyed_model(bundle: TemplateBundle, poses: np.ndarray) -> fit.Model:
-    """The fit structure of a character on ``bundle``'s template whose corrective keys are
-    chosen from poses (S, Q), radians."""
-    t = bundle.template
-    return fit.template_model(bundle, cv.build_correctives(bundle.skeleton, poses, bundle.deformation,
-                                                        bundle.deformation_names, t.mirror))
-
-
 def make_job(bundle: TemplateBundle, targets: np.ndarray, confidence: np.ndarray, scan_ids: tuple[str, ...],
              standard: int | None, poses: np.ndarray, bones: np.ndarray, weights, settings: fit.FitSettings,
              prior_joints: np.ndarray | None = None, prior_centres: np.ndarray | None = None,
@@ -63,7 +55,7 @@ def make_job(bundle: TemplateBundle, targets: np.ndarray, confidence: np.ndarray
     weights (V, J) sparse initial weights (zero outside the influence regions).
     """
     t = bundle.template
-    model = keyed_model(bundle, poses)
+    model = fit.keyed_model(bundle, poses)
     corr = model.correctives
     rows = np.repeat(np.arange(t.n_vertices), np.diff(model.pattern.indptr))
     w = np.asarray(weights[rows, model.pattern.indices]).ravel()
@@ -124,7 +116,7 @@ def run_job(job: FitJob, out: str | Path, checkpoint_every: float = 60.0, restar
         return 0
     model, state = (fit.template_model(job.bundle, resumed[0]), resumed[1]) if resumed else (
         job.model, fit.FitState(0, 0, job.start, fit.Variances()))
-    fitter = fit.Fitter(model, job.data, state, job.settings, rekey=lambda poses: keyed_model(job.bundle, poses))
+    fitter = fit.Fitter(model, job.data, state, job.settings, rekey=lambda poses: fit.keyed_model(job.bundle, poses))
 
     def save(status: str) -> None:
         write_character(job, out, fitter.state, status, fitter.model.correctives)

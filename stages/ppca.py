@@ -18,7 +18,6 @@ from typing import Callable
 import click
 import numpy as np
 
-from scanfit import correctives as cv
 from scanfit import fit, ppca
 from scanfit.artifacts import (TemplateBundle, file_hash, load_character, load_model, model_datasets,
                                read_artifact, write_artifact)
@@ -70,7 +69,6 @@ def load_ppca_job(project: str | Path, template_path: str | Path, weights_path: 
         bundle, weights = job.bundle, job.start.weights
         subjects.append(ppca.Subject(subj.id, job.data, job.start.poses, job.start.bones, job.scan_ids))
         inputs |= job.inputs
-    t = bundle.template
     offsets, variances = None, fit.Variances()
     if character is not None:
         corr, state, _, status = load_character(character, bundle)
@@ -79,10 +77,8 @@ def load_ppca_job(project: str | Path, template_path: str | Path, weights_path: 
         # §4.2.3: the rest of c̄ starts as the single-person variables, its variances too.
         offsets, weights, variances = state.char.offsets, state.char.weights, state.var
         inputs[str(character)] = file_hash(character)
-    else:
-        corr = cv.build_correctives(bundle.skeleton, np.concatenate([s.poses for s in subjects]),
-                                    bundle.deformation, bundle.deformation_names, t.mirror)
-    model = fit.template_model(bundle, corr)
+    model = (fit.template_model(bundle, corr) if character is not None
+             else fit.keyed_model(bundle, np.concatenate([s.poses for s in subjects])))
     meta = {s.id: s for s in chosen}
     height = np.array([np.nan if meta[s.id].height_m is None else meta[s.id].height_m for s in subjects])
     mass = np.array([np.nan if meta[s.id].weight_kg is None else meta[s.id].weight_kg for s in subjects])

@@ -8,7 +8,7 @@ import functools
 
 import numpy as np
 
-from scanfit import correctives as cv, fit, skin_weights as sw
+from scanfit import fit, skin_weights as sw
 
 
 @dataclass
@@ -44,8 +44,8 @@ def make(bundle, n_scans: int = 4, pose_scale: float = 0.2, noise_m: float = 5e-
     q[0] *= 0.1
     q[:, :3] = rng.normal(scale=0.05, size=(n_scans, 3))
     q = fit.normalised_quaternions(skel, q)
-    corr = cv.build_correctives(skel, q, bundle.deformation, bundle.deformation_names, t.mirror)
-    model = fit.build_model(skel, t.faces, t.mirror, bundle.influence, t.umbrella, corr)
+    model = fit.keyed_model(bundle, q)
+    corr = model.correctives
     dense = sw.skinning_weights(t.vertices, t.umbrella, bundle.influence, skel).toarray()
     rows = np.repeat(np.arange(t.n_vertices), np.diff(model.pattern.indptr))
     weights = dense[rows, model.pattern.indices]

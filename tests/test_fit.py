@@ -147,19 +147,13 @@ def test_keys_are_chosen_again_from_the_fitted_poses():
 
     bundle = fs.template_bundle()
     syn = fs.make(bundle, n_scans=3, pose_error=0.15)
-    t = bundle.template
-
-    def keyed(poses):
-        return fit.template_model(bundle, cv.build_correctives(bundle.skeleton, poses, bundle.deformation,
-                                                               bundle.deformation_names, t.mirror))
-
     calls = []
 
     def rekey(poses):
         calls.append(poses.copy())
-        return keyed(poses)
+        return fit.keyed_model(bundle, poses)
 
-    start_model = keyed(syn.start.poses)
+    start_model = fit.keyed_model(bundle, syn.start.poses)
     start = fit.replace(syn.start, offsets=np.zeros((start_model.correctives.n_offsets, 3)))
     clean = fit.posed(syn.model, syn.truth)
     ends = {}

@@ -24,8 +24,8 @@ def population(bundle, n_scans=(3, 2, 2, 2, 2), k=2, ko=1, seed=0, noise=5e-4):
         q[0] *= 0.1
         q[:, :3] = rng.normal(scale=0.05, size=(n, 3))
         qs.append(fit.normalised_quaternions(skel, q))
-    corr = cv.build_correctives(skel, np.concatenate(qs), bundle.deformation, bundle.deformation_names, t.mirror)
-    model = fit.build_model(skel, t.faces, t.mirror, bundle.influence, t.umbrella, corr)
+    model = fit.keyed_model(bundle, np.concatenate(qs))
+    corr = model.correctives
     dense = sw.skinning_weights(t.vertices, t.umbrella, bundle.influence, skel).toarray()
     rows = np.repeat(np.arange(t.n_vertices), np.diff(model.pattern.indptr))
     weights = dense[rows, model.pattern.indices]

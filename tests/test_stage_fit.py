@@ -105,7 +105,7 @@ def test_a_checkpoint_after_the_keys_were_chosen_again_resumes_on_its_own_keys(t
     """The keys move from the IK poses to the fitted ones as the offsets enter: a checkpoint
     written after that stores the new keys, and resuming from it gives the uninterrupted fit."""
     from scanfit import fit
-    from stages.fit import keyed_model, make_job, run_job, write_character
+    from stages.fit import make_job, run_job, write_character
 
     syn = fs.make(fs.template_bundle(), n_scans=2, pose_error=0.15)
     settings = fit.FitSettings(iterations=(1, 1, 3, 1), segment=1, pose_iterations=1)
@@ -116,7 +116,7 @@ def test_a_checkpoint_after_the_keys_were_chosen_again_resumes_on_its_own_keys(t
     assert run_job(job, whole, echo=said.append) == 0
     assert any("keys chosen again" in m for m in said)
     fitter = fit.Fitter(job.model, job.data, fit.FitState(0, 0, job.start, fit.Variances()), settings,
-                        rekey=lambda poses: keyed_model(job.bundle, poses))
+                        rekey=lambda poses: fit.keyed_model(job.bundle, poses))
     while fitter.state.stage <= 2 and not (fitter.state.stage == 2 and fitter.state.spent >= 1):
         fitter.step()
     assert fitter.model is not job.model
