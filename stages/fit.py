@@ -174,14 +174,14 @@ def load_job(project: str | Path, subject: str, template_path: str | Path, weigh
 
     from stages.match import read_poses, scan_markers
 
-    bundle = load_template(template_path)
-    weights = load_weights(weights_path, bundle)
-    poses = read_poses(skeletons_path, bundle)
     proj = read_project(project)
     try:
         subj = next(s for s in proj.subjects if s.id == subject)
     except StopIteration:
         raise ScanfitError(f"{project}: no subject {subject!r}") from None
+    bundle = load_template(template_path)
+    weights = load_weights(weights_path, bundle)
+    poses = read_poses(skeletons_path, bundle)
     entries = [e for e in subj.scans if e.id not in holdout]
     missing = [e.id for e in entries if e.id not in poses]
     if missing:
@@ -207,7 +207,7 @@ def load_job(project: str | Path, subject: str, template_path: str | Path, weigh
 
 
 @click.command("fit")
-@click.argument("project", type=click.Path(dir_okay=False, exists=True))
+@click.argument("project", type=click.Path(exists=True))
 @click.option("--subject", required=True, help="Subject id in the project.")
 @learning_inputs
 @click.option("--out", type=click.Path(dir_okay=False), required=True, help="Character artifact to write.")

@@ -171,7 +171,7 @@ def run_job(job: PpcaJob, out: str | Path, checkpoint_every: float = 60.0, resta
 
 
 @click.command("ppca")
-@click.argument("project", type=click.Path(dir_okay=False, exists=True))
+@click.argument("project", type=click.Path(exists=True))
 @learning_inputs
 @click.option("--character", type=click.Path(dir_okay=False, exists=True), default=None,
               help="The many-pose subject's character (scanfit fit): its weights, keys and offsets start the model.")

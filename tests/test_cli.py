@@ -27,3 +27,20 @@ def test_error_is_one_line_with_exit_code(tmp_path: Path):
                             capture_output=True, text=True)
     assert result.returncode == 2
     assert result.stderr.strip() == f"scanfit: error: {tmp_path / 'nothing.h5'}: no such template artifact"
+
+
+@pytest.mark.parametrize("stage, extra, message", [
+    ("fit", ["--subject", "nobody", "--out", "c.h5"], "no subject 'nobody'"),
+    ("ppca", ["--holdout-subject", "s00", "--out", "m.h5"], "no subject left to train on"),
+])
+def test_learning_stages_take_the_project_folder_or_its_config(tiny_project: Path, stage: str,
+                                                               extra: list[str], message: str):
+    from click.testing import CliRunner
+
+    from stages.cli import main
+
+    inputs = ["--template", "t.h5", "--weights", "w.h5", "--skeletons", "s.h5", "--matched", "matched"]
+    for project in (tiny_project.parent, tiny_project):
+        result = CliRunner().invoke(main, [stage, str(project), *inputs, *extra])
+        assert result.exit_code == 2, result.output
+        assert f"scanfit: error: {project}: {message}" in result.output
