@@ -60,17 +60,24 @@ def read_poses(path: str | Path, bundle: TemplateBundle) -> dict[str, Pose]:
     return {str(s): Pose(q, bones[k]) for s, q, k in zip(art["scans/ids"], art["scans/poses"], art["scans/subject"])}
 
 
-def scan_entries(path: str | Path, markers: str | Path | None) -> tuple[list[ScanEntry], tuple[str, ...]]:
-    """The scans to match and the marker names allowed: a project's scans, or one scan file
-    (id = file stem, markers from ``markers`` or ``<stem>.markers.csv`` beside it)."""
+def scan_entries(path: str | Path, markers: str | Path | None, subjects: tuple[str, ...] = ()
+                 ) -> tuple[list[ScanEntry], tuple[str, ...]]:
+    """The scans to match and the marker names allowed: a project's scans (those of
+    ``subjects`` if given), or one scan file (id = file stem, markers from ``markers`` or
+    ``<stem>.markers.csv`` beside it)."""
     path = Path(path)
     if path.is_file() and path.suffix.lower() in MESH_SUFFIXES:
+        if subjects:
+            raise ScanfitError("--subject goes with a project, not a single scan file")
         marker_path = Path(markers) if markers else path.with_suffix(".markers.csv")
         return [ScanEntry(path.stem, path, marker_path)], tuple(CAESAR_LANDMARKS)
     if markers:
         raise ScanfitError("--markers goes with a single scan file, not a project")
     project = read_project(path)
-    return [scan for _, scan in project.scans], project.marker_names
+    unknown = sorted(set(subjects) - {s.id for s in project.subjects})
+    if unknown:
+        raise ScanfitError(f"{path}: no subject {', '.join(unknown)}")
+    return [scan for subj, scan in project.scans if not subjects or subj.id in subjects], project.marker_names
 
 
 def scan_markers(entry: ScanEntry, known: tuple[str, ...], template_names: tuple[str, ...]) -> np.ndarray:
@@ -178,8 +185,9 @@ def run(project_or_scan: str | Path, template_path: str | Path, out_dir: str | P
         weights_path: str | Path | None = None, skeletons_path: str | Path | None = None,
         scan_ids: tuple[str, ...] = (), markers: str | Path | None = None,
         settings: matching.MatchSettings = matching.MatchSettings(), progress: bool = True,
-        character_path: str | Path | None = None) -> dict:
-    """Match every (or the named) scan into ``out_dir``; return a summary. ``character_path``:
+        character_path: str | Path | None = None, subjects: tuple[str, ...] = ()) -> dict:
+    """Match every scan (or the named ones, or the named subjects') into ``out_dir``; return a
+    summary. ``character_path``:
     a fitted character to start from (skinned init only; then no weights are needed).
 
     Summary: matched / skipped (up to date) scan ids, failed (scan id -> message), seconds
@@ -211,7 +219,7 @@ def run(project_or_scan: str | Path, template_path: str | Path, out_dir: str | P
         raise ScanfitError("--character goes with --init skinned, not standard")
     else:
         weights_path = skeletons_path = None
-    entries, known = scan_entries(project_or_scan, markers)
+    entries, known = scan_entries(project_or_scan, markers, subjects)
     unknown = sorted(set(scan_ids) - {e.id for e in entries})
     if unknown:
         raise ScanfitError(f"{project_or_scan}: no scan {', '.join(unknown)}")
@@ -275,13 +283,15 @@ def run(project_or_scan: str | Path, template_path: str | Path, out_dir: str | P
               help="A fitted character (scanfit fit) posed at each scan's IK pose as the initial template "
                    "(the paper's second pass, §4.2.3); replaces --weights.")
 @click.option("--scan", "scan_ids", multiple=True, help="Match only this scan (repeatable).")
+@click.option("--subject", "subjects", multiple=True, help="Match only this subject's scans (repeatable).")
 @click.option("--markers", type=click.Path(dir_okay=False),
               help="Marker CSV of a single scan file (default: <scan>.markers.csv beside it).")
 def command(project_or_scan: str, template_path: str, weights_path: str | None, skeletons_path: str | None,
-            out_dir: str, init: str, character_path: str | None, scan_ids: tuple[str, ...], markers: str | None) -> None:
+            out_dir: str, init: str, character_path: str | None, scan_ids: tuple[str, ...],
+            subjects: tuple[str, ...], markers: str | None) -> None:
     """Match the template to every scan: data + smoothness + marker terms (Allen 2003)."""
     s = run(project_or_scan, template_path, out_dir, init, weights_path, skeletons_path, scan_ids, markers,
-            character_path=character_path)
+            character_path=character_path, subjects=subjects)
     times = list(s["seconds"].values())
     mean = f", {np.mean(times):.1f} s per scan" if times else ""
     click.echo(f"match ({'character' if character_path else init}): {len(s['matched'])} matched, {len(s['skipped'])} up to date, "

@@ -293,3 +293,19 @@ def test_match_from_a_character(built, character, tmp_path: Path, monkeypatch):
     # Posed at the scan's pose, the character is the scan: the match keeps it there.
     error = np.linalg.norm(art["vertices"] - built["moved"], axis=1)
     assert np.sqrt(np.mean(error ** 2)) < 1e-4
+
+
+def test_subject_selects_that_subjects_scans(tiny_project: Path):
+    config = yaml.safe_load(tiny_project.read_text())
+    other = {**config["subjects"][0], "id": "s01", "standard_scan": "s01_standing",
+             "scans": [{**config["subjects"][0]["scans"][0], "id": "s01_standing"}]}
+    config["subjects"].append(other)
+    tiny_project.write_text(yaml.safe_dump(config, sort_keys=False))
+    every, _ = stage.scan_entries(tiny_project, None)
+    assert [e.id for e in every] == ["s00_standing", "s00_seated", "s01_standing"]
+    chosen, _ = stage.scan_entries(tiny_project.parent, None, ("s01",))
+    assert [e.id for e in chosen] == ["s01_standing"]
+    with pytest.raises(ScanfitError, match="no subject s02"):
+        stage.scan_entries(tiny_project, None, ("s01", "s02"))
+    with pytest.raises(ScanfitError, match="--subject goes with a project"):
+        stage.scan_entries(tiny_project.parent / "s00" / "s00_standing.ply", None, ("s00",))
