@@ -117,7 +117,7 @@ def test_a_checkpoint_after_the_keys_were_chosen_again_resumes_on_its_own_keys(t
     assert any("keys chosen again" in m for m in said)
     fitter = fit.Fitter(job.model, job.data, fit.FitState(0, 0, job.start, fit.Variances()), settings,
                         rekey=lambda poses: fit.keyed_model(job.bundle, poses))
-    while fitter.state.stage <= 2 and not (fitter.state.stage == 2 and fitter.state.spent >= 1):
+    while (fitter.state.stage, fitter.state.spent) < (2, 1):  # one segment into stage 2, the first with k
         fitter.step()
     assert fitter.model is not job.model
     write_character(job, cut, fitter.state, "checkpoint", fitter.model.correctives)
