@@ -47,7 +47,9 @@ _CORRECTIVE_LAYOUT = {
     "correctives/width": "(D,) float64, rad: RBF widths",
     "correctives/key_joint": "(C,) int64: corrective joint of each key, zero key first",
     "correctives/key_rotations": "(C, 3, 3) float64: key rotations relative to the parent",
-    "correctives/interpolation": "(C, C) float64: inverse RBF kernel matrices (block diagonal)",
+    "correctives/interpolation": ("(C, C) float64: the Gaussians' interpolation K^-1 (I - F L) per joint "
+                                  "(block diagonal); beside it the optional correctives/linear, (1 + 9D, C) "
+                                  "float64: the RBFs' linear part L on [1, vec(R_j - I)] (absent: Gaussians alone)"),
     "correctives/offset_vertex": "(N,) int64: vertex of each offset row",
     "correctives/offset_key": "(N,) int64: key of each offset row (never a zero key)",
     "correctives/offset_mirror": "(N,) int64: row holding each row's mirror image",
@@ -507,6 +509,32 @@ def load_template(path: str | os.PathLike) -> TemplateBundle:
 
 _CORRECTIVE_FIELDS = ("width", "key_joint", "key_rotations", "interpolation", "offset_vertex",
                       "offset_key", "offset_mirror")
+# Optional: artifacts written before the RBFs had a linear part hold Gaussians alone.
+_CORRECTIVE_LINEAR = "correctives/linear"
+
+
+def _corrective_datasets(corr) -> dict[str, np.ndarray]:
+    """The ``correctives/`` datasets of :class:`scanfit.correctives.Correctives` ``corr``."""
+    out = {"correctives/joints": list(corr.joints)}
+    out.update({f"correctives/{name}": getattr(corr, name) for name in _CORRECTIVE_FIELDS})
+    if corr.linear is not None:
+        out[_CORRECTIVE_LINEAR] = corr.linear
+    return out
+
+
+def _read_correctives(art: "Artifact", skeleton):
+    """The :class:`scanfit.correctives.Correctives` of an artifact's ``correctives/`` datasets,
+    on ``skeleton``'s joints (ValueError or IndexError if they do not fit together)."""
+    from .correctives import Correctives
+
+    joints = art.names("correctives/joints")
+    linear = art.datasets.get(_CORRECTIVE_LINEAR)
+    corr = Correctives(joints, np.array([skeleton.index(j) for j in joints], dtype=np.int64),
+                       **{name: art[f"correctives/{name}"] for name in _CORRECTIVE_FIELDS},
+                       linear=None if linear is None else linear.astype(np.float64))
+    if corr.linear is not None and corr.linear.shape != (1 + 9 * len(joints), corr.n_keys):
+        raise ValueError(f"{_CORRECTIVE_LINEAR} has shape {corr.linear.shape}, not {(1 + 9 * len(joints), corr.n_keys)}")
+    return corr
 
 
 def character_datasets(correctives, state, scan_ids, pattern, joint_names) -> dict[str, np.ndarray]:
@@ -517,10 +545,9 @@ def character_datasets(correctives, state, scan_ids, pattern, joint_names) -> di
     out = {"dress": char.dress, "bones": char.bones, "scans/ids": list(scan_ids), "scans/poses": char.poses,
            "weights/data": char.weights, "weights/indices": pattern.indices.astype(np.int64),
            "weights/indptr": pattern.indptr.astype(np.int64), "weights/joint_names": list(joint_names),
-           "correctives/joints": list(correctives.joints), "correctives/offsets": char.offsets,
+           **_corrective_datasets(correctives), "correctives/offsets": char.offsets,
            "variances": state.var.as_array(), "fit/stage": np.int64(state.stage),
            "fit/spent": np.int64(state.spent), "fit/log": np.asarray(state.log, dtype=np.float64).reshape(-1, 4)}
-    out.update({f"correctives/{name}": getattr(correctives, name) for name in _CORRECTIVE_FIELDS})
     return out
 
 
@@ -530,17 +557,13 @@ def load_character(path: str | os.PathLike, bundle: TemplateBundle):
     Returns (correctives, state, scan ids, status) with status 'complete' or 'checkpoint';
     raises :class:`ScanfitError` for another template, joint set or inconsistent arrays.
     """
-    from .correctives import Correctives
     from .fit import Character, FitState, Variances
 
     art = read_artifact(path, "character", template_hash=bundle.hash)
     if art.names("weights/joint_names") != bundle.influence_names:
         raise ScanfitError(f"{art.path}: character weights are not on the template's skinning frames")
-    joints = art.names("correctives/joints")
     try:
-        skeleton = bundle.skeleton
-        correctives = Correctives(joints, np.array([skeleton.index(j) for j in joints], dtype=np.int64),
-                                  **{name: art[f"correctives/{name}"] for name in _CORRECTIVE_FIELDS})
+        correctives = _read_correctives(art, bundle.skeleton)
         char = Character(art["dress"].astype(np.float64), art["bones"].astype(np.float64),
                          art["scans/poses"].astype(np.float64), art["weights/data"].astype(np.float64),
                          art["correctives/offsets"].astype(np.float64))
@@ -568,12 +591,11 @@ def model_datasets(model) -> dict[str, np.ndarray]:
     out = {"skeleton/joint_centre_names": list(skel.cube_names), "skeleton/joint_centres": rest,
            "faces": np.asarray(model.faces, dtype=np.int64),
            **weights_datasets(model.weights, model.joint_names),
-           "correctives/joints": list(corr.joints),
+           **_corrective_datasets(corr),
            "mean": model.mean, "components": model.components,
            "offset_components": np.int64(model.offset_components), "variances": model.variances,
            "subjects/ids": list(model.subject_ids), "subjects/latents": model.subject_latents,
            "subjects/height": model.subject_height, "subjects/weight": model.subject_weight}
-    out.update({f"correctives/{name}": getattr(corr, name) for name in _CORRECTIVE_FIELDS})
     return out
 
 
@@ -584,16 +606,13 @@ def load_model(path: str | os.PathLike, template_hash: str | None = None):
     import scipy.sparse as sp
 
     from .body_model import BodyModel
-    from .correctives import Correctives
     from .skeleton import Skeleton
 
     art = read_artifact(path, "model", template_hash=template_hash)
     try:
         skeleton = Skeleton.from_joint_centres(dict(zip(art["skeleton/joint_centre_names"],
                                                         art["skeleton/joint_centres"].astype(np.float64))))
-        joints = art.names("correctives/joints")
-        correctives = Correctives(joints, np.array([skeleton.index(j) for j in joints], dtype=np.int64),
-                                  **{name: art[f"correctives/{name}"] for name in _CORRECTIVE_FIELDS})
+        correctives = _read_correctives(art, skeleton)
         n_v = len(art["weights/indptr"]) - 1
         names = art.names("weights/joint_names")
         weights = sp.csr_matrix((art["weights/data"].astype(np.float64), art["weights/indices"],

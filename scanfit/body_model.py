@@ -438,7 +438,8 @@ class Identity:
         return frames, rbf_rot
 
     def rbf_weights(self, rbf_rot: np.ndarray) -> np.ndarray:
-        """omega (P, C) of eq. 2 from the joints' RBF rotations (P, J, 3, 3)."""
+        """omega (P, C) of eq. 2 from the joints' RBF rotations (P, J, 3, 3), as
+        :func:`scanfit.correctives.rbf_weights` (Gaussians and the linear part)."""
         corr, keys = self.model.correctives, self.model._rbf_keys
         rot = np.take(rbf_rot, corr.joint_index, axis=1).reshape(len(rbf_rot), -1)     # (P, 9D)
         # ||R - K||^2 = ||R||^2 + ||K||^2 - 2 <R, K>: the inner products of every key with its
@@ -446,7 +447,10 @@ class Identity:
         sq = np.take((rot * rot).reshape(len(rot), -1, 9).sum(axis=-1), corr.key_joint, axis=1)
         sq += keys.squares
         sq -= 2.0 * (rot @ keys.matrix)
-        return np.exp(sq * keys.scale) @ corr.interpolation
+        omega = np.exp(sq * keys.scale) @ corr.interpolation
+        if corr.linear is not None:
+            omega += corr.linear[0] + (rot - np.tile(np.eye(3).ravel(), len(corr.joints))) @ corr.linear[1:]
+        return omega
 
     def pose(self, q: np.ndarray) -> np.ndarray:
         """Posed vertices (V, 3) for q (Q,), (P, V, 3) for q (P, Q), metres, in ``dtype``."""

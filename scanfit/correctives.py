@@ -6,15 +6,31 @@ For a pose q the dress shape is corrected before skinning (eq. 2)::
 
     v̄_i(q) = v̄'_i + sum_j sum_k omega_{j,k}(q) k_{j,k,i}
 
-where omega_{j,.}(q) interpolate the keys with Gaussian radial basis functions of the joint's
-rotation relative to its parent: omega_{j,k}(r_{j,l}) = delta_kl. Overlapping regions are
-treated as independent joints, as in the paper.
+where omega_{j,.}(q) interpolate the keys with radial basis functions of the joint's rotation
+relative to its parent: omega_{j,k}(r_{j,l}) = delta_kl. Overlapping regions are treated as
+independent joints, as in the paper.
+
+The paper takes its RBFs from Sloan et al. 2001 [SRC01], whose cardinal weights are a linear
+function of the pose fitted to the keys by least squares plus Gaussians that interpolate what
+the linear part leaves. Here the linear part is in the rotation's axial vector a(R) = sin(d) u
+(rotation angle d about the unit axis u; the skew part of R), with a constant::
+
+    omega_{j,.}(R) = [1, a(R)] L_j + phi_j(R) K_j^-1 (I - F_j L_j),   F_j = [1, a(R_{j,k})]_k,
+    L_j = pinv(F_j)
+
+with phi_j the Gaussians at the joint's keys and K_j their values at the keys, so that a pose
+beyond every key gets the linear trend of the keys' weights instead of none.
 
 Choices beyond the paper:
 - the kernel is exp(-|R - R_k|_F^2 / (2 w^2)), a Gaussian in the Frobenius (chordal) distance,
   which equals exp(-d^2 / w^2) to second order in the rotation angle d and, being a Gaussian of
   a Euclidean distance, gives an interpolation matrix that is always positive definite;
-- plain (not normalised) Gaussians, so the correctives fade far from every key. Normalising
+- the linear part of [SRC01] in a(R) (4 columns). Measured on the small world's bench fit
+  (held-out arm RMS against 6.35 and 6.59 mm SSD alone): s00 4.94 mm against 5.15 without it,
+  s01 5.73 against 5.89 (the tuning subject). A linear part in all nine entries of R - I
+  (10 columns) lost: s00 6.04 mm. With at most 10 keys per joint it interpolates alone, leaving
+  nothing to the Gaussians, and extrapolates each independent joint too far;
+- plain (not normalised) Gaussians, so the Gaussian part fades far from every key. Normalising
   each joint's kernel values to sum to one before the interpolation (a far pose then takes its
   nearest keys' correction) was measured on the small world (bench fit, 1 offset sweep) and
   lost on the held-out scans: arm RMS 8.71 vs 8.39 mm on s00, 11.59 vs 11.36 mm on s01 (the
@@ -67,10 +83,13 @@ class Correctives:
     joints: (D,) corrective joint names; joint_index (D,) their skeleton indices;
     width (D,) RBF widths w (rad); key_joint (C,) the corrective joint (0..D-1) of each key,
     keys of a joint contiguous, its zero key first; key_rotations (C, 3, 3);
-    interpolation (C, C) block-diagonal inverse of each joint's kernel matrix;
+    interpolation (C, C) block-diagonal K_j^-1 (I - F_j L_j) per joint (module docstring);
     offset_vertex (N,) and offset_key (N,) the vertex and key of each offset row (never a zero
     key); offset_mirror (N,) the row holding the mirror image of each row (mirror key, mirror
-    vertex; itself for a mid-plane vertex under a self-mirror key of a mid-plane joint).
+    vertex; itself for a mid-plane vertex under a self-mirror key of a mid-plane joint);
+    linear (1 + 9D, C) the linear parts L_j laid out on [1, vec(R_j - I) for each joint j], or
+    None for Gaussians alone (the interpolation is then K_j^-1; artifacts written before the
+    linear part have none).
     """
 
     joints: tuple[str, ...]
@@ -82,6 +101,7 @@ class Correctives:
     offset_vertex: np.ndarray
     offset_key: np.ndarray
     offset_mirror: np.ndarray
+    linear: np.ndarray | None = None
 
     @property
     def n_keys(self) -> int:
@@ -172,6 +192,28 @@ def _mirror_key_index(keys: np.ndarray) -> np.ndarray:
     return index
 
 
+def _axial_map() -> np.ndarray:
+    """(3, 9): a(R) = A vec(R), the axial vector (R - R^T)^vee / 2 = sin(d) u of a rotation R
+    (row-major vec); a(I) = 0, so a(R) = A vec(R - I) too."""
+    out = np.zeros((3, 9))
+    for row, (plus, minus) in enumerate(((7, 5), (2, 6), (3, 1))):
+        out[row, plus], out[row, minus] = 0.5, -0.5
+    return out
+
+
+def _cardinal_blocks(keys: np.ndarray, width: float, linear: bool) -> tuple[np.ndarray, np.ndarray | None]:
+    """One joint's interpolation block (K, K) and linear part (10, K) on [1, vec(R - I)] (None
+    without one), for its keys (K, 3, 3) and RBF width (module docstring)."""
+    inverse = np.linalg.inv(_kernel(keys, keys, width))
+    if not linear:
+        return inverse, None
+    axial = _axial_map()
+    features = np.concatenate([np.ones((len(keys), 1)), keys.reshape(len(keys), 9) @ axial.T], axis=1)
+    trend = np.linalg.pinv(features, rcond=1e-8)                             # (4, K)
+    part = np.concatenate([trend[:1], axial.T @ trend[1:]])                  # (10, K)
+    return inverse @ (np.eye(len(keys)) - features @ trend), part
+
+
 def _kernel(rotations: np.ndarray, keys: np.ndarray, width: float) -> np.ndarray:
     """Gaussian RBF values (..., K) of rotations (..., 3, 3) at keys (K, 3, 3)."""
     sq = ((rotations[..., None, :, :] - keys) ** 2).sum(axis=(-2, -1))
@@ -180,12 +222,13 @@ def _kernel(rotations: np.ndarray, keys: np.ndarray, width: float) -> np.ndarray
 
 def build_correctives(skeleton: Skeleton, poses: np.ndarray, deformation: np.ndarray,
                       deformation_names: tuple[str, ...], mirror: np.ndarray,
-                      width_factor: float = WIDTH_FACTOR) -> Correctives:
+                      width_factor: float = WIDTH_FACTOR, linear: bool = True) -> Correctives:
     """Keys from observed poses and the offset layout over the deformation regions.
 
     poses: (P, Q) observed poses; deformation: (V, D) bool regions (the template's) named
     ``deformation_names`` (skeleton joints); mirror: (V,) mirror vertex of each vertex.
-    width_factor: RBF width as a multiple of the joint's key radius.
+    width_factor: RBF width as a multiple of the joint's key radius; linear: with the linear
+    part of the cardinal weights (module docstring), else Gaussians alone.
     """
     names = tuple(deformation_names)
     joint_index = np.array([skeleton.index(n) for n in names], dtype=np.int64)
@@ -203,8 +246,15 @@ def build_correctives(skeleton: Skeleton, poses: np.ndarray, deformation: np.nda
             keys[partner[d]] = _MIRROR @ keys[d] @ _MIRROR
     width = radius * width_factor
     key_joint = np.concatenate([np.full(len(k), d) for d, k in enumerate(keys)])
-    interpolation = sp.block_diag([np.linalg.inv(_kernel(k, k, w)) for k, w in zip(keys, width)]).toarray()
     first_key = np.concatenate([[0], np.cumsum([len(k) for k in keys])])
+    blocks = [_cardinal_blocks(k, w, linear) for k, w in zip(keys, width)]
+    interpolation = sp.block_diag([block for block, _ in blocks]).toarray()
+    linear_part = np.zeros((1 + 9 * len(keys), len(key_joint))) if linear else None
+    for d, (_, part) in enumerate(blocks):
+        if part is not None:
+            cols = slice(first_key[d], first_key[d + 1])
+            linear_part[0, cols] = part[0]
+            linear_part[1 + 9 * d:10 + 9 * d, cols] = part[1:]
     blocks_vertex, blocks_key, block_start = [], [], {}
     n_rows = 0
     for d, k in enumerate(keys):
@@ -229,16 +279,19 @@ def build_correctives(skeleton: Skeleton, poses: np.ndarray, deformation: np.nda
     if np.any(offset_mirror < 0):
         raise ValueError("build_correctives: deformation regions are not mirror-symmetric")
     return Correctives(names, joint_index, width, key_joint, np.concatenate(keys), interpolation,
-                       offset_vertex.astype(np.int64), offset_key.astype(np.int64), offset_mirror)
+                       offset_vertex.astype(np.int64), offset_key.astype(np.int64), offset_mirror, linear_part)
 
 
 def rbf_weights(corr: Correctives, skeleton: Skeleton, q: np.ndarray, derivatives: bool = True
                 ) -> tuple[np.ndarray, np.ndarray | None]:
     """RBF weights omega (P, C) of poses q (P, Q) and, if asked, d omega / dq (P, C, Q).
 
-    omega = phi(q) @ interpolation, phi the kernel values (:func:`_kernel`)."""
+    omega = phi(q) @ interpolation + [1, vec(R_j(q) - I)] @ linear, phi the kernel values
+    (:func:`_kernel`)."""
     q = np.atleast_2d(np.asarray(q, dtype=np.float64))
     n_p, n_q = q.shape
+    lin = corr.linear
+    omega_linear = np.zeros((n_p, corr.n_keys))
     phi = np.zeros((n_p, corr.n_keys))
     d_omega = np.zeros((n_p, corr.n_keys, n_q)) if derivatives else None
     rel = None if derivatives else local_rotations(skeleton, q)
@@ -251,6 +304,9 @@ def rbf_weights(corr: Correctives, skeleton: Skeleton, q: np.ndarray, derivative
             rot = rel[:, j]
         phi_joint = _kernel(rot, keys, w)                               # (P, K)
         phi[:, cols] = phi_joint
+        part = None if lin is None else lin[1 + 9 * d:10 + 9 * d, cols]     # (9, K)
+        if part is not None:
+            omega_linear[:, cols] = lin[0, cols] + (rot - np.eye(3)).reshape(n_p, 9) @ part
         if derivatives:
             # Only the joint's own pose DOFs move its rotation.
             dofs = np.flatnonzero(np.abs(d_rot).sum(axis=(0, 2, 3)) > 0)
@@ -261,14 +317,16 @@ def rbf_weights(corr: Correctives, skeleton: Skeleton, q: np.ndarray, derivative
             # The interpolation is block-diagonal: the joint's block alone.
             block = corr.interpolation[np.ix_(cols, cols)]
             d_omega[:, cols[:, None], dofs] = np.einsum("pkt,kc->pct", d_phi, block)
-    return phi @ corr.interpolation, d_omega
+            if part is not None:
+                d_omega[:, cols[:, None], dofs] += np.einsum("ptab,abc->pct", d_rot[:, dofs], part.reshape(3, 3, -1))
+    return phi @ corr.interpolation + omega_linear, d_omega
 
 
 def nearest_key_angles(corr: Correctives, skeleton: Skeleton, q: np.ndarray) -> np.ndarray:
     """(P, D) radians: each corrective joint's rotation in poses q (P, Q) to its nearest key.
 
-    Far beyond the RBF width (:attr:`Correctives.width`) a joint's weights fade and its
-    offsets do not act: the pose is outside what the correctives learned."""
+    Far beyond the RBF width (:attr:`Correctives.width`) a joint's Gaussians fade and only the
+    linear trend of its keys acts: the pose is outside what the correctives learned."""
     rel = local_rotations(skeleton, np.atleast_2d(np.asarray(q, dtype=np.float64)))
     out = np.zeros((len(rel), len(corr.joints)))
     for d, j in enumerate(corr.joint_index):

@@ -58,7 +58,8 @@ def parse_mapping(items: tuple[str, ...]) -> dict[str, str | None]:
 
 def beyond_keys(model: BodyModel, q: np.ndarray) -> str | None:
     """A note on the poses q (P, Q) with a corrective joint farther from all its keys than its
-    RBF width (there its correctives fade and the mesh is enveloping alone), or None."""
+    RBF width (there its Gaussians fade: the mesh is enveloping plus the keys' linear trend, if
+    the model has one, or enveloping alone), or None."""
     corr = model.correctives
     angles = cv.nearest_key_angles(corr, model.skeleton, q)                          # (P, D)
     excess = angles / corr.width
@@ -67,8 +68,9 @@ def beyond_keys(model: BodyModel, q: np.ndarray) -> str | None:
         return None
     # Farthest relative to its joint's width: the joint whose correctives have faded most.
     p, d = np.unravel_index(np.argmax(excess), excess.shape)
+    left = "the keys' linear trend" if corr.linear is not None else "plain skinning"
     return (f"{int(far.any(axis=1).sum())} of {len(q)} poses have a joint beyond its correctives' keys, where "
-            f"they fade to plain skinning (farthest: {corr.joints[d]} in pose {p}, {np.degrees(angles[p, d]):.0f} "
+            f"they fade to {left} (farthest: {corr.joints[d]} in pose {p}, {np.degrees(angles[p, d]):.0f} "
             f"deg from a key, RBF width {np.degrees(corr.width[d]):.0f} deg)")
 
 

@@ -120,8 +120,23 @@ def test_round_trip_through_the_model_artifact(syn, tmp_path):
     assert back.subject_height[0] == 1.7 and back.subject_weight[0] == 70.0 and back.components.shape == (len(model.mean), 0)
     np.testing.assert_allclose(back.pose(np.zeros(0), syn.truth.poses), model.pose(np.zeros(0), syn.truth.poses),
                                rtol=0, atol=1e-12)
+    np.testing.assert_array_equal(back.correctives.linear, model.correctives.linear)
     with pytest.raises(ScanfitError, match="not the current template"):
         load_model(path, template_hash="0" * 64)
+
+
+def test_a_model_artifact_without_the_linear_part_poses_with_gaussians_alone(syn, tmp_path):
+    """Artifacts written before the RBFs had a linear part hold Gaussians alone, and load so."""
+    model = _model(syn)
+    data = model_datasets(model)
+    del data["correctives/linear"]
+    path = write_artifact(tmp_path / "old.h5", "model", data, template_hash=model.template_hash)
+    back = load_model(path)
+    assert back.correctives.linear is None
+    gaussians = fit.replace(model, correctives=fit.replace(model.correctives, linear=None))
+    q = syn.truth.poses
+    np.testing.assert_allclose(back.pose(np.zeros(0), q), gaussians.pose(np.zeros(0), q), rtol=0, atol=1e-12)
+    assert np.abs(back.pose(np.zeros(0), q) - model.pose(np.zeros(0), q)).max() > 1e-6
 
 
 def test_damaged_model_artifact_is_refused(syn, tmp_path):

@@ -125,6 +125,39 @@ def test_rbf_interpolates_the_keys(setup):
     assert hits > 5
 
 
+def test_beyond_the_keys_the_weights_follow_the_keys_linear_trend(setup):
+    """Far from every key the Gaussians vanish: the weights are the least-squares linear fit of
+    the cardinal weights in [1, a(R)] (a the axial vector), and without the linear part zero."""
+    from scipy.spatial.transform import Rotation
+
+    bundle, poses, corr = setup
+    skel = bundle.skeleton
+    alone = cv.build_correctives(skel, poses, bundle.deformation, bundle.deformation_names,
+                                 bundle.template.mirror, linear=False)
+    assert alone.linear is None and corr.linear.shape == (1 + 9 * len(corr.joints), corr.n_keys)
+    d = corr.joints.index("elbow_l")
+    j = corr.joint_index[d]
+    cols = np.flatnonzero(corr.key_joint == d)
+    # Rotate only the elbow, far (2.5 rad) from the observed rotations (0.3 rad spread).
+    far = np.zeros((1, skel.n_pose_dofs))
+    dofs = np.flatnonzero([name.startswith("elbow_l") for name in skel.pose_dof_names])
+    far[0, dofs[0]] = 2.5
+    rotation = local_rotations(skel, far)[0, j]
+    assert cv.chordal_angles(rotation, corr.key_rotations[cols]).min() > 1.5
+    axial = Rotation.from_matrix(rotation).as_rotvec()
+    axial = np.sin(np.linalg.norm(axial)) * axial / np.linalg.norm(axial)
+    keys = Rotation.from_matrix(corr.key_rotations[cols]).as_rotvec()
+    norms = np.linalg.norm(keys, axis=1, keepdims=True)
+    key_axial = np.sin(norms) * np.divide(keys, norms, out=np.zeros_like(keys), where=norms > 0)
+    features = np.column_stack([np.ones(len(cols)), key_axial])
+    trend = np.concatenate([[1.0], axial]) @ np.linalg.pinv(features)
+    omega, _ = cv.rbf_weights(corr, skel, far, derivatives=False)
+    np.testing.assert_allclose(omega[0, cols], trend, atol=1e-6)
+    assert np.abs(trend).max() > 0.1
+    omega_alone, _ = cv.rbf_weights(alone, skel, far, derivatives=False)
+    assert np.abs(omega_alone[0, cols]).max() < 1e-3
+
+
 def test_rbf_derivatives_match_finite_differences(setup):
     bundle, poses, corr = setup
     skel = bundle.skeleton

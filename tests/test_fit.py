@@ -87,7 +87,7 @@ def test_block_solvers_lower_the_energy_and_the_dress_solve_is_exact(syn):
     assert np.abs(g).max() < 1e-6 * np.abs(syn.model.mirrors["dress"].reduce(first.ravel())).max()
     # The offsets solve eq. 8's normal equations in k (exact 3x3 A^T A, eq. 11 coupling the
     # neighbours): the symmetric offset gradient of the independently coded energy vanishes.
-    corrected = fit.solve_offsets(syn.model, syn.data, dressed, var, iterations=500, tolerance=1e-10)
+    corrected = fit.solve_offsets(syn.model, syn.data, dressed, var, iterations=2000, tolerance=1e-10)
     e3, grads = fit.energy(syn.model, syn.data, corrected, var)
     assert e3["total"] < 0.8 * e2["total"]
     m = syn.model.mirrors["offsets"]
@@ -98,7 +98,7 @@ def test_block_solvers_lower_the_energy_and_the_dress_solve_is_exact(syn):
     assert e3["total"] < few["total"] < e2["total"]
     # With the dress: both blocks' gradients vanish, and the joint minimum is below the
     # offsets-alone one.
-    joint = fit.solve_offsets(syn.model, syn.data, dressed, var, iterations=500, tolerance=1e-10, with_dress=True)
+    joint = fit.solve_offsets(syn.model, syn.data, dressed, var, iterations=2000, tolerance=1e-10, with_dress=True)
     e4, grads = fit.energy(syn.model, syn.data, joint, var)
     assert e4["total"] < e3["total"]
     for name in ("offsets", "dress"):

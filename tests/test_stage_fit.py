@@ -127,5 +127,5 @@ def test_a_checkpoint_after_the_keys_were_chosen_again_resumes_on_its_own_keys(t
     a, b = read_artifact(whole, "character"), read_artifact(cut, "character")
     assert not np.array_equal(a["correctives/key_rotations"], job.model.correctives.key_rotations)
     for key in ("dress", "bones", "scans/poses", "weights/data", "correctives/offsets", "correctives/key_rotations",
-                "variances"):
+                "correctives/linear", "variances"):
         np.testing.assert_allclose(b[key], a[key], rtol=0, atol=1e-10, err_msg=key)
