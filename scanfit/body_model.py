@@ -247,19 +247,27 @@ def _merge_groups(sets: np.ndarray, group: np.ndarray, used: np.ndarray, keys: n
 class _RbfKeys:
     """The correctives' keys for the RBF values as one product: matrix (9D, C) key c's
     rotation (raveled) in the rows of its joint, zeros elsewhere; squares (C,) ||K_c||^2;
-    scale (C,) -1 / (2 w^2) of the key's joint."""
+    scale (C,) -1 / (2 w^2) of the key's joint; the linear part as vec(R) @ linear + constant,
+    linear (9D, C) and constant (C,) (None without one)."""
 
     matrix: np.ndarray
     squares: np.ndarray
     scale: np.ndarray
+    linear: np.ndarray | None
+    constant: np.ndarray | None
 
     @classmethod
     def of(cls, corr: cv.Correctives) -> "_RbfKeys":
         flat = corr.key_rotations.reshape(-1, 9)
         matrix = np.zeros((len(corr.joints), 9, corr.n_keys))
         matrix[corr.key_joint, :, np.arange(corr.n_keys)] = flat
+        linear = constant = None
+        if corr.linear is not None:
+            # [1, vec(R - I)] @ L = vec(R) @ L[1:] + (L[0] - vec(I) @ L[1:]).
+            linear = corr.linear[1:]
+            constant = corr.linear[0] - np.tile(np.eye(3).ravel(), len(corr.joints)) @ linear
         return cls(matrix.reshape(-1, corr.n_keys), (flat * flat).sum(axis=1),
-                   -1.0 / (2.0 * corr.width[corr.key_joint] ** 2))
+                   -1.0 / (2.0 * corr.width[corr.key_joint] ** 2), linear, constant)
 
 
 @dataclass(frozen=True)
@@ -448,8 +456,8 @@ class Identity:
         sq += keys.squares
         sq -= 2.0 * (rot @ keys.matrix)
         omega = np.exp(sq * keys.scale) @ corr.interpolation
-        if corr.linear is not None:
-            omega += corr.linear[0] + (rot - np.tile(np.eye(3).ravel(), len(corr.joints))) @ corr.linear[1:]
+        if keys.linear is not None:
+            omega += rot @ keys.linear + keys.constant
         return omega
 
     def pose(self, q: np.ndarray) -> np.ndarray:
