@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import click
 
-from scanfit import assets as mh
+from scanfit.io import assets as mh
 
 
 @click.group("assets")

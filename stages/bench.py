@@ -6,8 +6,8 @@ from pathlib import Path
 
 import click
 
-from scanfit.artifacts import atomic_output
-from scanfit.bench import format_table, run_bench
+from scanfit.bench.suite import format_table, run_bench
+from scanfit.io.artifacts import atomic_output
 from scanfit.world.build import PRESETS
 
 

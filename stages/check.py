@@ -7,8 +7,8 @@ from pathlib import Path
 import click
 from tqdm import tqdm
 
-from scanfit.artifacts import atomic_output
-from scanfit.inputs import read_markers, read_project, read_scan
+from scanfit.io.artifacts import atomic_output
+from scanfit.io.inputs import read_markers, read_project, read_scan
 
 
 def run(project_path: str | Path, out: str | Path | None = None) -> dict:

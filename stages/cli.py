@@ -12,7 +12,7 @@ from scanfit.errors import ScanfitError
 
 
 class ScanfitGroup(click.Group):
-    """The stage group: one subcommand per ``stages/<module>.py`` that defines ``command``.
+    """The stage group: one subcommand per ``scanfit.stages.<module>`` that defines ``command``.
 
     Stages are found by module name (``skin_init`` is ``skin-init``) and imported only when
     invoked or listed, so ``scanfit match`` does not pay for importing every other stage's
@@ -21,7 +21,7 @@ class ScanfitGroup(click.Group):
     """
 
     def list_commands(self, ctx: click.Context) -> list[str]:
-        import stages
+        from scanfit import stages
 
         names = (m.name for m in pkgutil.iter_modules(stages.__path__))
         return sorted(n.replace("_", "-") for n in names if n != "cli" and not n.startswith("_")
@@ -32,9 +32,9 @@ class ScanfitGroup(click.Group):
         if module_name == "cli" or module_name.startswith("_") or not module_name.isidentifier():
             return None
         try:
-            module = importlib.import_module(f"stages.{module_name}")
+            module = importlib.import_module(f"scanfit.stages.{module_name}")
         except ModuleNotFoundError as exc:
-            if exc.name == f"stages.{module_name}":
+            if exc.name == f"scanfit.stages.{module_name}":
                 return None
             raise
         command = getattr(module, "command", None)

@@ -19,15 +19,22 @@ from typing import Callable
 
 import click
 import numpy as np
+from scanfit.stages._options import learning_inputs
 
-from scanfit import correctives as cv
-from scanfit import fit
-from scanfit.artifacts import (TemplateBundle, character_datasets, file_hash, load_character, load_template,
-                               load_weights, read_artifact, write_artifact)
+from scanfit.body import correctives as cv
 from scanfit.errors import ScanfitError
-from stages._long_run import INTERRUPTED, LongRun
-from stages._options import learning_inputs
-
+from scanfit.io.artifacts import (
+    TemplateBundle,
+    character_datasets,
+    file_hash,
+    load_character,
+    load_template,
+    load_weights,
+    read_artifact,
+    write_artifact,
+)
+from scanfit.learning import fit
+from scanfit.pipeline.long_run import INTERRUPTED, LongRun
 
 
 @dataclass(frozen=True, eq=False)
@@ -49,7 +56,7 @@ def make_job(bundle: TemplateBundle, targets: np.ndarray, confidence: np.ndarray
              prior_joints: np.ndarray | None = None, prior_centres: np.ndarray | None = None,
              inputs: dict | None = None) -> FitJob:
     """The fit of one character: keys from its (IK) poses (chosen again from the fitted ones
-    as the offsets enter, see :class:`scanfit.fit.Fitter`), dress from its standard scan.
+    as the offsets enter, see :class:`scanfit.learning.fit.Fitter`), dress from its standard scan.
 
     targets (S, V, 3) and confidence (S, V) of the matched scans; poses (S, Q), bones (B,);
     weights (V, J) sparse initial weights (zero outside the influence regions).
@@ -170,9 +177,9 @@ def load_job(project: str | Path, subject: str, template_path: str | Path, weigh
     """The fit job of one subject of a project from the stage artifacts (scans in ``holdout``
     left out). The eq. 9 prior comes from the standard scan's markers through the template's
     joint-centre regressor (the one marker IK uses)."""
-    from scanfit.inputs import read_project
+    from scanfit.stages.match import read_poses, scan_markers
 
-    from stages.match import read_poses, scan_markers
+    from scanfit.io.inputs import read_project
 
     proj = read_project(project)
     try:

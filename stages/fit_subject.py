@@ -4,7 +4,7 @@ Marker IK gives the scans' poses and the subject's bones (the first scan, or ``-
 the standing scan of eq. 9); each scan is matched by the skinned template with the model's
 weights; then the subject's latent x and every pose q are optimised against the matched scans
 with the eq. 9 prior (the joint centres regressed from the standard scan's landmarks, as
-``scanfit fit`` has it) on the standard scan (:mod:`scanfit.subject_fit`). Writes
+``scanfit fit`` has it) on the standard scan (:mod:`scanfit.learning.subject_fit`). Writes
 ``<out-dir>/<scan id>.ply`` (the fitted mesh per scan) and ``<out-dir>/subject.h5`` (the
 ``subject_fit`` artifact: x, b, q and RMS per scan, the fitted meshes), each atomically.
 """
@@ -14,14 +14,14 @@ from pathlib import Path
 
 import click
 import numpy as np
+from scanfit.stages.fit import skeleton_prior
+from scanfit.stages.match import Pose, match_scan, scan_entries, scan_markers
 
-from scanfit import fit, ik
-from scanfit.artifacts import atomic_output, file_hash, load_model, load_template, write_artifact
+from scanfit.body.landmarks import CAESAR_LANDMARKS
 from scanfit.errors import ScanfitError
-from scanfit.landmarks import CAESAR_LANDMARKS
-from scanfit.subject_fit import SubjectFit, fit_structure, fit_subject
-from stages.fit import skeleton_prior
-from stages.match import Pose, match_scan, scan_entries, scan_markers
+from scanfit.io.artifacts import atomic_output, file_hash, load_model, load_template, write_artifact
+from scanfit.learning import fit, ik
+from scanfit.learning.subject_fit import SubjectFit, fit_structure, fit_subject
 
 
 def run(model_path: str | Path, scans: tuple[str | Path, ...], template_path: str | Path,

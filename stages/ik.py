@@ -9,10 +9,10 @@ from pathlib import Path
 import click
 import numpy as np
 
-from scanfit import ik
-from scanfit.artifacts import file_hash, load_template, write_artifact
 from scanfit.errors import ScanfitError
-from scanfit.inputs import Project, read_markers, read_project
+from scanfit.io.artifacts import file_hash, load_template, write_artifact
+from scanfit.io.inputs import Project, read_markers, read_project
+from scanfit.learning import ik
 
 
 def subject_markers(project: Project, subject, names: tuple[str, ...], settings: ik.IkSettings,

@@ -25,14 +25,20 @@ from pathlib import Path
 import click
 import numpy as np
 
-from scanfit import matching
-from scanfit import fit
-from scanfit.artifacts import (TemplateBundle, file_hash, load_character, load_template, load_weights, read_artifact,
-                               write_artifact)
+from scanfit.body.landmarks import CAESAR_LANDMARKS
 from scanfit.errors import ScanfitError
-from scanfit.inputs import ScanEntry, read_markers, read_project, read_scan
-from scanfit.landmarks import CAESAR_LANDMARKS
-from stages._long_run import INTERRUPTED
+from scanfit.io.artifacts import (
+    TemplateBundle,
+    file_hash,
+    load_character,
+    load_template,
+    load_weights,
+    read_artifact,
+    write_artifact,
+)
+from scanfit.io.inputs import ScanEntry, read_markers, read_project, read_scan
+from scanfit.learning import fit, matching
+from scanfit.pipeline.long_run import INTERRUPTED
 
 INITS = ("skinned", "standard")
 MESH_SUFFIXES = (".ply", ".obj", ".off", ".stl")
@@ -135,7 +141,7 @@ def match_scan(entry: ScanEntry, known: tuple[str, ...], bundle: TemplateBundle,
                settings: matching.MatchSettings = matching.MatchSettings(),
                interrupt=None, character: CharacterInit | None = None) -> tuple[matching.MatchResult, np.ndarray]:
     """Match one scan; returns the result and the initial vertices (V, 3). ``interrupt`` as in
-    :func:`scanfit.matching.match`; with ``character`` (skinned init), the character posed at
+    :func:`scanfit.learning.matching.match`; with ``character`` (skinned init), the character posed at
     the scan's pose is the initial template instead of the template skinned with ``weights``."""
     template = bundle.template
     scan = read_scan(entry.mesh, entry.confidence)

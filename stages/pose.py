@@ -2,7 +2,7 @@
 
 The identity is a training subject's x (``--subject``) or any x from a file (``--x``, K
 values); the poses are q vectors from a file (``--q``: .npy, .txt or .csv, one pose per row)
-or every frame of a BVH motion retargeted to the skeleton (``--bvh``, see :mod:`scanfit.bvh`).
+or every frame of a BVH motion retargeted to the skeleton (``--bvh``, see :mod:`scanfit.io.bvh`).
 Writes one mesh per frame (``--out-dir``, OBJ or PLY) and the whole sequence as one
 ``posed_sequence`` artifact (``--sequence``). Every file is written atomically, and nothing
 is written when an input is refused. Poses that take a joint farther from its corrective keys
@@ -16,11 +16,11 @@ import click
 import numpy as np
 from tqdm import tqdm
 
-from scanfit import bvh
-from scanfit import correctives as cv
-from scanfit.artifacts import atomic_output, file_hash, load_model, write_artifact
-from scanfit.body_model import BodyModel
+from scanfit.body import correctives as cv
+from scanfit.body.model import BodyModel
 from scanfit.errors import ScanfitError
+from scanfit.io import bvh
+from scanfit.io.artifacts import atomic_output, file_hash, load_model, write_artifact
 
 
 def read_vectors(path: str | Path, width: int, what: str) -> np.ndarray:

@@ -17,15 +17,22 @@ from typing import Callable
 
 import click
 import numpy as np
+from scanfit.stages._options import learning_inputs
+from scanfit.stages.fit import load_job
 
-from scanfit import fit, ppca
-from scanfit.artifacts import (TemplateBundle, file_hash, load_character, load_model, model_datasets,
-                               read_artifact, write_artifact)
-from scanfit.body_model import BodyModel
+from scanfit.body.model import BodyModel
 from scanfit.errors import ScanfitError
-from stages._long_run import INTERRUPTED, LongRun
-from stages._options import learning_inputs
-from stages.fit import load_job
+from scanfit.io.artifacts import (
+    TemplateBundle,
+    file_hash,
+    load_character,
+    load_model,
+    model_datasets,
+    read_artifact,
+    write_artifact,
+)
+from scanfit.learning import fit, ppca
+from scanfit.pipeline.long_run import INTERRUPTED, LongRun
 
 
 @dataclass(frozen=True, eq=False)
@@ -57,7 +64,7 @@ def load_ppca_job(project: str | Path, template_path: str | Path, weights_path: 
     """The EM job over every subject of ``project`` but ``holdout_subjects``; each subject's
     data and eq. 9 prior as ``scanfit fit`` reads them. Keys come from every training pose,
     or from ``character`` with its weights and offsets."""
-    from scanfit.inputs import read_project
+    from scanfit.io.inputs import read_project
 
     proj = read_project(project)
     chosen = [s for s in proj.subjects if s.id not in holdout_subjects]
@@ -190,7 +197,7 @@ def command(project, template_path, weights_path, skeletons_path, matched_dir, c
     if offset_components is not None and offset_components > components:
         raise click.BadParameter("cannot exceed --components", param_hint="--offset-components")
     # Without a character the variances start at the paper's guesses (1 mm sigma_v): eq. 12 then
-    # re-estimates them once, at the start of sweep 1 (:class:`scanfit.ppca.PPCA`).
+    # re-estimates them once, at the start of sweep 1 (:class:`scanfit.learning.ppca.PPCA`).
     est = ppca.PPCA(n_components=components, offset_components=offset_components, iterations=iterations,
                     variance_iteration=None if character else 1)
     job = load_ppca_job(project, template_path, weights_path, skeletons_path, matched_dir, est, character,

@@ -14,10 +14,11 @@ import click
 import numpy as np
 from tqdm import tqdm
 
-from scanfit import fit, report
-from scanfit.artifacts import atomic_output, load_character, load_template, read_artifact
 from scanfit.errors import ScanfitError
-from scanfit.inputs import read_project, read_scan
+from scanfit.io.artifacts import atomic_output, load_character, load_template, read_artifact
+from scanfit.io.inputs import read_project, read_scan
+from scanfit.learning import fit
+from scanfit.pipeline import report
 
 
 def _matched(bundle, project, matched_dir: Path) -> tuple[report.Section, dict]:
@@ -38,7 +39,7 @@ def _matched(bundle, project, matched_dir: Path) -> tuple[report.Section, dict]:
 
 def _characters(bundle, paths: list[Path], matched: dict, skeletons: Path) -> list[report.Section]:
     """Two sections per character artifact (fit errors; SSD versus corrected in novel poses)."""
-    from stages.match import read_poses
+    from scanfit.stages.match import read_poses
 
     poses = read_poses(skeletons, bundle) if skeletons.is_file() else {}
     sections = []
@@ -67,9 +68,9 @@ def _characters(bundle, paths: list[Path], matched: dict, skeletons: Path) -> li
 def _model(bundle, path: Path, project, matched: dict, skeletons: Path) -> list[report.Section]:
     """The model's reconstruction of its subjects' matched scans and the weight series (Fig. 6)."""
     import h5py
+    from scanfit.stages.match import read_poses
 
-    from scanfit.artifacts import load_model
-    from stages.match import read_poses
+    from scanfit.io.artifacts import load_model
 
     titles = ("Correlated model (PPCA): reconstruction of the matched scans",
               "Weight editing at constant height (Fig. 6)")
@@ -145,7 +146,7 @@ def run(project_path: str | Path, work: str | Path, out: str | Path, bench: str 
 
 
 def print_summary(summary: dict, echo=click.echo) -> None:
-    """The headline figures and where the outputs are, as :func:`scanfit.report.summary` lists them."""
+    """The headline figures and where the outputs are, as :func:`scanfit.pipeline.report.summary` lists them."""
     for title, figures in summary["sections"].items():
         if isinstance(figures, str):
             echo(f"  {title}: not available ({figures})")

@@ -1,8 +1,8 @@
-"""``scanfit run PROJECT``: the whole workflow (workflows/Snakefile) from scans to characters,
+"""``scanfit run PROJECT``: the whole workflow (``scanfit.workflows``' Snakefile) from scans to characters,
 model and report, locally or through Slurm, then the headline figures and where the outputs are.
 
 A thin wrapper around Snakemake with one of the workflow's profiles: what it runs is exactly
-``snakemake -s workflows/Snakefile --profile workflows/profiles/<profile> --config ...``
+``snakemake -s <workflows>/Snakefile --profile <workflows>/profiles/<profile> --config ...``
 (printed first), so every step stays runnable by hand and a rerun resumes.
 """
 from __future__ import annotations
@@ -11,6 +11,7 @@ import json
 import os
 import subprocess
 import sys
+from importlib import resources
 from pathlib import Path
 
 import click
@@ -19,14 +20,11 @@ from scanfit.errors import ScanfitError
 
 
 def workflow_folder() -> Path:
-    """The ``workflows/`` folder: beside the installed ``stages`` package in a source checkout
-    or an editable install, else the current directory's (a non-editable install run from the
-    repository root)."""
-    for folder in (Path(__file__).resolve().parents[1] / "workflows", Path.cwd() / "workflows"):
-        if (folder / "Snakefile").is_file():
-            return folder
-    raise ScanfitError(f"{Path.cwd() / 'workflows' / 'Snakefile'}: no scanfit workflow here; run from the "
-                       "scanfit repository root")
+    """The installed workflow: the ``scanfit.workflows`` package's folder (Snakefile, profiles)."""
+    folder = Path(str(resources.files("scanfit.workflows")))
+    if not (folder / "Snakefile").is_file():
+        raise ScanfitError(f"{folder / 'Snakefile'}: the scanfit installation has no workflow; reinstall scanfit")
+    return folder
 
 
 def snakemake_command(project: Path, out: Path, profile: str, config: tuple[str, ...] = (),
@@ -52,9 +50,9 @@ def snakemake_command(project: Path, out: Path, profile: str, config: tuple[str,
 def command(project, out, profile, config, snakemake_args) -> None:
     """Run the workflow on PROJECT (project.yaml or its folder); extra arguments after `--` go
     to Snakemake (e.g. `-- --dry-run`)."""
-    from scanfit.inputs import read_project
+    from scanfit.stages.report import print_summary
 
-    from stages.report import print_summary
+    from scanfit.io.inputs import read_project
 
     project_yaml = read_project(project).path
     out = Path(out) if out else project_yaml.parent / "work"

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import click
 
-from scanfit.artifacts import file_hash, load_template, weights_datasets, write_artifact
+from scanfit.io.artifacts import file_hash, load_template, weights_datasets, write_artifact
 
 
 def run(template_path: str | Path, out: str | Path) -> dict[str, float]:
@@ -16,7 +16,7 @@ def run(template_path: str | Path, out: str | Path) -> dict[str, float]:
     energy_regions / energy (sum_j ||U² s_j||² of the normalised regions / of the result),
     seconds (the solve). They are also stored as root attributes of the artifact.
     """
-    from scanfit import skin_weights as sw
+    from scanfit.learning import skin_weights as sw
 
     bundle = load_template(template_path)
     template = bundle.template

@@ -6,16 +6,16 @@ from pathlib import Path
 
 import click
 
-from scanfit import assets as mh
-from scanfit.artifacts import TemplateBundle, load_template, template_datasets, write_artifact
+from scanfit.io import assets as mh
+from scanfit.io.artifacts import TemplateBundle, load_template, template_datasets, write_artifact
 
 
 def build_bundle(assets: mh.MakeHumanAssets, target_vertices: int = 7000) -> TemplateBundle:
     """The template mesh M with its markers, dress skeleton and regions, from HM08."""
-    from scanfit.ik import build_marker_model
-    from scanfit.regions import deformation_regions, influence_regions
-    from scanfit.skeleton import Skeleton
-    from scanfit.template import build_template
+    from scanfit.body.regions import deformation_regions, influence_regions
+    from scanfit.body.skeleton import Skeleton
+    from scanfit.body.template import build_template
+    from scanfit.learning.ik import build_marker_model
 
     template = build_template(assets, target_vertices=target_vertices)
     skeleton = Skeleton.from_assets(assets)

@@ -2,7 +2,7 @@
 weight along the population trend at constant height (paper §5, Fig. 6).
 
 The trend regresses the model's per-subject x on the subjects' height and weight metadata
-(:mod:`scanfit.trends`); the edited identity x is written as a vector file (.npy, .txt or
+(:mod:`scanfit.learning.trends`); the edited identity x is written as a vector file (.npy, .txt or
 .csv, atomically) that ``scanfit pose --x`` accepts.
 """
 from __future__ import annotations
@@ -12,9 +12,9 @@ from pathlib import Path
 import click
 import numpy as np
 
-from scanfit import trends
-from scanfit.artifacts import atomic_output, load_model
 from scanfit.errors import ScanfitError
+from scanfit.io.artifacts import atomic_output, load_model
+from scanfit.learning import trends
 
 
 def write_vector(path: str | Path, x: np.ndarray) -> None:

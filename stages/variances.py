@@ -7,12 +7,12 @@ from pathlib import Path
 
 import click
 import numpy as np
+from scanfit.stages._options import learning_inputs
+from scanfit.stages.fit import FitJob, load_job, write_character
 
-from scanfit import fit, variances
-from scanfit.artifacts import load_character, read_artifact
 from scanfit.errors import ScanfitError
-from stages._options import learning_inputs
-from stages.fit import FitJob, load_job, write_character
+from scanfit.io.artifacts import load_character, read_artifact
+from scanfit.learning import fit, variances
 
 
 def run(job: FitJob, character: str | Path) -> fit.Variances:

@@ -52,8 +52,7 @@ def tiny_project(tmp_path: Path) -> Path:
 def template_artifact(tmp_path_factory) -> Path:
     """A template artifact built once per test session by ``scanfit template build``."""
     from click.testing import CliRunner
-
-    from stages.cli import main
+    from scanfit.stages.cli import main
 
     out = tmp_path_factory.mktemp("template") / "template.h5"
     result = CliRunner().invoke(main, ["template", "build", "--out", str(out)])
@@ -63,7 +62,7 @@ def template_artifact(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="session")
 def template_bundle(template_artifact: Path):
-    """The session's template artifact loaded back (:class:`scanfit.artifacts.TemplateBundle`)."""
-    from scanfit.artifacts import load_template
+    """The session's template artifact loaded back (:class:`scanfit.io.artifacts.TemplateBundle`)."""
+    from scanfit.io.artifacts import load_template
 
     return load_template(template_artifact)

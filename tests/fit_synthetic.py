@@ -3,12 +3,13 @@ with noise, on a coarse template. Recovering it is a legitimate test of the fit'
 gradients, block solvers and schedule (not of the model's realism)."""
 from __future__ import annotations
 
-from dataclasses import dataclass
 import functools
+from dataclasses import dataclass
 
 import numpy as np
 
-from scanfit import fit, skin_weights as sw
+from scanfit.learning import fit
+from scanfit.learning import skin_weights as sw
 
 
 @dataclass
@@ -23,9 +24,9 @@ class Synthetic:
 @functools.lru_cache(maxsize=None)
 def template_bundle(vertices: int = 1500):
     """A coarse template, built once per test session."""
-    from stages.template import build_bundle
+    from scanfit.stages.template import build_bundle
 
-    from scanfit.assets import default_assets
+    from scanfit.io.assets import default_assets
 
     return build_bundle(default_assets(), vertices)
 

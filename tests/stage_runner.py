@@ -10,7 +10,8 @@ import time
 from pathlib import Path
 
 import fit_synthetic as fs
-from scanfit.artifacts import template_datasets, write_artifact
+
+from scanfit.io.artifacts import template_datasets, write_artifact
 
 
 def write_script(folder: Path, name: str, text: str) -> Path:

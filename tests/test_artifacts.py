@@ -7,8 +7,8 @@ import h5py
 import numpy as np
 import pytest
 
-from scanfit.artifacts import SCHEMAS, Schema, atomic_output, read_artifact, write_artifact
 from scanfit.errors import ScanfitError
+from scanfit.io.artifacts import SCHEMAS, Schema, atomic_output, read_artifact, write_artifact
 
 HASH = "a" * 64
 
@@ -111,8 +111,7 @@ def test_lacking_dataset_on_read(toy_schema, tmp_path: Path):
 
 def test_schemas_command_lists_the_template_schema():
     from click.testing import CliRunner
-
-    from stages.cli import main
+    from scanfit.stages.cli import main
 
     result = CliRunner().invoke(main, ["schemas"])
     assert result.exit_code == 0

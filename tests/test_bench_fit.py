@@ -2,13 +2,12 @@
 pooled figure, and the farthest-from-the-keys joint is the one a test pose turns out of range."""
 from __future__ import annotations
 
+import fit_synthetic as fs
 import numpy as np
 
-from scanfit import correctives as cv
-from scanfit import fit
-from scanfit.bench_fit import arm_mask, heldout_figures
-
-import fit_synthetic as fs
+from scanfit.bench.fit import arm_mask, heldout_figures
+from scanfit.body import correctives as cv
+from scanfit.learning import fit
 
 
 def test_heldout_per_scan_splits_the_pooled_figure_and_names_the_far_joint():

@@ -11,8 +11,9 @@ import numpy as np
 import pytest
 import trimesh
 
-from scanfit import bench_match, matching
-from scanfit.artifacts import load_template, read_artifact
+from scanfit.bench import match as bench_match
+from scanfit.io.artifacts import load_template, read_artifact
+from scanfit.learning import matching
 from scanfit.world.build import Preset, build_world
 from scanfit.world.scanner import ScannerConfig
 
@@ -25,7 +26,7 @@ SHORT = matching.MatchSettings(schedule=(matching.Stage(0.0, 0.1, 10.0, 0.0, 1),
 
 @pytest.fixture(scope="module")
 def bench(tmp_path_factory) -> dict:
-    from stages import ik, skin_init, template
+    from scanfit.stages import ik, skin_init, template
 
     folder = tmp_path_factory.mktemp("bench_match")
     world = folder / "world"
@@ -52,8 +53,8 @@ def _body(world: Path, scan_id: str) -> tuple[np.ndarray, np.ndarray]:
 def test_figures_match_the_truth_computed_independently(bench):
     figures, world, work = bench["figures"], bench["world"], bench["work"]
     bundle = load_template(bench["paths"]["template"])
+    from scanfit.io.assets import default_assets
     from scanfit.world.build import hm08_triangles
-    from scanfit.assets import default_assets
 
     triangles = hm08_triangles(default_assets())
     ids = sorted(p.stem for p in (work / "matched").glob("*.h5"))
@@ -101,10 +102,11 @@ def test_a_rerun_reads_every_method_from_its_cache(bench):
 
 
 def test_marker_floor_is_the_true_markers_warp_projected_onto_the_true_surface(bench):
-    from scanfit.artifacts import load_weights
-    from scanfit.assets import default_assets
+    from scanfit.stages.match import read_poses
+
+    from scanfit.io.artifacts import load_weights
+    from scanfit.io.assets import default_assets
     from scanfit.world.build import hm08_triangles
-    from stages.match import read_poses
 
     floor, paths, world = bench["figures"]["marker_floor"], bench["paths"], bench["world"]
     assert floor["n_scans"] == 2 and floor["n_subjects"] == 1
@@ -130,8 +132,8 @@ def test_marker_floor_is_the_true_markers_warp_projected_onto_the_true_surface(b
 
 
 def test_oracle_matches_hold_the_true_correspondences_with_the_real_holes(bench, tmp_path):
-    from scanfit import bench_oracle
-    from scanfit.bench import World
+    from scanfit.bench import oracle as bench_oracle
+    from scanfit.bench.suite import World
 
     work, world = bench["work"], bench["world"]
     ids = bench_oracle.write_oracle_matches(work, tmp_path / "oracle", world / "truth")

@@ -8,16 +8,17 @@ from pathlib import Path
 import h5py
 import numpy as np
 import pytest
+from fit_synthetic import make, template_bundle
 
-from scanfit import bench_ppca as bp, fit, mesh
-from scanfit.assets import default_assets
-from scanfit.inputs import ScanEntry, Subject
-from scanfit.template import build_template
+from scanfit.bench import ppca as bp
+from scanfit.body.template import build_template
+from scanfit.geometry import mesh
+from scanfit.io.assets import default_assets
+from scanfit.io.inputs import ScanEntry, Subject
+from scanfit.learning import fit
 from scanfit.world.build import Preset, build_world
 from scanfit.world.novel import body_triangles, scanned_pose, transferred_poses
 from scanfit.world.scanner import ScannerConfig
-
-from fit_synthetic import make, template_bundle
 
 TINY = Preset("tiny", (3,), 1, replace(ScannerConfig(), edge_m=0.015, surface_samples_per_m2=100_000.0))
 

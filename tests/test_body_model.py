@@ -1,16 +1,15 @@
 """The body model of eq. 13 and its real-time posing: against the fit's reference posing
-(:func:`scanfit.fit.posed`), the character layout, float32, save/load and bad input."""
+(:func:`scanfit.learning.fit.posed`), the character layout, float32, save/load and bad input."""
 from __future__ import annotations
 
+import fit_synthetic as fs
 import numpy as np
 import pytest
 
-from scanfit import fit
-from scanfit.artifacts import load_model, model_datasets, write_artifact
-from scanfit.body_model import BodyModel
+from scanfit.body.model import BodyModel
 from scanfit.errors import ScanfitError
-
-import fit_synthetic as fs
+from scanfit.io.artifacts import load_model, model_datasets, write_artifact
+from scanfit.learning import fit
 
 
 @pytest.fixture(scope="module")
@@ -80,7 +79,7 @@ def test_float32_path_is_within_a_micrometre(syn):
 
 
 def test_batches_larger_than_a_block_match_single_poses(syn):
-    from scanfit import body_model
+    from scanfit.body import model as body_model
 
     model = _model(syn)
     ident = model.identity(model.subject("s00"))
@@ -93,7 +92,7 @@ def test_batches_larger_than_a_block_match_single_poses(syn):
 def test_every_block_and_vertex_run_boundary(syn, monkeypatch):
     """Small kinematics blocks, pose blocks and vertex runs, none dividing its total: every
     pose of the batch is still the fit's posing, in float64 and float32."""
-    from scanfit import body_model
+    from scanfit.body import model as body_model
 
     monkeypatch.setattr(body_model, "KINEMATICS_BLOCK", 7)
     monkeypatch.setattr(body_model, "POSE_BLOCK", 3)

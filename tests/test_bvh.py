@@ -3,15 +3,15 @@ known skeleton poses (retargeting must give the same rotations back), a T-pose f
 the errors for unknown joints and malformed files."""
 from __future__ import annotations
 
+import fit_synthetic as fs
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from scanfit import bvh, fit
+from scanfit.body.skeleton import Skeleton, forward_kinematics, local_rotations
 from scanfit.errors import ScanfitError
-from scanfit.skeleton import Skeleton, forward_kinematics, local_rotations
-
-import fit_synthetic as fs
+from scanfit.io import bvh
+from scanfit.learning import fit
 
 # A hand-written file: a root with position channels, one arm, a leg and the head.
 SMALL = """HIERARCHY

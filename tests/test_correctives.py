@@ -3,11 +3,10 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
-from scanfit import correctives as cv
-from scanfit.skeleton import local_rotations
-
 from fit_synthetic import template_bundle
+
+from scanfit.body import correctives as cv
+from scanfit.body.skeleton import local_rotations
 
 
 @pytest.fixture(scope="module")
@@ -198,7 +197,7 @@ def test_smoothness_operator_is_eq_11(setup):
     t = bundle.template
     op = cv.smoothness_operator(corr, t.faces, t.n_vertices)
     offsets = np.random.default_rng(4).normal(size=(corr.n_offsets, 3))
-    from scanfit import mesh
+    from scanfit.geometry import mesh
 
     edges = mesh.edges(t.faces)
     expected = 0.0

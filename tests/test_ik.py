@@ -5,10 +5,10 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from scanfit import ik
-from scanfit.assets import MakeHumanAssets
-from scanfit.skeleton import Skeleton, forward_kinematics, joint_centres
-from scanfit.skinning import rigid_points
+from scanfit.body.skeleton import Skeleton, forward_kinematics, joint_centres
+from scanfit.body.skinning import rigid_points
+from scanfit.io.assets import MakeHumanAssets
+from scanfit.learning import ik
 
 # Priors too weak to bias an exact fit; the quaternion gauge is kept.
 LOOSE = ik.IkSettings(use_prior=False, offset_sigma_m=1e3, pose_sigma_rad=1e3, clavicle_sigma_rad=1e3,

@@ -6,12 +6,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 from click.testing import CliRunner
-
 from conftest import MARKERS, write_markers, write_scan
+from scanfit.stages.cli import main
+
+from scanfit.body.landmarks import CAESAR_LANDMARKS
 from scanfit.errors import ScanfitError
-from scanfit.inputs import read_markers, read_project, read_scan
-from scanfit.landmarks import CAESAR_LANDMARKS
-from stages.cli import main
+from scanfit.io.inputs import read_markers, read_project, read_scan
 
 
 def run_check(project: Path, out: Path):

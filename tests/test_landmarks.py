@@ -4,9 +4,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from scanfit import landmarks as lm
-from scanfit import mesh
-from scanfit.assets import default_assets
+from scanfit.body import landmarks as lm
+from scanfit.geometry import mesh
+from scanfit.io.assets import default_assets
 
 
 @pytest.fixture(scope="module")

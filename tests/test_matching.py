@@ -6,9 +6,9 @@ import pytest
 import trimesh
 from scipy.spatial.transform import Rotation
 
-from scanfit import matching as mt
-from scanfit import mesh
 from scanfit.errors import ScanfitError
+from scanfit.geometry import mesh
+from scanfit.learning import matching as mt
 
 NM = 40
 SHAPE = np.array([0.25, 0.85, 0.15])  # a person-sized ellipsoid, metres

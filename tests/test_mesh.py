@@ -1,11 +1,11 @@
-"""scanfit.mesh on small synthetic meshes."""
+"""scanfit.geometry.mesh on small synthetic meshes."""
 from __future__ import annotations
 
 import numpy as np
 import pytest
 import trimesh
 
-from scanfit import mesh
+from scanfit.geometry import mesh
 
 
 @pytest.fixture(scope="module")

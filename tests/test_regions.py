@@ -1,10 +1,10 @@
 import numpy as np
 import pytest
 
-from scanfit import regions
-from scanfit import skeleton as sk
-from scanfit.assets import MakeHumanAssets
-from scanfit.template import triangulate_quads
+from scanfit.body import regions
+from scanfit.body import skeleton as sk
+from scanfit.body.template import triangulate_quads
+from scanfit.io.assets import MakeHumanAssets
 
 
 @pytest.fixture(scope="module")
@@ -81,7 +81,7 @@ def test_deformation_regions_contain_influence_and_are_symmetric(body, influence
 
 
 def test_regions_on_the_real_template(body):
-    from scanfit.template import build_template
+    from scanfit.body.template import build_template
 
     assets, skel, _, _, _ = body
     template = build_template(assets)

@@ -7,17 +7,17 @@ import re
 from dataclasses import replace
 from pathlib import Path
 
+import fit_synthetic as fs
 import numpy as np
 import pytest
 import trimesh
 from click.testing import CliRunner
-
-from scanfit import fit, render, report
-from scanfit.body_model import BodyModel
-from stages.cli import main
-
-import fit_synthetic as fs
+from scanfit.stages.cli import main
 from test_trends import model as trend_model  # noqa: F401 (a fixture: the stretch/widen K = 3 model)
+
+from scanfit.body.model import BodyModel
+from scanfit.learning import fit
+from scanfit.pipeline import render, report
 
 
 def png_pixels(png: bytes) -> np.ndarray:

@@ -2,8 +2,8 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from scanfit import skeleton as sk
-from scanfit.assets import MakeHumanAssets
+from scanfit.body import skeleton as sk
+from scanfit.io.assets import MakeHumanAssets
 
 
 @pytest.fixture(scope="module")

@@ -6,9 +6,9 @@ import itertools
 import numpy as np
 import pytest
 
-from scanfit import mesh
-from scanfit import skin_weights as sw
-from scanfit.skeleton import forward_kinematics, joint_centres
+from scanfit.body.skeleton import forward_kinematics, joint_centres
+from scanfit.geometry import mesh
+from scanfit.learning import skin_weights as sw
 
 
 def grid_strip(nx: int = 41, ny: int = 5) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -108,8 +108,8 @@ def test_twist_grows_along_the_upper_arm_and_forearm(solved):
 
 
 def test_bench_pose_fit_recovers_a_pose_lbs_made(solved):
-    from scanfit.bench_skin_init import fit_pose
-    from scanfit.skinning import lbs
+    from scanfit.bench.skin_init import fit_pose
+    from scanfit.body.skinning import lbs
 
     bundle, weights = solved
     s, dress = bundle.skeleton, bundle.template.vertices

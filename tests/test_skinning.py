@@ -2,9 +2,9 @@ import numpy as np
 import pytest
 import scipy.sparse as sp
 
-from scanfit import skeleton as sk
-from scanfit import skinning
-from scanfit.assets import MakeHumanAssets
+from scanfit.body import skeleton as sk
+from scanfit.body import skinning
+from scanfit.io.assets import MakeHumanAssets
 
 H = 1e-6  # central differences of smooth float64 maps: error ~h^2 + 1e-16/h, well under 1e-6
 

@@ -5,22 +5,21 @@ from __future__ import annotations
 import signal
 from pathlib import Path
 
+import fit_synthetic as fs
 import numpy as np
 import pytest
-
-from scanfit.artifacts import read_artifact
-from scanfit.errors import ScanfitError
-
-import fit_synthetic as fs
 import stage_runner as runner
+
+from scanfit.errors import ScanfitError
+from scanfit.io.artifacts import read_artifact
 
 SCRIPT = """
 import sys
 sys.path.insert(0, {tests!r})
 import fit_synthetic as fs
-from scanfit import fit
-from scanfit.artifacts import load_template
-from stages.fit import make_job, run_job
+from scanfit.learning import fit
+from scanfit.io.artifacts import load_template
+from scanfit.stages.fit import make_job, run_job
 
 bundle = load_template({template!r})
 syn = fs.make(bundle, n_scans=2)
@@ -73,8 +72,9 @@ def test_sigint_checkpoints_too(script, tmp_path):
 
 
 def test_corrupted_checkpoint_is_refused_and_restart_recovers(tmp_path):
-    from scanfit import fit
-    from stages.fit import make_job, run_job
+    from scanfit.stages.fit import make_job, run_job
+
+    from scanfit.learning import fit
 
     syn = fs.make(fs.template_bundle(), n_scans=2)
     settings = fit.FitSettings(iterations=(1, 1, 1, 1), segment=1, pose_iterations=1)
@@ -104,8 +104,9 @@ def test_corrupted_checkpoint_is_refused_and_restart_recovers(tmp_path):
 def test_a_checkpoint_after_the_keys_were_chosen_again_resumes_on_its_own_keys(tmp_path):
     """The keys move from the IK poses to the fitted ones as the offsets enter: a checkpoint
     written after that stores the new keys, and resuming from it gives the uninterrupted fit."""
-    from scanfit import fit
-    from stages.fit import make_job, run_job, write_character
+    from scanfit.stages.fit import make_job, run_job, write_character
+
+    from scanfit.learning import fit
 
     syn = fs.make(fs.template_bundle(), n_scans=2, pose_error=0.15)
     settings = fit.FitSettings(iterations=(1, 1, 3, 1), segment=1, pose_iterations=1)

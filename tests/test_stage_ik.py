@@ -6,13 +6,13 @@ from pathlib import Path
 import numpy as np
 import yaml
 from click.testing import CliRunner
-
 from conftest import write_markers, write_scan
-from scanfit.artifacts import load_template, read_artifact
-from scanfit.ik import rest_offsets
-from scanfit.skeleton import forward_kinematics
-from scanfit.skinning import rigid_points
-from stages.cli import main
+from scanfit.stages.cli import main
+
+from scanfit.body.skeleton import forward_kinematics
+from scanfit.body.skinning import rigid_points
+from scanfit.io.artifacts import load_template, read_artifact
+from scanfit.learning.ik import rest_offsets
 
 
 def make_project(folder: Path, template_path: Path) -> Path:

@@ -11,13 +11,13 @@ import pytest
 import trimesh
 import yaml
 from click.testing import CliRunner
+from scanfit.stages import match as stage
+from scanfit.stages.cli import main
 from scipy.spatial.transform import Rotation
 
-from scanfit import fit, matching
-from scanfit.artifacts import load_template, load_weights, read_artifact
 from scanfit.errors import ScanfitError
-from stages import match as stage
-from stages.cli import main
+from scanfit.io.artifacts import load_template, load_weights, read_artifact
+from scanfit.learning import fit, matching
 
 # Two closest-point rounds: enough to test the mechanics, fast enough for a unit test.
 FAST = matching.MatchSettings(schedule=(matching.Stage(0.0, 1.0, 10.0, 0.0, 1),
@@ -37,7 +37,7 @@ def built(tmp_path_factory) -> dict:
     """A small template and weights, and a project of four scans of the moved template:
     ``good`` and ``good2``, ``nomarkers`` (a marker file without rows) and ``offside`` (markers
     0.5 m off)."""
-    from stages import skin_init, template
+    from scanfit.stages import skin_init, template
 
     folder = tmp_path_factory.mktemp("match")
     template_path, weights_path = folder / "template.h5", folder / "weights.h5"
@@ -188,7 +188,7 @@ def test_skinned_initialisation_keeps_each_point_at_its_fraction_along_the_bone(
     # the bone kept; the pelvis (reaching the waist and both hips) scales uniformly.
     import scipy.sparse as sp
 
-    from scanfit.skeleton import forward_kinematics
+    from scanfit.body.skeleton import forward_kinematics
 
     skeleton = built["bundle"].skeleton
     b = skeleton.rest_bones()
@@ -229,7 +229,7 @@ def character(built, tmp_path_factory) -> dict:
     """A character made by ``scanfit fit``'s job builder from three poses of the template (the
     bent ones give it correctives), written complete and as a checkpoint; its dress replaced by
     the template itself."""
-    from stages import fit as fit_stage
+    from scanfit.stages import fit as fit_stage
 
     bundle = built["bundle"]
     skeleton, t = bundle.skeleton, bundle.template

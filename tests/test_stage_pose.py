@@ -2,18 +2,17 @@
 one-line refusals (wrong q or x length, unknown BVH joint) that write nothing."""
 from __future__ import annotations
 
+import fit_synthetic as fs
 import numpy as np
 import pytest
 import trimesh
 from click.testing import CliRunner
-
-from scanfit import fit
-from scanfit.artifacts import model_datasets, read_artifact, write_artifact
-from scanfit.body_model import BodyModel
-from stages.cli import main
-
-import fit_synthetic as fs
+from scanfit.stages.cli import main
 from test_bvh import SMALL
+
+from scanfit.body.model import BodyModel
+from scanfit.io.artifacts import model_datasets, read_artifact, write_artifact
+from scanfit.learning import fit
 
 
 @pytest.fixture(scope="module")

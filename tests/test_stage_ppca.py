@@ -8,18 +8,17 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
-from scanfit.artifacts import load_model, read_artifact
-
 import stage_runner as runner
+
+from scanfit.io.artifacts import load_model, read_artifact
 
 SCRIPT = """
 import sys
 sys.path.insert(0, {tests!r})
 import numpy as np
-from scanfit import ppca
-from scanfit.artifacts import load_template
-from stages.ppca import PpcaJob, run_job
+from scanfit.learning import ppca
+from scanfit.io.artifacts import load_template
+from scanfit.stages.ppca import PpcaJob, run_job
 from test_ppca import population
 
 bundle = load_template({template!r})

@@ -2,8 +2,7 @@
 from __future__ import annotations
 
 from click.testing import CliRunner
-
-from stages.cli import main
+from scanfit.stages.cli import main
 
 
 def _run(*args: str):

@@ -4,15 +4,14 @@ from __future__ import annotations
 
 from dataclasses import replace
 
+import fit_synthetic as fs
 import numpy as np
 import pytest
-
-from scanfit import fit
-from scanfit.body_model import BodyModel
-from scanfit.subject_fit import fit_structure, fit_subject, pattern_weights
-
-import fit_synthetic as fs
 from test_ppca import population
+
+from scanfit.body.model import BodyModel
+from scanfit.learning import fit
+from scanfit.learning.subject_fit import fit_structure, fit_subject, pattern_weights
 
 
 @pytest.fixture(scope="module")
@@ -52,9 +51,9 @@ def test_structure_refuses_another_template(setup):
 
 def test_cli_refuses_a_file_that_is_not_a_model(setup, tmp_path):
     from click.testing import CliRunner
+    from scanfit.stages.cli import main
 
-    from scanfit.artifacts import template_datasets, write_artifact
-    from stages.cli import main
+    from scanfit.io.artifacts import template_datasets, write_artifact
 
     bundle = setup[0]
     template = tmp_path / "template.h5"
@@ -70,9 +69,9 @@ def test_cli_refuses_a_file_that_is_not_a_model(setup, tmp_path):
 
 def test_outputs_are_a_subject_fit_artifact_and_meshes(setup, tmp_path):
     import trimesh
+    from scanfit.stages.fit_subject import write_outputs
 
-    from scanfit.artifacts import read_artifact
-    from stages.fit_subject import write_outputs
+    from scanfit.io.artifacts import read_artifact
 
     bundle, model, body, x, weights, subjects, truth = setup
     s = subjects[1]

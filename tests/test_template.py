@@ -6,9 +6,9 @@ import time
 import numpy as np
 import pytest
 
-from scanfit import mesh
-from scanfit.assets import default_assets
-from scanfit.template import Template, build_template, quality_report
+from scanfit.body.template import Template, build_template, quality_report
+from scanfit.geometry import mesh
+from scanfit.io.assets import default_assets
 
 
 @pytest.fixture(scope="module")

@@ -5,18 +5,17 @@ from __future__ import annotations
 import re
 from dataclasses import replace
 
+import fit_synthetic as fs
 import numpy as np
 import pytest
 import trimesh
 from click.testing import CliRunner
+from scanfit.stages.cli import main
 
-from scanfit import trends
-from scanfit.artifacts import model_datasets, write_artifact
-from scanfit.body_model import BodyModel
+from scanfit.body.model import BodyModel
 from scanfit.errors import ScanfitError
-from stages.cli import main
-
-import fit_synthetic as fs
+from scanfit.io.artifacts import model_datasets, write_artifact
+from scanfit.learning import trends
 
 
 @pytest.fixture(scope="module")

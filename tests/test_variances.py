@@ -1,13 +1,12 @@
 """Closed-form variances (eq. 12)."""
 from __future__ import annotations
 
+import fit_synthetic as fs
 import numpy as np
 import pytest
 
-from scanfit import fit, variances
 from scanfit.errors import ScanfitError
-
-import fit_synthetic as fs
+from scanfit.learning import fit, variances
 
 
 def test_eq_12_recovers_the_noise_and_minimises_eq_8():
@@ -26,9 +25,10 @@ def test_eq_12_recovers_the_noise_and_minimises_eq_8():
 
 
 def test_variances_stage_rewrites_the_character(tmp_path):
-    from scanfit.artifacts import load_character
-    from stages.fit import make_job, write_character
-    from stages.variances import run
+    from scanfit.stages.fit import make_job, write_character
+    from scanfit.stages.variances import run
+
+    from scanfit.io.artifacts import load_character
 
     syn = fs.make(fs.template_bundle(), n_scans=2, noise_m=2e-3, hole_fraction=0.0)
     job = make_job(syn.bundle, syn.data.targets, syn.data.confidence, ("a", "b"), 0, syn.truth.poses,
@@ -52,7 +52,7 @@ def test_eq_12_counts_the_offset_edges_inside_the_regions():
     # Eq. 11 has one 3-D Gaussian per (key, mesh edge with an end in the key's region): an edge
     # outside every region is identically zero and is not counted, an edge crossing the border
     # (k_i - 0) is. Counted here from the mesh, independently of smoothness_operator.
-    from scanfit import mesh
+    from scanfit.geometry import mesh
 
     syn = fs.make(fs.template_bundle(), n_scans=2, noise_m=2e-3, hole_fraction=0.0)
     corr, t = syn.model.correctives, syn.bundle.template

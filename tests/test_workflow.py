@@ -14,8 +14,8 @@ import h5py
 import numpy as np
 import pytest
 
-from scanfit.artifacts import load_template, read_artifact
-from scanfit.inputs import read_project
+from scanfit.io.artifacts import load_template, read_artifact
+from scanfit.io.inputs import read_project
 from scanfit.world.build import build_world, get_preset
 
 REPO = Path(__file__).resolve().parents[1]

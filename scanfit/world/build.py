@@ -2,7 +2,7 @@
 
 Layout of a built world (paths relative to its folder)::
 
-    project.yaml                         the scanfit project config (read by scanfit.inputs)
+    project.yaml                         the scanfit project config (read by scanfit.io.inputs)
     README.md                            what this is and how it was made
     .gitignore                           keeps the generated data below out of git
     s00/s00_standing.ply                 scan: PLY with a per-vertex float `confidence`
@@ -28,14 +28,14 @@ from typing import Callable
 
 import numpy as np
 
-from ..assets import MakeHumanAssets
-from ..artifacts import atomic_output
-from ..errors import ScanfitError
-from . import identity as ident
-from .posing import PosedBody, Pose, pose_body, weight_matrix
-from .poses import pose_series
-from .rig import Rig, build_rig, forward_kinematics
-from .scanner import ScannerConfig, noisy_markers, random_placement, scan_surface, stand_on_floor
+from scanfit.errors import ScanfitError
+from scanfit.io.artifacts import atomic_output
+from scanfit.io.assets import MakeHumanAssets
+from scanfit.world import identity as ident
+from scanfit.world.poses import pose_series
+from scanfit.world.posing import Pose, PosedBody, pose_body, weight_matrix
+from scanfit.world.rig import Rig, build_rig, forward_kinematics
+from scanfit.world.scanner import ScannerConfig, noisy_markers, random_placement, scan_surface, stand_on_floor
 
 BODY_VERTICES = 13380  # HM08 `body` group: vertices 0..13379
 DENSITY_KG_M3 = 1010.0
@@ -183,7 +183,7 @@ class WorldContext:
     """What every scan of a build shares: assets, template, triangles, scanner."""
 
     assets: MakeHumanAssets
-    template: object  # scanfit.template.Template
+    template: object  # scanfit.body.template.Template
     triangles: np.ndarray
     scanner: ScannerConfig
 
@@ -306,9 +306,9 @@ def build_world(folder: str | Path, preset: Preset | str = "small", seed: int = 
     """
     from tqdm import tqdm
 
-    from .. import __version__
-    from ..assets import default_assets
-    from ..template import build_template
+    from scanfit import __version__
+    from scanfit.body.template import build_template
+    from scanfit.io.assets import default_assets
 
     start = time.perf_counter()
     preset = get_preset(preset) if isinstance(preset, str) else preset

@@ -24,7 +24,7 @@ from functools import lru_cache
 
 import numpy as np
 
-from ..assets import MakeHumanAssets
+from scanfit.io.assets import MakeHumanAssets
 
 RACES = ("african", "asian", "caucasian")
 MACRO_VARIABLES = ("gender", "age", "muscle", "weight", "height", "proportions", "cupsize", "firmness")

@@ -16,12 +16,12 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import ScanfitError
-from . import identity as ident
-from .build import BODY_VERTICES
-from .posing import Pose, dual_quaternion_skinning, pose_body, weight_matrix
-from .poses import random_pose
-from .rig import build_rig, skinning_transforms
+from scanfit.errors import ScanfitError
+from scanfit.world import identity as ident
+from scanfit.world.build import BODY_VERTICES
+from scanfit.world.poses import random_pose
+from scanfit.world.posing import Pose, dual_quaternion_skinning, pose_body, weight_matrix
+from scanfit.world.rig import build_rig, skinning_transforms
 
 
 @dataclass(frozen=True)
@@ -44,8 +44,8 @@ class NovelPose:
 def body_triangles() -> np.ndarray:
     """(T, 3) int64 triangles of the HM08 body (its quads split), over its 13380 vertices: the
     true surface of :attr:`NovelPose.body` and of the truth's ``hm08_body``."""
-    from ..assets import default_assets
-    from .build import hm08_triangles
+    from scanfit.io.assets import default_assets
+    from scanfit.world.build import hm08_triangles
 
     # The world builder's own split, so the surface is the one the scans were sampled from.
     return hm08_triangles(default_assets())
@@ -57,7 +57,7 @@ class _Subject:
     def __init__(self, world_folder: str | Path, subject_index: int):
         import h5py
 
-        from ..assets import default_assets
+        from scanfit.io.assets import default_assets
 
         folder = Path(world_folder)
         with h5py.File(folder / "truth" / "world.h5", "r") as h5:
@@ -88,7 +88,7 @@ def novel_poses(world_folder: str | Path, subject_index: int, template, kinds: t
                 ("bent-elbows", "raised-arms", "any"), seed: int = 7) -> list[NovelPose]:
     """Poses of kind ``kinds`` (see :func:`scanfit.world.poses.random_pose`) of subject number
     ``subject_index`` of the world in ``world_folder``; ``template`` the
-    :class:`scanfit.template.Template` whose correspondences to report. Raises
+    :class:`scanfit.body.template.Template` whose correspondences to report. Raises
     :class:`ScanfitError` if the regenerated identity does not match the world's truth."""
     subject = _Subject(world_folder, subject_index)
     rng = np.random.default_rng([seed, subject_index])

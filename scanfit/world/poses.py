@@ -13,8 +13,8 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from .posing import Pose
-from .rig import Rig
+from scanfit.world.posing import Pose
+from scanfit.world.rig import Rig
 
 # Anatomical angle -> (low, high) degrees relative to the rest pose; "_s" angles exist per side.
 JOINT_LIMITS: dict[str, tuple[float, float]] = {

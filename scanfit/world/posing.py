@@ -33,9 +33,9 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 
-from ..assets import MakeHumanAssets
-from .identity import Identity, cached_target
-from .rig import Rig, rotvec_matrix, skinning_transforms
+from scanfit.io.assets import MakeHumanAssets
+from scanfit.world.identity import Identity, cached_target
+from scanfit.world.rig import Rig, rotvec_matrix, skinning_transforms
 
 BULGE_GAIN = 2.2
 
@@ -84,7 +84,7 @@ def joint_angles(rig: Rig, local: np.ndarray) -> dict[str, float]:
     directions minus that angle at rest, so it does not depend on which local axis the pose
     rotated about. Upper-arm elevation is measured against the posed spine_03 "up" direction.
     """
-    from .rig import forward_kinematics
+    from scanfit.world.rig import forward_kinematics
 
     posed = forward_kinematics(rig, local)
     rest = rig.rest

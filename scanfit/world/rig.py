@@ -18,7 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..assets import MakeHumanAssets
+from scanfit.io.assets import MakeHumanAssets
 
 # MakeHuman (x, y, z) -> Blender (x, -z, y), and back.
 _MH_TO_BLENDER = np.array([[1.0, 0, 0], [0, 0, -1], [0, 1, 0]])

@@ -1,0 +1,272 @@
+"""Bench figures of ``scanfit match``: matched surfaces and correspondences against the truth.
+
+For each method (ours with skinned initialisation, ``standard`` initialisation, and the peer
+baseline ``nricp``: :func:`trimesh.registration.nricp_amberg` from the standard initialisation
+with the same markers):
+
+``surface_rms_mm``     RMS distance from every matched vertex with confidence > 0 (a compatible
+                       scan point: not over a hole) to the scan's true body surface;
+``corr_rms_mm``        RMS distance from every matched vertex to its true correspondence;
+``corr_rms_mm_posed``  the same over the scans with an elbow or knee bent past 60 degrees;
+``seconds_per_scan``   mean matching time per scan on one core (processor time, single-threaded
+                       numerical libraries), and ``wall_seconds_per_scan`` its wall-clock time.
+
+``marker_floor`` is what markers and smoothness can tell at best (:func:`marker_floor`): the
+skinned initialisation carried by the thin-plate warp onto the *true*, noise-free positions of
+every marker and then projected onto the true body surface. It meets every marker and the
+surface exactly, so what is left of its ``corr_rms_mm`` is the tangential placement between
+markers that no marker-and-smoothness matching can see; ``corr_rms_mm_rest`` is the same on the
+subjects' true rest bodies from the rigidly aligned template (identity alone, no pose).
+
+Every method's per-scan results are cached under the work folder (``matched/``,
+``matched-standard/``: the stage's own artifacts, skipped when up to date; ``matched-nricp/``),
+so a rerun only computes what is missing. nricp takes minutes per scan, so by default it runs
+on an evenly spread subset of at most :data:`NRICP_SCANS` scans, and standard initialisation
+(a baseline too) on at most :data:`STANDARD_SCANS`: ``match.<method>.n_scans`` says how many,
+``match.<method>.scans`` which, and ``match.<method>.ours`` gives our figures on the same scans
+for the comparison.
+
+The true correspondence of a template vertex is the true body's vertex it was made from
+(``hm08_body[template.source_vertex]``), so a decimated template is benchmarked as well.
+Reads ``truth/`` and is for benchmarking only; no stage does.
+"""
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+
+from scanfit.geometry import mesh
+from scanfit.io.artifacts import atomic_output, file_hash, load_template, load_weights, read_artifact
+from scanfit.learning import matching
+
+POSED_DEG = 60.0
+NRICP_SCANS = 6
+STANDARD_SCANS = 8
+# nricp_amberg's data cut-off in metres (converted to its normalised units where it is called);
+# its default schedule of smoothness, landmark and normal weights is kept.
+NRICP_DISTANCE_M = 0.05
+
+
+class TruthScans:
+    """Each scan's truth, read once per bench and shared by every method and the floor.
+
+    ``of(scan_id)``: the true body (hm08 vertices, (H, 3) m), the correspondences (V, 3) of the
+    template vertices made from ``source_vertex`` (V,), whether the scan counts as posed, and
+    ``surface``, the body's :class:`scanfit.learning.matching.ScanSurface` (built once: its KD-tree is
+    most of the cost)."""
+
+    def __init__(self, world_dir: Path, triangles: np.ndarray, source_vertex: np.ndarray):
+        self.world_dir, self.triangles, self.source_vertex = Path(world_dir), triangles, source_vertex
+        self._read: dict[str, dict] = {}
+
+    def surface(self, body: np.ndarray) -> matching.ScanSurface:
+        """A true body's surface (vertices (H, 3) on the hm08 triangles)."""
+        # The body mesh's edges are far from uniform: look at more triangles than on a scan
+        # (8 nearest vertices' triangles agree with trimesh's exact closest points).
+        return matching.ScanSurface(body, self.triangles, np.ones(len(body)), neighbours=8)
+
+    def of(self, scan_id: str) -> dict:
+        if scan_id not in self._read:
+            import h5py
+
+            with h5py.File(self.world_dir / "truth" / "scans" / f"{scan_id}.h5", "r") as h5:
+                names = [n.decode() if isinstance(n, bytes) else str(n) for n in h5["pose/angle_names"][()]]
+                angles = dict(zip(names, np.degrees(h5["pose/angles"][()])))
+                body = h5["hm08_body"][()].astype(np.float64)
+            self._read[scan_id] = {
+                "correspondence": body[self.source_vertex], "body": body, "surface": self.surface(body),
+                "posed": max(v for k, v in angles.items() if k.startswith(("elbow", "knee"))) > POSED_DEG}
+        return self._read[scan_id]
+
+
+def nricp_match(bundle, entry, known: tuple[str, ...]) -> tuple[np.ndarray, float, float]:
+    """trimesh's nricp_amberg from the standard initialisation with our markers as its landmarks.
+
+    Returns the matched vertices (V, 3) and the wall and processor seconds it took.
+    """
+    import trimesh
+    from scanfit.stages.match import scan_markers
+
+    from scanfit.io.inputs import read_scan
+
+    template = bundle.template
+    scan = read_scan(entry.mesh, entry.confidence)
+    markers = scan_markers(entry, known, template.markers.names)
+    present = np.isfinite(markers).all(axis=1)
+    start, cpu_start = time.perf_counter(), time.process_time()
+    initial = matching.standard_initialisation(template.vertices, template.markers.positions(template.vertices), markers)
+    source = trimesh.Trimesh(initial, template.faces, process=False)
+    target = trimesh.Trimesh(scan.vertices, scan.faces, process=False)
+    # Its threshold is in the units of the source normalised by its bounding-box diagonal.
+    vertices = trimesh.registration.nricp_amberg(
+        source, target, source_landmarks=(template.markers.face[present], template.markers.bary[present]),
+        target_positions=markers[present], distance_threshold=NRICP_DISTANCE_M / source.scale)
+    return np.asarray(vertices), time.perf_counter() - start, time.process_time() - cpu_start
+
+
+def _nricp_cached(folder: Path, bundle, entry, known) -> tuple[np.ndarray, float, float]:
+    """:func:`nricp_match`, cached in ``folder`` by the contents of its inputs."""
+    key = file_hash(entry.mesh)[:16] + file_hash(entry.markers)[:16] + bundle.hash[:16]
+    path = folder / f"{entry.id}.npz"
+    if path.is_file():
+        cached = np.load(path)
+        if str(cached["key"]) == key:
+            return cached["vertices"], float(cached["seconds"]), float(cached["cpu_seconds"])
+    vertices, seconds, cpu_seconds = nricp_match(bundle, entry, known)
+    with atomic_output(path) as tmp, open(tmp, "wb") as fh:
+        np.savez(fh, vertices=vertices, seconds=seconds, cpu_seconds=cpu_seconds, key=key)
+    return vertices, seconds, cpu_seconds
+
+
+def _rms_mm(values: list[np.ndarray]) -> float:
+    v = np.concatenate(values) if values else np.zeros(0)
+    return float(np.sqrt(np.mean(v ** 2)) * 1000) if len(v) else float("nan")
+
+
+def _figures(results: dict[str, tuple[np.ndarray, np.ndarray, float, float]], truths: TruthScans
+             ) -> dict[str, float]:
+    """Figures of one method from scan id -> (vertices (V, 3), confidence (V,), wall seconds,
+    processor seconds)."""
+    surface, corr, posed, seconds, cpu = [], [], [], [], []
+    for scan_id, (vertices, confidence, secs, cpu_secs) in results.items():
+        truth = truths.of(scan_id)
+        kept = vertices[confidence > 0]
+        surface.append(np.linalg.norm(truth["surface"].closest(kept).points - kept, axis=1))
+        error = np.linalg.norm(vertices - truth["correspondence"], axis=1)
+        corr.append(error)
+        if truth["posed"]:
+            posed.append(error)
+        seconds.append(secs)
+        cpu.append(cpu_secs)
+    return {"surface_rms_mm": _rms_mm(surface), "corr_rms_mm": _rms_mm(corr), "corr_rms_mm_posed": _rms_mm(posed),
+            "seconds_per_scan": float(np.mean(cpu)) if cpu else float("nan"),
+            "wall_seconds_per_scan": float(np.mean(seconds)) if seconds else float("nan"),
+            "n_scans": len(results), "n_posed": len(posed)}
+
+
+def marker_floor(bundle, weights, poses: dict, truths: TruthScans, ids: tuple[str, ...]) -> dict[str, float]:
+    """The ``marker_floor`` figures (see the module) over the scans ``ids``, from the template
+    ``bundle``, its initial ``weights`` (V, J) and the IK ``poses`` (scan id -> Pose)."""
+    import h5py
+
+    from scanfit.io.inputs import read_project
+    from scanfit.learning.ik import kabsch
+
+    template = bundle.template
+
+    def warped_onto_truth(start: np.ndarray, surface: matching.ScanSurface, truth: np.ndarray) -> np.ndarray:
+        warped = matching.marker_warp(start, template.faces, template.markers.face, template.markers.bary,
+                                      template.markers.positions(truth))
+        return surface.closest(warped).points
+
+    posed, rest = [], []
+    for scan_id in ids:
+        truth = truths.of(scan_id)
+        start = matching.skinned_initialisation(template.vertices, weights, bundle.skeleton,
+                                                poses[scan_id].q, poses[scan_id].b)
+        floor = warped_onto_truth(start, truth["surface"], truth["correspondence"])
+        posed.append(np.linalg.norm(floor - truth["correspondence"], axis=1))
+    for subject in read_project(truths.world_dir / "project.yaml").subjects:
+        with h5py.File(truths.world_dir / "truth" / "subjects" / f"{subject.id}.h5", "r") as h5:
+            body = h5["rest_hm08_body"][()].astype(np.float64)
+        truth = body[template.source_vertex]
+        scale, rotation, shift = kabsch(template.vertices, truth, False)
+        floor = warped_onto_truth(scale * template.vertices @ rotation.T + shift, truths.surface(body), truth)
+        rest.append(np.linalg.norm(floor - truth, axis=1))
+    return {"corr_rms_mm": _rms_mm(posed), "corr_rms_mm_rest": _rms_mm(rest), "n_scans": len(posed),
+            "n_subjects": len(rest)}
+
+
+def _compatible_confidence(vertices: np.ndarray, faces: np.ndarray, entry, settings: matching.MatchSettings
+                           ) -> np.ndarray:
+    """Our confidence rule (final stage) applied to another method's matched vertices (V, 3)."""
+    from scanfit.io.inputs import read_scan
+
+    scan = read_scan(entry.mesh, entry.confidence)
+    surface = matching.ScanSurface(scan.vertices, scan.faces, scan.confidence)
+    corr = surface.closest(vertices)
+    usable = matching.compatible(corr, vertices, mesh.vertex_normals(vertices, faces),
+                                 settings.schedule[-1].max_distance_m, settings.max_normal_angle_deg)
+    return np.where(usable, corr.confidence, 0.0)
+
+
+def spread(ids: tuple[str, ...], n: int | None) -> tuple[str, ...]:
+    """At most ``n`` of ``ids`` (all if None), evenly spaced through the list."""
+    if n is None or len(ids) <= n:
+        return ids
+    return tuple(ids[int(k)] for k in np.linspace(0, len(ids) - 1, n).round())
+
+
+def bench_figures(template_path: str | Path, weights_path: str | Path, skeletons_path: str | Path,
+                  world_dir: str | Path, work: str | Path, scan_ids: tuple[str, ...] = (),
+                  nricp_scans: int | None = NRICP_SCANS, standard_scans: int | None = STANDARD_SCANS,
+                  progress: bool = False, settings: matching.MatchSettings = matching.MatchSettings()) -> dict:
+    """Run ``scanfit match`` (skinned) on the world's scans (or the named ones), standard
+    initialisation on ``standard_scans`` and nricp on ``nricp_scans`` of them (0: none, None:
+    all) into ``work`` and return the nested ``match`` figures (see the module)."""
+    from scanfit.stages import match as stage
+
+    from scanfit.world.novel import body_triangles
+
+    world_dir, work = Path(world_dir), Path(work)
+    bundle = load_template(template_path)
+    entries, known = stage.scan_entries(world_dir / "project.yaml", None)
+    entries = [e for e in entries if not scan_ids or e.id in scan_ids]
+    ids = tuple(e.id for e in entries)
+    truths = TruthScans(world_dir, body_triangles(), bundle.template.source_vertex)
+
+    def ours_on(subset: tuple[str, ...]) -> dict:
+        same = _figures({k: v for k, v in ours.items() if k in subset}, truths)
+        return {"scans": " ".join(subset),
+                "ours": {k: same[k] for k in ("surface_rms_mm", "corr_rms_mm", "corr_rms_mm_posed", "n_scans")}}
+
+    def matched(init: str, folder: Path, subset: tuple[str, ...]) -> tuple[dict, int]:
+        summary = stage.run(world_dir / "project.yaml", template_path, folder, init, weights_path, skeletons_path,
+                            subset, settings=settings, progress=progress)
+        results = {}
+        for scan_id in subset:
+            if scan_id in summary["failed"]:
+                continue
+            art = read_artifact(folder / f"{scan_id}.h5", "matched", template_hash=bundle.hash)
+            results[scan_id] = (art["vertices"], art["confidence"], float(art.attributes["seconds"]),
+                                float(art.attributes["cpu_seconds"]))
+        return results, len(summary["failed"])
+
+    ours, failed = matched("skinned", work / "matched", ids)
+    out: dict = _figures(ours, truths) | {"n_failed": failed}
+    out["marker_floor"] = marker_floor(bundle, load_weights(weights_path, bundle),
+                                       stage.read_poses(skeletons_path, bundle), truths, tuple(ours))
+    subset = spread(ids, standard_scans)
+    if subset:
+        results, failed = matched("standard", work / "matched-standard", subset)
+        out["standard"] = (_figures(results, truths) | {"n_failed": failed}
+                           | ours_on(subset))
+    subset = spread(ids, nricp_scans)
+    if subset:
+        results = {}
+        for entry in (e for e in entries if e.id in subset):
+            vertices, seconds, cpu_seconds = _nricp_cached(work / "matched-nricp", bundle, entry, known)
+            results[entry.id] = (vertices, _compatible_confidence(vertices, bundle.template.faces, entry, settings),
+                                 seconds, cpu_seconds)
+        out["nricp"] = _figures(results, truths) | ours_on(subset)
+    return out
+
+
+def match_section(world) -> dict:
+    """Bench section: the template, weights and IK poses under ``world.folder/work/bench`` (made
+    by the earlier sections, or here when missing), then :func:`bench_figures` on every scan
+    (nricp on its default subset)."""
+    from scanfit.stages import ik, skin_init, template
+
+    folder = world.bench
+    template_path, weights_path = folder / "template.h5", folder / "weights.h5"
+    skeletons_path = folder / "skeletons.h5"
+    if not template_path.is_file():
+        template.run(template_path)
+    if not weights_path.is_file():
+        skin_init.run(template_path, weights_path)
+    if not skeletons_path.is_file():
+        ik.run(world.project, template_path, skeletons_path, progress=False)
+    return bench_figures(template_path, weights_path, skeletons_path, world.folder, folder)

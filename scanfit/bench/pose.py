@@ -1,0 +1,137 @@
+"""Bench figures of the real-time posing path (paper §6) on the world's template.
+
+The real-time path is :meth:`BodyModel.identity` (everything that depends only on x,
+precomputed once) then :meth:`Identity.pose`, in float32 (``dtype=np.float32``); its largest
+difference from the float64 path is ``float32_max_error_um``. Times are CPU seconds of this
+single-threaded process (``time.process_time``), so that other jobs on a shared machine do not
+count; the ``*_wall`` figures are wall-clock, and ``load_average`` says how busy the machine was.
+
+- ``ms_per_mesh``: one pose per call (median over the world's IK poses, repeated; ``_least``
+  the fastest call, nearer what an idle machine gives); ``ms_per_mesh_float64`` the same in
+  float64;
+- ``meshes_per_s_batch``: :data:`BATCH` poses in one call (median over :data:`BATCH_REPEATS`
+  calls; ``_best`` the fastest); ``meshes_per_s_batch_float64`` the same in float64;
+- ``identity_ms``: precomputing one identity (character(x) and its posing structure);
+- ``peak_rss_mb``: the process's peak resident memory after the batches (with ``--only pose``
+  that is this section alone).
+
+The model is ``model.h5`` under ``<world>/work/bench`` when the ppca section made it, else a
+K = 0 model from the fit section's character, else one from the template, the initial weights
+and correctives keyed on the IK poses with zero offsets (the same sizes and sparsity, so the
+same cost). The batch poses blend pairs of the world's IK poses at random.
+"""
+from __future__ import annotations
+
+import resource
+import time
+from pathlib import Path
+
+import numpy as np
+
+from scanfit.body.model import BodyModel
+
+BATCH = 1000
+BATCH_REPEATS = 3
+SINGLE_REPEATS = 5
+CHECKED = 100      # batch poses whose float32 meshes are compared with float64
+
+
+def bench_model(folder: Path) -> tuple[BodyModel, str, np.ndarray]:
+    """(model, where it came from, IK poses (S, Q) of the world's scans) from the artifacts in
+    ``folder`` (a world's work/bench); raises FileNotFoundError naming what is missing."""
+    from scanfit.stages.match import read_poses
+
+    from scanfit.io.artifacts import load_character, load_model, load_template, load_weights
+    from scanfit.learning import fit
+
+    needed = [folder / n for n in ("template.h5", "weights.h5", "skeletons.h5")]
+    missing = [str(p) for p in needed if not p.is_file()]
+    if missing:
+        raise FileNotFoundError(", ".join(missing))
+    bundle = load_template(needed[0])
+    poses = np.stack([p.q for p in read_poses(needed[2], bundle).values()])
+    t = bundle.template
+    if (folder / "model.h5").is_file():
+        return load_model(folder / "model.h5", bundle.hash), "model.h5", poses
+    characters = sorted(folder.glob("character_*.h5"))
+    if characters:
+        corr, state, _, _ = load_character(characters[0], bundle)
+        fit_model, char, source = fit.template_model(bundle, corr), state.char, characters[0].name
+    else:
+        fit_model, char, source = fit.keyed_model(bundle, poses), None, "template + weights, zero offsets"
+    if char is None:
+        weights = load_weights(needed[1], bundle)
+        rows = np.repeat(np.arange(t.n_vertices), np.diff(fit_model.pattern.indptr))
+        char = fit.Character(t.vertices, bundle.skeleton.rest_bones(), poses,
+                             np.asarray(weights[rows, fit_model.pattern.indices]).ravel(),
+                             np.zeros((fit_model.correctives.n_offsets, 3)))
+    return (BodyModel.from_character(fit_model, char, t.faces, bundle.influence_names, bundle.hash),
+            source, poses)
+
+
+def blended_poses(poses: np.ndarray, n: int, seed: int = 0) -> np.ndarray:
+    """n poses (n, Q), each a random convex blend of two of ``poses`` (S, Q) (quaternion DOFs
+    blended linearly are still valid: the skeleton normalises (1 + d0, d1, d2, d3))."""
+    rng = np.random.default_rng(seed)
+    a, b = rng.integers(len(poses), size=(2, n))
+    t = rng.uniform(size=(n, 1))
+    return (1 - t) * poses[a] + t * poses[b]
+
+
+def _per_mesh_ms(ident, poses: np.ndarray) -> tuple[float, float, float]:
+    """Median CPU ms, median wall ms and least CPU ms of posing one pose per call."""
+    cpu, wall = [], []
+    for _ in range(SINGLE_REPEATS):
+        for q in poses:
+            c, w = time.process_time(), time.perf_counter()
+            ident.pose(q)
+            cpu.append(time.process_time() - c)
+            wall.append(time.perf_counter() - w)
+    return 1e3 * float(np.median(cpu)), 1e3 * float(np.median(wall)), 1e3 * float(np.min(cpu))
+
+
+def _batch_rate(ident, poses: np.ndarray) -> tuple[float, float, float, np.ndarray]:
+    """(median CPU meshes/s, median wall meshes/s, best CPU meshes/s, the meshes) of posing
+    ``poses`` in one call, repeated :data:`BATCH_REPEATS` times."""
+    cpu, wall = [], []
+    for _ in range(BATCH_REPEATS):
+        out = None                                  # the previous batch's meshes freed first
+        c, w = time.process_time(), time.perf_counter()
+        out = ident.pose(poses)
+        cpu.append(time.process_time() - c)
+        wall.append(time.perf_counter() - w)
+    return len(poses) / np.median(cpu), len(poses) / np.median(wall), len(poses) / np.min(cpu), out
+
+
+def pose_section(world) -> dict:
+    """Bench section: posing speed and memory at the template's size (see the module doc)."""
+    import os
+
+    folder = world.bench
+    try:
+        model, source, poses = bench_model(folder)
+    except FileNotFoundError as exc:
+        return {"skipped": f"missing inputs: {exc}"}
+    load = os.getloadavg()[0]
+    x = model.subject_latents[0]
+    start = time.process_time()
+    fast = model.identity(x, dtype=np.float32)
+    identity_ms = 1e3 * (time.process_time() - start)
+    exact = model.identity(x)
+    batch = blended_poses(poses, BATCH)
+    figures = {}
+    for suffix, ident in (("", fast), ("_float64", exact)):
+        (figures[f"ms_per_mesh{suffix}"], figures[f"ms_per_mesh{suffix}_wall"],
+         figures[f"ms_per_mesh{suffix}_least"]) = _per_mesh_ms(ident, poses)
+        (figures[f"meshes_per_s_batch{suffix}"], figures[f"meshes_per_s_batch{suffix}_wall"],
+         figures[f"meshes_per_s_batch{suffix}_best"], out) = _batch_rate(ident, batch)
+        if not suffix:
+            sample = out[:CHECKED].astype(np.float64)
+        del out
+    error_um = 1e6 * float(np.abs(sample - exact.pose(batch[:CHECKED])).max())
+    figures |= {"float32_max_error_um": error_um, "identity_ms": identity_ms,
+                "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+                "load_average": load, "n_vertices": model.n_vertices, "n_keys": model.correctives.n_keys,
+                "n_offset_rows": model.correctives.n_offsets, "n_latent": model.n_latent,
+                "batch": BATCH, "model": source}
+    return figures

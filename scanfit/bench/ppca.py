@@ -1,0 +1,275 @@
+"""Bench figures of ``scanfit ppca`` and of fitting the model to new subjects (paper §5, Fig. 5).
+
+The model is learned from the artifacts the earlier sections left under ``world.folder/work/bench``
+with :data:`HOLDOUT` two-pose subjects left out, starting from the many-pose subject's character
+(its weights s and offsets k, §4.2.3 "initialize the rest of c̄ with the single-person
+variables") when one is there: the workflow's ``characters/<id>.h5``, else the fit section's
+``character_<id>.h5``; ``character`` names the one used (None: initial weights, k = 0).
+
+- ``train_rms_mm``: RMS over the observed vertices of the training scans (paper 4.9 mm);
+- ``novel_subject_rms_mm``: the held-out subjects' scans fitted through the new-subject path
+  (``scanfit fit-subject``: IK, skinned matching with the model's weights, x and q), RMS over
+  their matched scans' observed vertices (paper 8.1 mm); ``novel_subject_truth_rms_mm`` the same
+  fit against the true correspondences, all vertices;
+- ``novel_pose_rms_mm.{ours,ssd,single_person}`` (Fig. 5): :data:`NOVEL_SUBJECTS` two-pose
+  training subjects put in poses none of their scans has, against the truth, after fitting
+  only the pose of each variant (IK start, then Levenberg-Marquardt to the true
+  correspondences): ours = the subject's k(x); ssd = k = 0; single_person = the many-pose
+  subject's k transferred as it is (the subject's own v̄ and b); single_character = the same
+  with the k of the many-pose subject's own character fit (§4.1, the ``character`` the model
+  started from) instead of the model's k(x) for it (left out, with the reason in
+  ``single_character_skipped``, when that character's key layout is not the model's).
+  ``*_arm``: the arm regions.
+  The poses are those the many-pose subject was scanned in (:func:`novel_pose_scans`: the
+  truth's per-bone rotations, :func:`scanfit.world.novel.transferred_poses`) but its standard
+  one and the two-pose subjects' own kinds (standing, seated). Why: the paper's Fig. 5 poses
+  were "drawn from a motion capture sequence" that the 69-pose subject covers, so the model
+  is asked for poses within the range it learned, never a posed subject's own; poses drawn
+  afresh from :func:`scanfit.world.poses.random_pose` (the previous choice) put the shoulder
+  27-77° from every corrective key (RBF width 34°), where k ≈ 0 and ours = ssd by construction.
+  Beside the issue's all-vertex figure, which keeps the matching stage's tangential error
+  (~10 mm in the subject's own standing scan, ``standing_rms_mm``), two figures meant to be
+  free of it (identity-independent):
+  ``novel_pose_surface_rms_mm`` the distance of the posed model's vertices to the true posed
+  surface (``standing_surface_rms_mm`` the same in the standing scan), and
+  ``novel_pose_change_rms_mm`` the error of the change from the standing pose (each vertex's
+  standing residual carried into the pose by the model's skinning, then subtracted).
+  ``truth_pose_dependent_rms_mm``: the size of the truth's pose-dependent targets in these
+  poses (the most any corrective can add to enveloping, DQS's volume keeping aside), and its
+  ``identity`` (``identity_arm``) part: how far those targets' effect is from the many-pose
+  subject's own in the same poses, the most a model of their identity dependence can gain
+  over single_person.
+Reads ``truth/`` — for benchmarking only.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+HOLDOUT = 2          # two-pose subjects held out of training (the last ones)
+NOVEL_SUBJECTS = 3   # two-pose training subjects posed in novel poses
+# The two-pose subjects' own kinds of pose, left out of the poses borrowed from the many-pose subject.
+OWN_KINDS = ("standing", "seated")
+
+
+def novel_pose_scans(many) -> tuple[str, ...]:
+    """The many-pose subject's (an :class:`scanfit.io.inputs.Subject`) scans whose true poses are
+    the novel poses: all but its standard scan and those named for the two-pose subjects' own
+    kinds (:data:`OWN_KINDS`)."""
+    return tuple(e.id for e in many.scans if e.id != many.standard_scan and not any(k in e.id for k in OWN_KINDS))
+
+
+def _rms_mm(sq: list[np.ndarray]) -> float:
+    return 1e3 * float(np.sqrt(np.concatenate([s.ravel() for s in sq]).mean())) if sq else float("nan")
+
+
+@dataclass(frozen=True)
+class PosedSubject:
+    """A two-pose training subject to pose anew: its id, its standard scan's measured markers
+    (M, 3), true correspondences (V, 3) and true posed HM08 body (13380, 3), metres (world
+    frame), and its novel poses (:class:`scanfit.world.novel.NovelPose`, rig frame)."""
+
+    id: str
+    standard_markers: np.ndarray
+    standard_truth: np.ndarray
+    standard_body: np.ndarray
+    novel: list
+
+
+def _linear_parts(structure, bones: np.ndarray, weights: np.ndarray, poses: np.ndarray) -> np.ndarray:
+    """(P, V, 3, 3) linear part of each vertex's blended skinning transform sum_j s_ij M_j M̄_j^-1
+    at poses (P, Q): how a small dress-space displacement of the vertex moves when posed."""
+    from scanfit.body.skeleton import forward_kinematics
+    from scanfit.learning.fit import weight_matrix
+
+    skel = structure.skeleton
+    frames = forward_kinematics(skel, poses, bones)
+    dress = forward_kinematics(skel, skel.zero_pose()[None], bones)[0]
+    rot = (frames[..., :3, :3] @ np.swapaxes(dress[:, :3, :3], -1, -2)).reshape(len(poses), -1, 9)
+    w = weight_matrix(structure, weights)
+    return np.stack([np.asarray(w @ r).reshape(-1, 3, 3) for r in rot])
+
+
+def pose_dependent_difference(novel: list, reference: list) -> list[np.ndarray]:
+    """Squared distances (V,) per pose between the truth's pose-dependent deformations
+    (``correspondence - enveloped``) of two subjects in the same poses (NovelPose lists)."""
+    return [(((p.correspondence - p.enveloped) - (r.correspondence - r.enveloped)) ** 2).sum(axis=-1)
+            for p, r in zip(novel, reference, strict=True)]
+
+
+def novel_pose_figures(body, structure, bundle, subjects: list[PosedSubject], many_id: str,
+                       iterations: int = 10, character_offsets: np.ndarray | None = None,
+                       many_novel: list | None = None) -> dict:
+    """RMS (mm) of ours / ssd / single_person (and single_character, given the many-pose
+    character's offsets (N, 3)) in the novel poses (module docstring), all
+    vertices and arms: against the true correspondences (``novel_pose_rms_mm``), their
+    pose-dependent change from the subject's standing pose (``novel_pose_change_rms_mm``), in
+    the subject's standing scan (``standing_rms_mm``), the distance to the true posed surface
+    (``novel_pose_surface_rms_mm``, ``standing_surface_rms_mm``), and the truth's own
+    pose-dependent deformation (``truth_pose_dependent_rms_mm``). Given ``many_novel``, the
+    many-pose subject in the same poses (NovelPose list), also
+    ``truth_pose_dependent_rms_mm.identity``: how far each subject's true pose-dependent
+    deformation is from the many-pose subject's in the same pose, the most that learning its
+    identity dependence can gain over transferring one person's exactly."""
+    from scanfit.bench.fit import arm_mask
+    from scanfit.geometry import mesh
+    from scanfit.learning import fit, ik
+    from scanfit.learning.subject_fit import pattern_weights
+    from scanfit.world.novel import body_triangles
+
+    arm = arm_mask(bundle)
+    weights = pattern_weights(structure, body.weights)
+    _, _, k_many = body.character(body.subject(many_id))
+    rest = bundle.template.markers.positions(bundle.template.vertices)
+    # Offsets every subject borrows as they are; ours and ssd are the subject's own.
+    borrowed = {"single_person": k_many} | ({} if character_offsets is None else {"single_character": character_offsets})
+    names = ("ours", "ssd", *borrowed)
+    figures = {key: {name: [] for name in names} for key in (
+        "novel_pose_rms_mm", "novel_pose_change_rms_mm", "novel_pose_surface_rms_mm", "standing_rms_mm",
+        "standing_surface_rms_mm")}
+    triangles = body_triangles()
+
+    def surface_sq(points: np.ndarray, surfaces: list[np.ndarray]) -> np.ndarray:
+        """(P, V) squared distances of posed vertices (P, V, 3) to the true bodies' surfaces."""
+        return np.stack([((mesh.closest_points(b, triangles, x)[0] - x) ** 2).sum(axis=-1)
+                         for b, x in zip(surfaces, points)])
+
+    truth_change, identity_change = [], []
+    for subj in subjects:
+        dress, bones, k_own = body.character(body.subject(subj.id))
+        measured = np.stack([subj.standard_markers] + [p.markers for p in subj.novel])
+        # IK of the standing scan and the novel poses together (shared bones), as fit-subject starts.
+        q0 = ik.fit_subject(bundle.skeleton, bundle.markers, rest, measured, 0).poses
+        truth = np.stack([subj.standard_truth] + [p.correspondence for p in subj.novel])
+        surfaces = [subj.standard_body] + [p.body for p in subj.novel]
+        truth_change += [((p.correspondence - p.enveloped) ** 2).sum(axis=-1) for p in subj.novel]
+        if many_novel is not None:
+            identity_change += pose_dependent_difference(subj.novel, many_novel)
+        data = fit.FitData(truth, np.ones(truth.shape[:2]), None)
+        for name, offsets in ({"ours": k_own, "ssd": np.zeros_like(k_own)} | borrowed).items():
+            char = fit.Character(dress, bones, q0, weights, offsets)
+            char = fit.solve_poses(structure, data, char, fit.Variances(), iterations, trust_standard=False)
+            model = fit.posed(structure, char)                                   # (1 + P, V, 3)
+            residual = model - truth
+            # The standing residual (identity and matching error) carried into each novel pose
+            # by the model's own skinning: what remains is the error of the pose-dependent change.
+            linear = _linear_parts(structure, bones, weights, char.poses)
+            carried = np.einsum("pvab,vbc,vc->pva", linear[1:], np.linalg.inv(linear[0]), residual[0])
+            figures["standing_rms_mm"][name].append((residual[0] ** 2).sum(axis=-1)[None])
+            figures["novel_pose_rms_mm"][name].append((residual[1:] ** 2).sum(axis=-1))
+            figures["novel_pose_change_rms_mm"][name].append(((residual[1:] - carried) ** 2).sum(axis=-1))
+            surface = surface_sq(model, surfaces)
+            figures["standing_surface_rms_mm"][name].append(surface[:1])
+            figures["novel_pose_surface_rms_mm"][name].append(surface[1:])
+    out = {key: {name: _rms_mm(sq) for name, sq in per.items()}
+           | {f"{name}_arm": _rms_mm([s[:, arm] for s in sq]) for name, sq in per.items()}
+           for key, per in figures.items()}
+    truth = {"all": _rms_mm(truth_change), "arm": _rms_mm([s[arm] for s in truth_change])}
+    if many_novel is not None:
+        truth |= {"identity": _rms_mm(identity_change), "identity_arm": _rms_mm([s[arm] for s in identity_change])}
+    return out | {"truth_pose_dependent_rms_mm": truth}
+
+
+def ppca_section(world, iterations: int = 4, folder: Path | None = None) -> dict:
+    """Bench section (module docstring) on the artifacts under ``world.folder/work/bench`` (or
+    ``folder``); skipped when an earlier section's artifact is missing."""
+    import time
+
+    from scanfit.stages.ppca import load_ppca_job, run_job
+
+    from scanfit.io.inputs import read_project
+    from scanfit.learning.ppca import PPCA
+
+    folder = world.bench if folder is None else Path(folder)
+    proj = read_project(world.project)
+    needed = [folder / n for n in ("template.h5", "weights.h5", "skeletons.h5")]
+    needed += [folder / "matched" / f"{e.id}.h5" for s in proj.subjects for e in s.scans]
+    missing = [str(p) for p in needed if not p.is_file()]
+    if missing:
+        return {"skipped": f"missing inputs: {', '.join(missing[:3])}{' ...' if len(missing) > 3 else ''}"}
+    held = [s for s in proj.subjects if len(s.scans) <= 2][-HOLDOUT:]
+    many = max(proj.subjects, key=lambda s: len(s.scans)).id
+    character = next((p for p in (folder / "characters" / f"{many}.h5", folder / f"character_{many}.h5")
+                      if p.is_file()), None)
+    start = time.perf_counter()
+    est = PPCA(iterations=iterations)
+    job = load_ppca_job(world.project, *needed[:3], folder / "matched", est, character,
+                        holdout_subjects=tuple(s.id for s in held))
+    run_job(job, folder / "model.h5", restart=True, echo=lambda _m: None)
+    figures = model_figures(world, folder / "model.h5", character, folder)
+    return figures | {"train_seconds": time.perf_counter() - start - figures["evaluation_seconds"],
+                      "n_components": est.n_components, "offset_components": est.offset_components_of(job.subjects),
+                      "iterations": iterations, "character": None if character is None else str(character)}
+
+
+def model_figures(world, model_path, character_path=None, folder: Path | None = None) -> dict:
+    """Every figure but the training time of the model in ``model_path`` (trained on the world's
+    subjects but the :data:`HOLDOUT` last two-pose ones); ``character_path``: the many-pose
+    subject's character, for the single_character variant (None: without it); ``folder``: where
+    the template is (``world.folder/work/bench`` by default)."""
+    import time
+
+    import h5py
+    from scanfit.stages.fit_subject import run as fit_new_subject
+    from scanfit.stages.match import scan_markers
+
+    from scanfit.body.landmarks import CAESAR_LANDMARKS
+    from scanfit.io.artifacts import load_character, load_model, load_template
+    from scanfit.io.inputs import read_project
+    from scanfit.learning.subject_fit import fit_structure
+    from scanfit.world.novel import transferred_poses
+
+    start = time.perf_counter()
+    folder = world.bench if folder is None else Path(folder)
+    proj = read_project(world.project)
+    bundle = load_template(folder / "template.h5")
+    body = load_model(model_path, bundle.hash)
+    structure = fit_structure(body, bundle)
+    with h5py.File(model_path, "r") as h5:
+        train_rms, status = float(h5.attrs["rms_mm"]), str(h5.attrs["status"])
+    held = [s for s in proj.subjects if s.id not in body.subject_ids]
+
+    def truth_of(scan_id, *names):
+        with h5py.File(Path(world.truth) / "scans" / f"{scan_id}.h5", "r") as h5:
+            return [h5[n][()].astype(np.float64) for n in names]
+
+    sq_match, sq_truth = [], []
+    for s in held:
+        entries = list(s.scans)
+        standard = [e.id for e in entries].index(s.standard_scan)
+        result, ids, matched = fit_new_subject(model_path, tuple(e.mesh for e in entries), folder / "template.h5",
+                                               standard, progress=False)
+        seen = matched["confidence"] > 0
+        sq_match.append(((result.posed - matched["targets"]) ** 2).sum(axis=-1)[seen])
+        truth = np.stack([truth_of(e.id, "correspondence")[0] for e in entries])
+        sq_truth.append(((result.posed - truth) ** 2).sum(axis=-1))
+
+    trained = [s for s in proj.subjects if len(s.scans) <= 2 and s.id in body.subject_ids][:NOVEL_SUBJECTS]
+    many = max(proj.subjects, key=lambda s: len(s.scans))
+    index = {s.id: k for k, s in enumerate(proj.subjects)}
+    pose_scans = novel_pose_scans(many)
+    posed = [PosedSubject(s.id, scan_markers(s.scan(s.standard_scan), tuple(CAESAR_LANDMARKS), bundle.template.markers.names),
+                          *truth_of(s.standard_scan, "correspondence", "hm08_body"),
+                          transferred_poses(world.folder, index[s.id], bundle.template, pose_scans))
+             for s in trained]
+    figures = {"train_rms_mm": train_rms, "novel_subject_rms_mm": _rms_mm(sq_match),
+               "novel_subject_truth_rms_mm": _rms_mm(sq_truth)}
+    character_offsets = None
+    if character_path is not None:
+        character_offsets = load_character(character_path, bundle)[1].char.offsets
+        if character_offsets.shape != (body.correctives.n_offsets, 3):
+            figures["single_character_skipped"] = (
+                f"{character_path}: {len(character_offsets)} offset rows, the model has "
+                f"{body.correctives.n_offsets} (another key layout)")
+            character_offsets = None
+    many_novel = transferred_poses(world.folder, index[many.id], bundle.template, pose_scans)
+    figures |= novel_pose_figures(body, structure, bundle, posed, many.id, character_offsets=character_offsets,
+                                  many_novel=many_novel)
+    pose = figures["novel_pose_rms_mm"]
+    return figures | {"novel_pose_ours_below_ssd_pct": 100.0 * (1.0 - pose["ours"] / pose["ssd"]),
+                      "model_status": status, "evaluation_seconds": time.perf_counter() - start,
+                      "train_subjects": list(body.subject_ids), "heldout_subjects": [s.id for s in held],
+                      "novel_pose_subjects": [s.id for s in trained], "novel_pose_scans": list(pose_scans),
+                      "many_pose_subject": many.id}
