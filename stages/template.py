@@ -14,7 +14,7 @@ def build_bundle(assets: mh.MakeHumanAssets, target_vertices: int = 7000) -> Tem
     """The template mesh M with its markers, dress skeleton and regions, from HM08."""
     from scanfit.body.regions import deformation_regions, influence_regions
     from scanfit.body.skeleton import Skeleton
-    from scanfit.body.template import build_template
+    from scanfit.body.template_build import build_template
     from scanfit.learning.ik import build_marker_model
 
     template = build_template(assets, target_vertices=target_vertices)

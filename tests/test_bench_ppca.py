@@ -11,7 +11,7 @@ import pytest
 from fit_synthetic import make, template_bundle
 
 from scanfit.bench import ppca as bp
-from scanfit.body.template import build_template
+from scanfit.body.template_build import build_template
 from scanfit.geometry import mesh
 from scanfit.io.assets import default_assets
 from scanfit.io.inputs import ScanEntry, Subject

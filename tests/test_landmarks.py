@@ -5,6 +5,8 @@ import numpy as np
 import pytest
 
 from scanfit.body import landmarks as lm
+from scanfit.body.landmark_placement import mirror_markers
+from scanfit.body.landmark_rules import hm08_landmarks
 from scanfit.geometry import mesh
 from scanfit.io.assets import default_assets
 
@@ -54,7 +56,7 @@ def test_markers_are_on_the_surface(template, assets):
     closest, _, _ = mesh.closest_points(template.vertices, template.faces, pos)
     assert np.linalg.norm(closest - pos, axis=1).max() < 1e-9
     # And close to the full-resolution HM08 points they were found as (left side and midline).
-    truth = lm.hm08_landmarks(assets)
+    truth = hm08_landmarks(assets)
     err = np.array([np.linalg.norm(pos[m.index(n)] - x) for n, x in truth.items()])
     assert err.max() < 0.005
 
@@ -134,7 +136,7 @@ def test_leg_and_foot(template, assets, p):
 
 def test_mirror_markers_round_trip(template):
     m = template.markers
-    face, bary = lm.mirror_markers(template, m.face, m.bary)
-    face2, bary2 = lm.mirror_markers(template, face, bary)
+    face, bary = mirror_markers(template, m.face, m.bary)
+    face2, bary2 = mirror_markers(template, face, bary)
     np.testing.assert_array_equal(face2, m.face)
     np.testing.assert_allclose(bary2, m.bary)

@@ -81,7 +81,7 @@ def test_deformation_regions_contain_influence_and_are_symmetric(body, influence
 
 
 def test_regions_on_the_real_template(body):
-    from scanfit.body.template import build_template
+    from scanfit.body.template_build import build_template
 
     assets, skel, _, _, _ = body
     template = build_template(assets)

@@ -6,7 +6,8 @@ import time
 import numpy as np
 import pytest
 
-from scanfit.body.template import Template, build_template, quality_report
+from scanfit.body.template import Template, quality_report
+from scanfit.body.template_build import build_template
 from scanfit.geometry import mesh
 from scanfit.io.assets import default_assets
 

@@ -17,6 +17,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from scanfit.body.skeleton import Skeleton, forward_kinematics, joint_centres
+from scanfit.body.source import BodySource
 from scanfit.errors import ScanfitError
 from scanfit.geometry import mesh
 
@@ -76,7 +77,7 @@ def _rest_centres(skeleton: Skeleton) -> np.ndarray:
     return joint_centres(frames)[0]
 
 
-def joint_weights(source_vertex: np.ndarray, skeleton: Skeleton, assets) -> np.ndarray:
+def joint_weights(source_vertex: np.ndarray, skeleton: Skeleton, assets: BodySource) -> np.ndarray:
     """MakeHuman's game_engine weights summed per skeleton joint, on template vertices.
 
     source_vertex: (V,) HM08 index of each template vertex. Returns (V, J) float64; a bone
@@ -113,7 +114,7 @@ def _split_masks(vertices: np.ndarray, skeleton: Skeleton) -> np.ndarray:
 
 
 def split_joint_weights(vertices: np.ndarray, source_vertex: np.ndarray, skeleton: Skeleton,
-                        assets) -> np.ndarray:
+                        assets: BodySource) -> np.ndarray:
     """(V, J) float64 MakeHuman weights per joint, the upper arm and forearm cut at mid-bone.
 
     :func:`joint_weights` with each twist chain's bone weight kept only on its own half
@@ -122,7 +123,7 @@ def split_joint_weights(vertices: np.ndarray, source_vertex: np.ndarray, skeleto
     return joint_weights(source_vertex, skeleton, assets) * _split_masks(vertices, skeleton)
 
 
-def template_mirror(source_vertex: np.ndarray, assets) -> np.ndarray:
+def template_mirror(source_vertex: np.ndarray, assets: BodySource) -> np.ndarray:
     """(V,) template vertex mirroring each template vertex, from the HM08 mirror table."""
     index = np.full(len(assets.vertices), -1, dtype=np.int64)
     index[source_vertex] = np.arange(len(source_vertex))
@@ -146,7 +147,7 @@ def _symmetrised(masks: np.ndarray, mirror: np.ndarray, joint_mirror) -> np.ndar
 
 
 def influence_regions(vertices: np.ndarray, faces: np.ndarray, source_vertex: np.ndarray,
-                      skeleton: Skeleton, assets, threshold: float = 0.02, rings: int = 2
+                      skeleton: Skeleton, assets: BodySource, threshold: float = 0.02, rings: int = 2
                       ) -> tuple[np.ndarray, list[str]]:
     """Kinematic influence regions of Fig. 2a, one per skinning frame (= skeleton joint).
 

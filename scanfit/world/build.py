@@ -307,7 +307,7 @@ def build_world(folder: str | Path, preset: Preset | str = "small", seed: int = 
     from tqdm import tqdm
 
     from scanfit import __version__
-    from scanfit.body.template import build_template
+    from scanfit.body.template_build import build_template
     from scanfit.io.assets import default_assets
 
     start = time.perf_counter()
