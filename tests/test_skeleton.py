@@ -3,6 +3,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from scanfit.body import skeleton as sk
+from scanfit.body.rotations import quaternion_offset
 from scanfit.io.assets import MakeHumanAssets
 
 
@@ -86,7 +87,7 @@ def reference_fk(skel, q, b):
             mats, derivs = [], []                            # derivs: [(column, dR_factor)]
             for f in factors:
                 if f.axis is None:
-                    r, dr = sk.quaternion_offset(x[None, list(f.dofs)])
+                    r, dr = quaternion_offset(x[None, list(f.dofs)])
                     mats.append(r[0])
                     derivs.append([(k, dr[0, i]) for i, k in enumerate(f.dofs)])
                 else:

@@ -29,7 +29,8 @@ import numpy as np
 import scipy.sparse as sp
 
 from scanfit.body import correctives as cv
-from scanfit.body.skeleton import Skeleton, fk_layout, forward_kinematics, quaternion_offset
+from scanfit.body.rotations import quaternion_offset
+from scanfit.body.skeleton import Skeleton, fk_layout, forward_kinematics
 from scanfit.body.skinning import rigid_inverse
 from scanfit.errors import ScanfitError
 
@@ -272,7 +273,7 @@ class _RbfKeys:
 
 @dataclass(frozen=True)
 class _Kinematics:
-    """The skeleton's rotation factors (:class:`scanfit.body.skeleton._Rotations`) split for the
+    """The skeleton's rotation factors (:class:`scanfit.body.rotations.RotationTable`) split for the
     real-time path: the pose factors, gathered per (slot, joint) so that a batch of local
     rotations is a product over ``slots``, and the bone factors (carrying angles), which
     depend on the identity only and which the RBFs ignore. levels: (joints, their parents) by
