@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import click
 
-from scanfit.io.artifacts import describe_schemas
+from scanfit.io.schema import describe_schemas
 
 
 @click.command("schemas")

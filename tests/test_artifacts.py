@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 
 from scanfit.errors import ScanfitError
-from scanfit.io.artifacts import SCHEMAS, Schema, atomic_output, read_artifact, write_artifact
+from scanfit.io.artifacts import atomic_output, read_artifact, write_artifact
+from scanfit.io.schema import SCHEMAS, Schema
 
 HASH = "a" * 64
 
