@@ -27,7 +27,7 @@ Shapes: F frames, G file joints, Q pose DOFs. Metres and radians.
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Mapping
 
@@ -35,7 +35,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from scanfit.body.correctives import chordal_angles
-from scanfit.body.skeleton import Skeleton, local_rotation_jacobian, local_rotations
+from scanfit.body.skeleton import Skeleton, forward_kinematics, local_rotation_jacobian, local_rotations
 from scanfit.errors import ScanfitError
 
 # Skeleton joints a BVH joint can drive, and the skinning frame that ends each one's chain
@@ -165,89 +165,111 @@ class Motion:
 _CHANNELS = {"xposition", "yposition", "zposition", "xrotation", "yrotation", "zrotation"}
 
 
-def read_bvh(path: str | os.PathLike) -> Motion:
-    """Parse a BVH file; :class:`ScanfitError` naming the file and line for anything malformed."""
-    path = Path(path)
-    try:
-        lines = path.read_text().splitlines()
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ScanfitError(f"{path}: cannot read BVH file: {exc}") from None
-    tokens = [(n + 1, tok) for n, line in enumerate(lines) for tok in line.split()]
-    pos = 0
+class _Tokens:
+    """The whitespace-separated tokens of a BVH file, with their line numbers, read in order."""
 
-    def fail(message: str, at: int | None = None) -> ScanfitError:
-        line = tokens[min(pos if at is None else at, len(tokens) - 1)][0] if tokens else 0
-        return ScanfitError(f"{path}: line {line}: {message}")
+    def __init__(self, path: Path, lines: list[str]):
+        self.path = path
+        self.items = [(n + 1, tok) for n, line in enumerate(lines) for tok in line.split()]
+        self.pos = 0
 
-    def take(expected: str | None = None) -> str:
-        nonlocal pos
-        if pos >= len(tokens):
-            raise fail(f"unexpected end of file{f', expected {expected!r}' if expected else ''}")
-        tok = tokens[pos][1]
+    def fail(self, message: str, at: int | None = None) -> ScanfitError:
+        """The error for ``message`` at token ``at`` (default the next one), naming file and line."""
+        items = self.items
+        line = items[min(self.pos if at is None else at, len(items) - 1)][0] if items else 0
+        return ScanfitError(f"{self.path}: line {line}: {message}")
+
+    def next_is(self, word: str) -> bool:
+        """Whether the next token is ``word`` (upper case, compared case-insensitively)."""
+        return self.pos < len(self.items) and self.items[self.pos][1].upper() == word
+
+    def take(self, expected: str | None = None) -> str:
+        if self.pos >= len(self.items):
+            raise self.fail(f"unexpected end of file{f', expected {expected!r}' if expected else ''}")
+        tok = self.items[self.pos][1]
         if expected is not None and tok.upper() != expected.upper():
-            raise fail(f"expected {expected!r}, found {tok!r}")
-        pos += 1
+            raise self.fail(f"expected {expected!r}, found {tok!r}")
+        self.pos += 1
         return tok
 
-    def number() -> float:
-        tok = take()
+    def number(self) -> float:
+        tok = self.take()
         try:
             return float(tok)
         except ValueError:
-            raise fail(f"expected a number, found {tok!r}", pos - 1) from None
+            raise self.fail(f"expected a number, found {tok!r}", self.pos - 1) from None
 
-    names, parents, offsets, channels, first = [], [], [], [], []
-    n_channels = 0
 
-    def joint(parent: int) -> None:
-        nonlocal n_channels
-        names.append(take())
-        index = len(names) - 1
-        parents.append(parent)
-        take("{")
-        take("OFFSET")
-        offsets.append([number(), number(), number()])
-        chans: tuple[str, ...] = ()
-        if pos < len(tokens) and tokens[pos][1].upper() == "CHANNELS":
-            take()
-            count = number()
-            if count != int(count) or count < 0:
-                raise fail(f"bad channel count {count}")
-            chans = tuple(take() for _ in range(int(count)))
-            bad = [k for k, c in enumerate(chans) if c.lower() not in _CHANNELS]
-            if bad:
-                raise fail(f"unknown channel {chans[bad[0]]!r} of joint {names[index]!r}",
-                           pos - len(chans) + bad[0])
-        channels.append(chans)
-        first.append(n_channels)
-        n_channels += len(chans)
-        while True:
-            tok = take().upper()
-            if tok == "JOINT":
-                joint(index)
-            elif tok == "END":
-                take("Site")
-                take("{")
-                take("OFFSET")
-                number(), number(), number()
-                take("}")
-            elif tok == "}":
-                return
-            else:
-                raise fail(f"expected JOINT, End Site or '}}' in joint {names[index]!r}, found {tok!r}", pos - 1)
+@dataclass
+class _Hierarchy:
+    """The HIERARCHY section as read so far: per joint its name, parent, offset, channels and
+    first channel column."""
 
-    take("HIERARCHY")
-    take("ROOT")
-    joint(-1)
-    take("MOTION")
-    take("Frames:")
-    n_frames = number()
-    take("Frame")
-    take("Time:")
-    frame_time = number()
+    names: list[str] = field(default_factory=list)
+    parents: list[int] = field(default_factory=list)
+    offsets: list[list[float]] = field(default_factory=list)
+    channels: list[tuple[str, ...]] = field(default_factory=list)
+    first: list[int] = field(default_factory=list)
+    n_channels: int = 0
+
+
+def _read_channels(tokens: _Tokens, joint: str) -> tuple[str, ...]:
+    """A joint's CHANNELS line, if it has one (an End-Site-like joint may have none)."""
+    if not tokens.next_is("CHANNELS"):
+        return ()
+    tokens.take()
+    count = tokens.number()
+    if count != int(count) or count < 0:
+        raise tokens.fail(f"bad channel count {count}")
+    chans = tuple(tokens.take() for _ in range(int(count)))
+    bad = [k for k, c in enumerate(chans) if c.lower() not in _CHANNELS]
+    if bad:
+        raise tokens.fail(f"unknown channel {chans[bad[0]]!r} of joint {joint!r}",
+                          tokens.pos - len(chans) + bad[0])
+    return chans
+
+
+def _read_joint(tokens: _Tokens, h: _Hierarchy, parent: int) -> None:
+    """One joint (its name already announced by ROOT or JOINT) and, recursively, its children."""
+    h.names.append(tokens.take())
+    index = len(h.names) - 1
+    h.parents.append(parent)
+    tokens.take("{")
+    tokens.take("OFFSET")
+    h.offsets.append([tokens.number(), tokens.number(), tokens.number()])
+    chans = _read_channels(tokens, h.names[index])
+    h.channels.append(chans)
+    h.first.append(h.n_channels)
+    h.n_channels += len(chans)
+    while True:
+        tok = tokens.take().upper()
+        if tok == "JOINT":
+            _read_joint(tokens, h, index)
+        elif tok == "END":
+            tokens.take("Site")
+            tokens.take("{")
+            tokens.take("OFFSET")
+            tokens.number(), tokens.number(), tokens.number()
+            tokens.take("}")
+        elif tok == "}":
+            return
+        else:
+            raise tokens.fail(f"expected JOINT, End Site or '}}' in joint {h.names[index]!r}, found {tok!r}",
+                              tokens.pos - 1)
+
+
+def _read_motion(tokens: _Tokens, n_channels: int) -> tuple[np.ndarray, float]:
+    """The MOTION section: (frames, n_channels) channel values and the frame time, seconds."""
+    path = tokens.path
+    tokens.take("MOTION")
+    tokens.take("Frames:")
+    n_frames = tokens.number()
+    tokens.take("Frame")
+    tokens.take("Time:")
+    frame_time = tokens.number()
     if n_frames != int(n_frames) or n_frames < 1:
-        raise fail(f"bad frame count {n_frames}")
-    values = tokens[pos:]
+        raise tokens.fail(f"bad frame count {n_frames}")
+    values = tokens.items[tokens.pos:]
     if len(values) != int(n_frames) * n_channels:
         raise ScanfitError(f"{path}: MOTION has {len(values)} values, expected {int(n_frames)} frames x "
                            f"{n_channels} channels = {int(n_frames) * n_channels}")
@@ -256,10 +278,26 @@ def read_bvh(path: str | os.PathLike) -> Motion:
     except ValueError:
         bad = next(n for n, v in values if not _is_number(v))
         raise ScanfitError(f"{path}: line {bad}: non-numeric motion value") from None
-    if len(set(names)) != len(names):
+    return data, frame_time
+
+
+def read_bvh(path: str | os.PathLike) -> Motion:
+    """Parse a BVH file; :class:`ScanfitError` naming the file and line for anything malformed."""
+    path = Path(path)
+    try:
+        lines = path.read_text().splitlines()
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ScanfitError(f"{path}: cannot read BVH file: {exc}") from None
+    tokens = _Tokens(path, lines)
+    h = _Hierarchy()
+    tokens.take("HIERARCHY")
+    tokens.take("ROOT")
+    _read_joint(tokens, h, -1)
+    data, frame_time = _read_motion(tokens, h.n_channels)
+    if len(set(h.names)) != len(h.names):
         raise ScanfitError(f"{path}: joint names repeat")
-    return Motion(path, tuple(names), tuple(parents), np.asarray(offsets, dtype=np.float64), tuple(channels),
-                  tuple(first), data, float(frame_time))
+    return Motion(path, tuple(h.names), tuple(h.parents), np.asarray(h.offsets, dtype=np.float64),
+                  tuple(h.channels), tuple(h.first), data, float(frame_time))
 
 
 def _is_number(text: str) -> bool:
@@ -358,8 +396,6 @@ def retarget(motion: Motion, skeleton: Skeleton, mapping: Mapping[str, str | Non
 
 
 def _rest_centres(skeleton: Skeleton) -> np.ndarray:
-    from scanfit.body.skeleton import forward_kinematics
-
     return forward_kinematics(skeleton, skeleton.zero_pose()[None], skeleton.rest_bones())[0, :, :3, 3]
 
 

@@ -14,6 +14,7 @@ from typing import Iterable
 
 import numpy as np
 
+from scanfit.body.landmarks import CAESAR_LANDMARKS
 from scanfit.errors import ScanfitError
 
 PROJECT_FORMAT = 1
@@ -196,6 +197,67 @@ def _optional_float(path: Path, where: str, value) -> float | None:
     return number
 
 
+def _load_config(path: Path) -> tuple[Path, dict]:
+    """The config file (``path`` or ``project.yaml`` in it) and its parsed top-level mapping."""
+    import yaml
+
+    if path.is_dir():
+        path = path / "project.yaml"
+    if not path.is_file():
+        raise ScanfitError(f"{path}: project config does not exist")
+    try:
+        config = yaml.safe_load(path.read_text(encoding="utf-8"))
+    except (yaml.YAMLError, UnicodeDecodeError) as exc:
+        raise ScanfitError(f"{path}: invalid YAML: {str(exc).splitlines()[0]}") from None
+    _require(isinstance(config, dict), path, "project config must be a mapping")
+    _require(config.get("scanfit_project") == PROJECT_FORMAT, path,
+             f"'scanfit_project: {PROJECT_FORMAT}' missing or unsupported")
+    _require(config.get("units", "m") == "m", path, "only 'units: m' (metres) is supported")
+    return path, config
+
+
+def _read_scans(path: Path, sid: str, raw: dict, seen_scans: set[str]) -> list[ScanEntry]:
+    """Subject ``sid``'s scan entries, their files checked; scan ids must be new to ``seen_scans``."""
+    root = path.parent
+    scans = []
+    for raw_scan in raw.get("scans") or []:
+        _require(isinstance(raw_scan, dict) and {"id", "mesh", "markers"} <= set(raw_scan), path,
+                 f"subject {sid!r}: each scan needs id, mesh and markers")
+        scan_id = str(raw_scan["id"])
+        _require(scan_id not in seen_scans, path, f"scan id {scan_id!r} used twice")
+        seen_scans.add(scan_id)
+        conf = raw_scan.get("confidence")
+        entry = ScanEntry(scan_id, root / raw_scan["mesh"], root / raw_scan["markers"],
+                          root / conf if conf else None)
+        for file in (entry.mesh, entry.markers, entry.confidence):
+            _require(file is None or file.is_file(), path,
+                     f"scan {scan_id!r}: file {file} does not exist")
+        scans.append(entry)
+    _require(scans, path, f"subject {sid!r} has no scans")
+    return scans
+
+
+def _read_subjects(path: Path, raw_subjects) -> tuple[Subject, ...]:
+    """The ``subjects`` list of the config at ``path``."""
+    subjects = []
+    seen_scans: set[str] = set()
+    _require(isinstance(raw_subjects, list) and raw_subjects, path, "no subjects listed")
+    for i, raw in enumerate(raw_subjects):
+        _require(isinstance(raw, dict) and "id" in raw, path, f"subject #{i + 1} has no id")
+        sid = str(raw["id"])
+        _require(all(s.id != sid for s in subjects), path, f"subject {sid!r} listed twice")
+        scans = _read_scans(path, sid, raw, seen_scans)
+        standard = str(raw.get("standard_scan", scans[0].id))
+        _require(any(s.id == standard for s in scans), path,
+                 f"subject {sid!r}: standard_scan {standard!r} is not one of its scans")
+        subjects.append(Subject(
+            id=sid, scans=tuple(scans), standard_scan=standard,
+            height_m=_optional_float(path, f"subject {sid!r} height_m", raw.get("height_m")),
+            weight_kg=_optional_float(path, f"subject {sid!r} weight_kg", raw.get("weight_kg")),
+        ))
+    return tuple(subjects)
+
+
 def read_project(path: str | os.PathLike) -> Project:
     """Read and validate ``project.yaml`` (or the folder holding it).
 
@@ -213,65 +275,15 @@ def read_project(path: str | os.PathLike) -> Project:
             scans:
               - {id: s00_standing, mesh: s00/standing.ply, markers: s00/standing.csv}
     """
-    import yaml
-
-    from scanfit.body.landmarks import CAESAR_LANDMARKS
-
-    path = Path(path)
-    if path.is_dir():
-        path = path / "project.yaml"
-    if not path.is_file():
-        raise ScanfitError(f"{path}: project config does not exist")
-    try:
-        config = yaml.safe_load(path.read_text(encoding="utf-8"))
-    except (yaml.YAMLError, UnicodeDecodeError) as exc:
-        raise ScanfitError(f"{path}: invalid YAML: {str(exc).splitlines()[0]}") from None
-    _require(isinstance(config, dict), path, "project config must be a mapping")
-    _require(config.get("scanfit_project") == PROJECT_FORMAT, path,
-             f"'scanfit_project: {PROJECT_FORMAT}' missing or unsupported")
-    _require(config.get("units", "m") == "m", path, "only 'units: m' (metres) is supported")
-
+    path, config = _load_config(Path(path))
     extra = list((config.get("markers") or {}).get("extra") or [])
     clash = set(extra) & set(CAESAR_LANDMARKS)
     _require(not clash, path, f"extra markers repeat CAESAR names: {sorted(clash)}")
     _require(len(set(extra)) == len(extra), path, "extra marker names are not unique")
-
-    root = path.parent
-    subjects = []
-    seen_scans: set[str] = set()
-    raw_subjects = config.get("subjects")
-    _require(isinstance(raw_subjects, list) and raw_subjects, path, "no subjects listed")
-    for i, raw in enumerate(raw_subjects):
-        _require(isinstance(raw, dict) and "id" in raw, path, f"subject #{i + 1} has no id")
-        sid = str(raw["id"])
-        _require(all(s.id != sid for s in subjects), path, f"subject {sid!r} listed twice")
-        scans = []
-        for raw_scan in raw.get("scans") or []:
-            _require(isinstance(raw_scan, dict) and {"id", "mesh", "markers"} <= set(raw_scan), path,
-                     f"subject {sid!r}: each scan needs id, mesh and markers")
-            scan_id = str(raw_scan["id"])
-            _require(scan_id not in seen_scans, path, f"scan id {scan_id!r} used twice")
-            seen_scans.add(scan_id)
-            conf = raw_scan.get("confidence")
-            entry = ScanEntry(scan_id, root / raw_scan["mesh"], root / raw_scan["markers"],
-                              root / conf if conf else None)
-            for file in (entry.mesh, entry.markers, entry.confidence):
-                _require(file is None or file.is_file(), path,
-                         f"scan {scan_id!r}: file {file} does not exist")
-            scans.append(entry)
-        _require(scans, path, f"subject {sid!r} has no scans")
-        standard = str(raw.get("standard_scan", scans[0].id))
-        _require(any(s.id == standard for s in scans), path,
-                 f"subject {sid!r}: standard_scan {standard!r} is not one of its scans")
-        subjects.append(Subject(
-            id=sid, scans=tuple(scans), standard_scan=standard,
-            height_m=_optional_float(path, f"subject {sid!r} height_m", raw.get("height_m")),
-            weight_kg=_optional_float(path, f"subject {sid!r} weight_kg", raw.get("weight_kg")),
-        ))
     return Project(
         path=path,
-        name=str(config.get("name", root.name)),
-        subjects=tuple(subjects),
+        name=str(config.get("name", path.parent.name)),
+        subjects=_read_subjects(path, config.get("subjects")),
         marker_names=tuple(CAESAR_LANDMARKS) + tuple(extra),
         extra={k: v for k, v in config.items() if k not in {"scanfit_project", "name", "units", "markers", "subjects"}},
     )
