@@ -25,16 +25,13 @@ Choices beyond the paper:
 - the kernel is exp(-|R - R_k|_F^2 / (2 w^2)), a Gaussian in the Frobenius (chordal) distance,
   which equals exp(-d^2 / w^2) to second order in the rotation angle d and, being a Gaussian of
   a Euclidean distance, gives an interpolation matrix that is always positive definite;
-- the linear part of [SRC01] in a(R) (4 columns). Measured on the small world's bench fit
-  (held-out arm RMS against 6.35 and 6.59 mm SSD alone): s00 4.94 mm against 5.15 without it,
-  s01 5.73 against 5.89 (the tuning subject). A linear part in all nine entries of R - I
-  (10 columns) lost: s00 6.04 mm. With at most 10 keys per joint it interpolates alone, leaving
+- the linear part of [SRC01] in a(R) (4 columns): it lowers the held-out arm RMS of the bench
+  fit (s00 4.94 mm against 5.15 without it; docs/benchmarks.md). A linear part in all nine
+  entries of R - I (10 columns) interpolates alone with at most 10 keys per joint, leaving
   nothing to the Gaussians, and extrapolates each independent joint too far;
 - plain (not normalised) Gaussians, so the Gaussian part fades far from every key. Normalising
-  each joint's kernel values to sum to one before the interpolation (a far pose then takes its
-  nearest keys' correction) was measured on the small world (bench fit, 1 offset sweep) and
-  lost on the held-out scans: arm RMS 8.71 vs 8.39 mm on s00, 11.59 vs 11.36 mm on s01 (the
-  train RMS was lower: 3.58 vs 3.84 and 3.66 vs 3.92 mm);
+  each joint's kernel values to sum to one (a far pose then takes its nearest keys' correction)
+  fits the training scans better but the held-out scans worse (docs/benchmarks.md);
 - the offsets of the zero key are fixed at zero: at the dress pose the corrected shape is v̄'
   itself, otherwise v̄' and k_{j,0} could trade off freely;
 - key sets are mirror-symmetric: a joint's pool of rotations includes its mirror joint's
@@ -59,19 +56,9 @@ from scanfit.geometry import mesh
 
 RADIUS = 0.2           # rad: every observed pose within this of a key (§2.3)
 SHOULDER_RADIUS = 0.3  # rad: the shoulder's looser spacing (§2.3)
-# RBF width as a multiple of the key radius. Measured with these plain Gaussians on an earlier
-# small world's many-pose subject (8 training poses, 2 held out): 2 lowered the held-out arm RMS
-# 15 % below SSD alone, 1 only 6 %. On the 08d1c74 chain the kernel matrices' condition numbers
-# are at most 77 (s00) and 50 (s01); neighbouring keys (0.2-0.3 rad apart) overlap at
-# exp(-(0.25 / 0.4)^2) = 0.7, and every held-out arm joint of s00 and s01 but one (s01's right
-# shoulder in pose09, 1.04 rad) is within 0.65 rad of a key (20 of 32 within 0.25: the keys
-# include the mirror side's rotations), so the held-out poses do get corrections (sums of
-# |omega| over a joint's non-zero keys 0.35-2.2). Rechecked on the fd3c253 small world (bench fit,
-# held-out arm RMS, mm, tuned on s01 and not on the reported s00): s01 5.95 at 2, 6.43 at 3,
-# 6.47 at 4, 6.62 at 6 (SSD alone 6.59); s00 would have preferred 3 (5.52 at 1.5, 5.79 at 2,
-# 4.79 at 3, 4.82 at 4; SSD alone 6.35). Two held-out poses per subject cannot settle it. With
-# the fit's keys chosen again from its fitted poses (a02146f), s01 again prefers 2: 5.89 at 2,
-# 5.97 at 3, 6.18 at 4 (SSD alone 6.59).
+# RBF width as a multiple of the key radius: neighbouring keys (0.2-0.3 rad apart) overlap at
+# about exp(-(0.25 / 0.4)^2) = 0.7, so the held-out poses near the keys do get corrections; 2 is
+# the best width on the tuning subject's held-out scans (docs/benchmarks.md).
 WIDTH_FACTOR = 2.0
 _MIRROR = np.diag([-1.0, 1.0, 1.0])
 
