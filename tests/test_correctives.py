@@ -7,6 +7,7 @@ from fit_synthetic import template_bundle
 
 from scanfit.body import correctives as cv
 from scanfit.body.skeleton import local_rotations
+from scanfit.geometry import mesh
 
 
 @pytest.fixture(scope="module")
@@ -197,8 +198,6 @@ def test_smoothness_operator_is_eq_11(setup):
     t = bundle.template
     op = cv.smoothness_operator(corr, t.faces, t.n_vertices)
     offsets = np.random.default_rng(4).normal(size=(corr.n_offsets, 3))
-    from scanfit.geometry import mesh
-
     edges = mesh.edges(t.faces)
     expected = 0.0
     for key in np.unique(corr.offset_key)[:5]:

@@ -4,6 +4,7 @@ import pytest
 from scanfit.body import regions
 from scanfit.body import skeleton as sk
 from scanfit.body.template import triangulate_quads
+from scanfit.body.template_build import build_template
 from scanfit.io.assets import MakeHumanAssets
 
 
@@ -81,8 +82,6 @@ def test_deformation_regions_contain_influence_and_are_symmetric(body, influence
 
 
 def test_regions_on_the_real_template(body):
-    from scanfit.body.template_build import build_template
-
     assets, skel, _, _, _ = body
     template = build_template(assets)
     masks, _ = regions.influence_regions(template.vertices, template.faces, template.source_vertex,
