@@ -6,10 +6,12 @@ from pathlib import Path
 import h5py
 import numpy as np
 import pytest
+from click.testing import CliRunner
 
 from scanfit.errors import ScanfitError
 from scanfit.io.artifacts import atomic_output, read_artifact, write_artifact
 from scanfit.io.schema import SCHEMAS, Schema
+from scanfit.stages.cli import main
 
 HASH = "a" * 64
 
@@ -111,9 +113,6 @@ def test_lacking_dataset_on_read(toy_schema, tmp_path: Path):
 
 
 def test_schemas_command_lists_the_template_schema():
-    from click.testing import CliRunner
-    from scanfit.stages.cli import main
-
     result = CliRunner().invoke(main, ["schemas"])
     assert result.exit_code == 0
     assert "template (version 3)" in result.output and "mesh/vertices" in result.output
