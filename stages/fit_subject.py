@@ -3,75 +3,16 @@
 Marker IK gives the scans' poses and the subject's bones (the first scan, or ``--standard``, is
 the standing scan of eq. 9); each scan is matched by the skinned template with the model's
 weights; then the subject's latent x and every pose q are optimised against the matched scans
-with the eq. 9 prior (the joint centres regressed from the standard scan's landmarks, as
-``scanfit fit`` has it) on the standard scan (:mod:`scanfit.learning.subject_fit`). Writes
-``<out-dir>/<scan id>.ply`` (the fitted mesh per scan) and ``<out-dir>/subject.h5`` (the
-``subject_fit`` artifact: x, b, q and RMS per scan, the fitted meshes), each atomically.
+(:mod:`scanfit.pipeline.fit_subject`). Writes ``<out-dir>/<scan id>.ply`` (the fitted mesh per
+scan) and ``<out-dir>/subject.h5`` (the ``subject_fit`` artifact: x, b, q and RMS per scan, the
+fitted meshes), each atomically.
 """
 from __future__ import annotations
 
-from pathlib import Path
-
 import click
-import numpy as np
-from scanfit.stages.fit import skeleton_prior
-from scanfit.stages.match import Pose, match_scan, scan_entries, scan_markers
 
-from scanfit.body.landmarks import CAESAR_LANDMARKS
-from scanfit.errors import ScanfitError
-from scanfit.io.artifacts import atomic_output, file_hash, load_model, load_template, write_artifact
-from scanfit.learning import fit, ik
-from scanfit.learning.subject_fit import SubjectFit, fit_structure, fit_subject
-
-
-def run(model_path: str | Path, scans: tuple[str | Path, ...], template_path: str | Path,
-        standard: int = 0, iterations: int = 10, progress: bool = True) -> tuple[SubjectFit, list[str], dict]:
-    """IK, matching and the x, q fit of one new subject's scan files (markers beside each as
-    ``<stem>.markers.csv``). Returns the fit, the scan ids and the matched scans' confidence
-    and vertices (for the caller's reports)."""
-    from tqdm import tqdm
-
-    bundle = load_template(template_path)
-    body = load_model(model_path, bundle.hash)
-    entries = [scan_entries(s, None)[0][0] for s in scans]
-    if not 0 <= standard < len(entries):
-        raise ScanfitError(f"--standard {standard}: want a scan index in 0..{len(entries) - 1}")
-    names = bundle.template.markers.names
-    measured = np.stack([scan_markers(e, tuple(CAESAR_LANDMARKS), names) for e in entries])
-    settings = ik.IkSettings()
-    for e, m in zip(entries, measured):
-        reason = ik.check_scan(m, settings)
-        if reason:
-            raise ScanfitError(f"{e.markers}: {reason}")
-    rest = bundle.template.markers.positions(bundle.template.vertices)
-    skeleton_fit = ik.fit_subject(bundle.skeleton, bundle.markers, rest, measured, standard, settings)
-    targets, confidence = [], []
-    for e, q in tqdm(list(zip(entries, skeleton_fit.poses)), desc="fit-subject: match", unit="scan",
-                     disable=not progress):
-        result, _ = match_scan(e, tuple(CAESAR_LANDMARKS), bundle, "skinned", body.weights,
-                               Pose(q, skeleton_fit.bones))
-        targets.append(result.vertices)
-        confidence.append(result.confidence)
-    data = fit.FitData(np.stack(targets), np.stack(confidence), standard, *skeleton_prior(bundle, measured[standard]))
-    result = fit_subject(body, fit_structure(body, bundle), data, skeleton_fit.poses, iterations)
-    return result, [e.id for e in entries], {"targets": data.targets, "confidence": data.confidence}
-
-
-def write_outputs(out_dir: str | Path, result: SubjectFit, scan_ids: list[str], standard: int,
-                  faces: np.ndarray, template_hash: str, model_path: str | Path) -> None:
-    """The fitted mesh per scan (PLY) and the ``subject_fit`` artifact subject.h5, each atomically."""
-    import trimesh
-
-    out_dir = Path(out_dir)
-    for scan_id, vertices in zip(scan_ids, result.posed):
-        with atomic_output(out_dir / f"{scan_id}.ply") as tmp:
-            trimesh.Trimesh(vertices, faces, process=False).export(tmp, file_type="ply")
-    write_artifact(out_dir / "subject.h5", "subject_fit",
-                   {"x": result.x, "bones": result.bones, "scans/ids": scan_ids, "scans/standard": np.int64(standard),
-                    "scans/poses": result.poses, "scans/vertices": result.posed, "scans/rms": 1e-3 * result.rms_mm,
-                    "faces": faces},
-                   template_hash=template_hash, parameters={"standard": standard},
-                   inputs={str(model_path): file_hash(model_path)}, attributes={"model": file_hash(model_path)})
+from scanfit.io.artifacts import load_template
+from scanfit.pipeline.fit_subject import run, write_outputs
 
 
 @click.command("fit-subject")

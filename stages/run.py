@@ -17,6 +17,8 @@ from pathlib import Path
 import click
 
 from scanfit.errors import ScanfitError
+from scanfit.io.inputs import read_project
+from scanfit.pipeline.work_report import print_summary
 
 
 def workflow_folder() -> Path:
@@ -50,10 +52,6 @@ def snakemake_command(project: Path, out: Path, profile: str, config: tuple[str,
 def command(project, out, profile, config, snakemake_args) -> None:
     """Run the workflow on PROJECT (project.yaml or its folder); extra arguments after `--` go
     to Snakemake (e.g. `-- --dry-run`)."""
-    from scanfit.stages.report import print_summary
-
-    from scanfit.io.inputs import read_project
-
     project_yaml = read_project(project).path
     out = Path(out) if out else project_yaml.parent / "work"
     cmd = snakemake_command(project_yaml.resolve(), out.resolve(), profile, tuple(config), tuple(snakemake_args))
@@ -65,4 +63,4 @@ def command(project, out, profile, config, snakemake_args) -> None:
     summary = out / "summary.json"
     if summary.is_file() and "--dry-run" not in snakemake_args and "-n" not in snakemake_args:
         click.echo("headline figures:")
-        print_summary(json.loads(summary.read_text()))
+        print_summary(json.loads(summary.read_text()), click.echo)

@@ -26,7 +26,8 @@ SHORT = matching.MatchSettings(schedule=(matching.Stage(0.0, 0.1, 10.0, 0.0, 1),
 
 @pytest.fixture(scope="module")
 def bench(tmp_path_factory) -> dict:
-    from scanfit.stages import ik, skin_init, template
+    from scanfit.pipeline import ik, skin_init
+    from scanfit.stages import template
 
     folder = tmp_path_factory.mktemp("bench_match")
     world = folder / "world"
@@ -102,10 +103,9 @@ def test_a_rerun_reads_every_method_from_its_cache(bench):
 
 
 def test_marker_floor_is_the_true_markers_warp_projected_onto_the_true_surface(bench):
-    from scanfit.stages.match import read_poses
-
     from scanfit.io.artifacts import load_weights
     from scanfit.io.assets import default_assets
+    from scanfit.io.skeletons import read_poses
     from scanfit.world.build import hm08_triangles
 
     floor, paths, world = bench["figures"]["marker_floor"], bench["paths"], bench["world"]

@@ -19,7 +19,7 @@ sys.path.insert(0, {tests!r})
 import fit_synthetic as fs
 from scanfit.learning import fit
 from scanfit.io.artifacts import load_template
-from scanfit.stages.fit import make_job, run_job
+from scanfit.pipeline.fit import make_job, run_job
 
 bundle = load_template({template!r})
 syn = fs.make(bundle, n_scans=2)
@@ -72,7 +72,7 @@ def test_sigint_checkpoints_too(script, tmp_path):
 
 
 def test_corrupted_checkpoint_is_refused_and_restart_recovers(tmp_path):
-    from scanfit.stages.fit import make_job, run_job
+    from scanfit.pipeline.fit import make_job, run_job
 
     from scanfit.learning import fit
 
@@ -104,7 +104,7 @@ def test_corrupted_checkpoint_is_refused_and_restart_recovers(tmp_path):
 def test_a_checkpoint_after_the_keys_were_chosen_again_resumes_on_its_own_keys(tmp_path):
     """The keys move from the IK poses to the fitted ones as the offsets enter: a checkpoint
     written after that stores the new keys, and resuming from it gives the uninterrupted fit."""
-    from scanfit.stages.fit import make_job, run_job, write_character
+    from scanfit.pipeline.fit import make_job, run_job, write_character
 
     from scanfit.learning import fit
 

@@ -11,13 +11,14 @@ import pytest
 import trimesh
 import yaml
 from click.testing import CliRunner
-from scanfit.stages import match as stage
 from scanfit.stages.cli import main
 from scipy.spatial.transform import Rotation
 
 from scanfit.errors import ScanfitError
 from scanfit.io.artifacts import load_template, load_weights, read_artifact
 from scanfit.learning import fit, matching
+from scanfit.pipeline import match as stage
+from scanfit.pipeline.long_run import INTERRUPTED
 
 # Two closest-point rounds: enough to test the mechanics, fast enough for a unit test.
 FAST = matching.MatchSettings(schedule=(matching.Stage(0.0, 1.0, 10.0, 0.0, 1),
@@ -37,7 +38,8 @@ def built(tmp_path_factory) -> dict:
     """A small template and weights, and a project of four scans of the moved template:
     ``good`` and ``good2``, ``nomarkers`` (a marker file without rows) and ``offside`` (markers
     0.5 m off)."""
-    from scanfit.stages import skin_init, template
+    from scanfit.pipeline import skin_init
+    from scanfit.stages import template
 
     folder = tmp_path_factory.mktemp("match")
     template_path, weights_path = folder / "template.h5", folder / "weights.h5"
@@ -165,7 +167,7 @@ def test_the_command_exits_75_after_a_signal(built, tmp_path: Path, monkeypatch)
     result = CliRunner().invoke(main, ["match", str(built["project"]), "--template", str(built["template"]),
                                        "--init", "standard", "--scan", "good", "--scan", "good2",
                                        "--out-dir", str(tmp_path / "matched")])
-    assert result.exit_code == stage.INTERRUPTED, result.output
+    assert result.exit_code == INTERRUPTED, result.output
     assert "stopped by signal 2; scan good dropped, 2 scans left unmatched; rerun to continue" in result.output
     assert not any((tmp_path / "matched").glob("*"))
 
@@ -229,7 +231,7 @@ def character(built, tmp_path_factory) -> dict:
     """A character made by ``scanfit fit``'s job builder from three poses of the template (the
     bent ones give it correctives), written complete and as a checkpoint; its dress replaced by
     the template itself."""
-    from scanfit.stages import fit as fit_stage
+    from scanfit.pipeline import fit as fit_stage
 
     bundle = built["bundle"]
     skeleton, t = bundle.skeleton, bundle.template

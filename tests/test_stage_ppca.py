@@ -18,7 +18,7 @@ sys.path.insert(0, {tests!r})
 import numpy as np
 from scanfit.learning import ppca
 from scanfit.io.artifacts import load_template
-from scanfit.stages.ppca import PpcaJob, run_job
+from scanfit.pipeline.ppca import PpcaJob, run_job
 from test_ppca import population
 
 bundle = load_template({template!r})

@@ -69,7 +69,7 @@ def test_cli_refuses_a_file_that_is_not_a_model(setup, tmp_path):
 
 def test_outputs_are_a_subject_fit_artifact_and_meshes(setup, tmp_path):
     import trimesh
-    from scanfit.stages.fit_subject import write_outputs
+    from scanfit.pipeline.fit_subject import write_outputs
 
     from scanfit.io.artifacts import read_artifact
 

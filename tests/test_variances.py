@@ -25,8 +25,8 @@ def test_eq_12_recovers_the_noise_and_minimises_eq_8():
 
 
 def test_variances_stage_rewrites_the_character(tmp_path):
-    from scanfit.stages.fit import make_job, write_character
-    from scanfit.stages.variances import run
+    from scanfit.pipeline.fit import make_job, write_character
+    from scanfit.pipeline.variances import run
 
     from scanfit.io.artifacts import load_character
 

@@ -18,12 +18,19 @@
 """
 from __future__ import annotations
 
+import resource
+import time
 from pathlib import Path
 
+import h5py
 import numpy as np
 
 from scanfit.body import correctives as cv
+from scanfit.io.artifacts import load_character
+from scanfit.io.inputs import Subject, read_project
+from scanfit.io.skeletons import read_poses
 from scanfit.learning import fit
+from scanfit.pipeline.fit import load_job, run_job
 
 ARM_PREFIXES = ("shoulder", "elbow", "forearm", "wrist")
 
@@ -85,41 +92,41 @@ def train_figures(model: fit.Model, data: fit.FitData, char: fit.Character,
 HELDOUT = ("pose05-bent-elbows", "pose09-any")  # pose names of the many-pose subject kept out
 
 
+def _section_inputs(world, subject: str | None, folder: Path) -> tuple[Subject, tuple[str, ...], list[Path], str]:
+    """The subject to fit (the first many-pose one, or ``subject``), its held-out scan ids, the
+    template, weights and skeletons paths, and what is missing of them and of its matches
+    ('' when nothing is)."""
+    needed = [folder / n for n in ("template.h5", "weights.h5", "skeletons.h5")]
+    subjects = read_project(world.project).subjects
+    chosen = (max(subjects, key=lambda s: len(s.scans)) if subject is None
+              else next(s for s in subjects if s.id == subject))
+    heldout = tuple(e.id for e in chosen.scans if e.id.endswith(HELDOUT))
+    missing = [str(p) for p in needed + [folder / "matched" / f"{e.id}.h5" for e in chosen.scans]
+               if not p.is_file()]
+    missing_text = f"{', '.join(missing[:3])}{' ...' if len(missing) > 3 else ''}" if missing else ""
+    return chosen, heldout, needed, missing_text
+
+
+def _truth_correspondences(world, scan_ids: tuple[str, ...]) -> np.ndarray:
+    """(S, V, 3) the true template correspondences of the scans (``truth/``)."""
+    truth = []
+    for scan_id in scan_ids:
+        with h5py.File(Path(world.truth) / "scans" / f"{scan_id}.h5", "r") as h5:
+            truth.append(h5["correspondence"][()])
+    return np.stack(truth)
+
+
 def fit_section(world, iterations: tuple[int, ...] = (10, 20, 80, 100), subject: str | None = None,
                 folder: Path | None = None) -> dict:
     """Bench section: fit the world's first many-pose subject (or ``subject``) from the
     artifacts the earlier sections left under ``world.folder/work/bench`` (or ``folder``: template,
     weights, skeletons, matched/), holding out the scans named in :data:`HELDOUT`; skipped when an
-    input is missing. Settings are tuned on another many-pose subject than the reported one:
-    on s01 of the small world, 80 + 40 iterations in the k stages instead of 40 + 20 gave train
-    RMS 3.05 instead of 3.29 mm (held-out arm 9.7 vs 9.6 mm) in 1.7 times the time; rounds of
-    10 instead of 25 L-BFGS-B iterations were worse (3.11 vs 2.66 mm after the k stage). With the
-    exact dress-and-offset solve, 100 instead of 40 iterations after the variance update (the
-    fit still lowers the energy there): s01 train 2.78 vs 2.96 mm, held-out arm 12.19 vs 11.97
-    mm; s00 train 2.91 vs 3.03 mm, held-out arm 8.67 vs 8.68 mm. Against the SSD-alone
-    character (same schedule, k = 0 throughout) the held-out arm error falls only 16 % on s00
-    (8.67 vs 10.30 mm) and rises 2 % on s01 (12.19 vs 11.97) of the 08d1c74 chain, and falls 9 %
-    on s00 (5.79 vs 6.35) of the chain rebuilt with 8829251's IK joint ranges."""
-    import resource
-    import time
-
-    import h5py
-    from scanfit.stages.fit import load_job, run_job
-    from scanfit.stages.match import read_poses
-
-    from scanfit.io.artifacts import load_character
-    from scanfit.io.inputs import read_project
-
+    input is missing. The schedule's iterations are tuned on another many-pose subject than the
+    reported one (docs/benchmarks.md)."""
     folder = world.bench if folder is None else Path(folder)
-    needed = [folder / n for n in ("template.h5", "weights.h5", "skeletons.h5")]
-    subjects = read_project(world.project).subjects
-    subject = (max(subjects, key=lambda s: len(s.scans)) if subject is None
-               else next(s for s in subjects if s.id == subject))
-    heldout = tuple(e.id for e in subject.scans if e.id.endswith(HELDOUT))
-    needed += [folder / "matched" / f"{e.id}.h5" for e in subject.scans]
-    missing = [str(p) for p in needed if not p.is_file()]
+    subject, heldout, needed, missing = _section_inputs(world, subject, folder)
     if missing:
-        return {"skipped": f"missing inputs: {', '.join(missing[:3])}{' ...' if len(missing) > 3 else ''}"}
+        return {"skipped": f"missing inputs: {missing}"}
     chars, models, seconds = {}, {}, {}
     for suffix, correctives in (("", True), ("_ssd", False)):
         start = time.perf_counter()
@@ -132,11 +139,7 @@ def fit_section(world, iterations: tuple[int, ...] = (10, 20, 80, 100), subject:
         corr, chars[suffix], _, _ = load_character(out, job.bundle)
         models[suffix] = fit.template_model(job.bundle, corr)
     state, model = chars[""], models[""]
-    truth = []
-    for scan_id in job.scan_ids:
-        with h5py.File(Path(world.truth) / "scans" / f"{scan_id}.h5", "r") as h5:
-            truth.append(h5["correspondence"][()])
-    figures = train_figures(model, job.data, state.char, np.stack(truth))
+    figures = train_figures(model, job.data, state.char, _truth_correspondences(world, job.scan_ids))
     held = load_job(*args, holdout=tuple(i for i in job.scan_ids))
     poses = read_poses(needed[2], job.bundle)
     # The SSD-alone character's offsets are zero throughout: on the corrective character's keys

@@ -3,7 +3,7 @@
 ``ik.joint_rms_mm`` is the RMS 3-D distance, over every scan and every joint centre of the
 skeleton (one per MakeHuman joint cube), between the fitted M_{q,b,j} origin and the
 simulator's true joint centre; ``_many_pose`` and ``_two_pose`` split it by subjects with
-more than two or exactly two scans (``_many_pose`` is the figure the issue's 10 mm target is
+more than two or exactly two scans (``_many_pose`` is the figure the 10 mm target is
 about; ``_many_pose_by_subject`` gives it per subject), and ``_no_prior`` is the two-pose
 figure of a fit without the eq. 9 prior (what the prior buys). ``ik.bone_length_rms_mm`` compares, per subject, the
 distance of each joint centre to its parent's at the fitted bones with the same distance
@@ -20,15 +20,22 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import h5py
 import numpy as np
 
+from scanfit.body.regions import split_joint_weights
 from scanfit.body.skeleton import Skeleton, forward_kinematics, joint_centres
+from scanfit.errors import ScanfitError
+from scanfit.geometry.similarity import fit_similarity
 from scanfit.io.artifacts import load_template, read_artifact
+from scanfit.io.assets import MakeHumanAssets
+from scanfit.io.inputs import read_project
+from scanfit.learning.ik import IkSettings, fit_skeleton
+from scanfit.pipeline.ik import run as run_ik
+from scanfit.pipeline.ik import subject_markers
 
 
 def _truth_joints(path: Path, group: str) -> dict[str, np.ndarray]:
-    import h5py
-
     with h5py.File(path, "r") as h5:
         names = [n.decode() if isinstance(n, bytes) else str(n) for n in h5[f"{group}/names"][()]]
         return dict(zip(names, h5[f"{group}/positions"][()]))
@@ -69,11 +76,6 @@ def segment_rotation_errors(bundle, skeletons, world_dir: Path, assets, min_weig
     M_{q,b,j} M_{0,b,j}^-1 and the Kabsch rotation of the template vertices the frame's weight
     (the template's split MakeHuman weights) exceeds ``min_weight`` for, from rest to the
     scan's true correspondences (in the world frame: the truth's placement applied)."""
-    import h5py
-
-    from scanfit.body.regions import split_joint_weights
-    from scanfit.learning.ik import kabsch
-
     skeleton, template = bundle.skeleton, bundle.template
     weights = split_joint_weights(template.vertices, template.source_vertex, skeleton, assets)
     frames = [skeleton.index(f"{name}_{side}") for side in "lr" for name in SEGMENT_FRAMES]
@@ -89,7 +91,7 @@ def segment_rotation_errors(bundle, skeletons, world_dir: Path, assets, min_weig
             truth, placement = h5["correspondence"][()], h5["placement"][()]
         angles = []
         for g, v in enumerate(members):
-            rest_to_truth = kabsch(template.vertices[v], (truth[v] - placement[:3, 3]) @ placement[:3, :3], False)[1]
+            rest_to_truth = fit_similarity(template.vertices[v], (truth[v] - placement[:3, 3]) @ placement[:3, :3], False)[1]
             true = placement[:3, :3] @ rest_to_truth
             cos = (np.trace(true.T @ fitted[g]) - 1.0) / 2.0
             angles.append(np.arccos(np.clip(cos, -1.0, 1.0)))
@@ -137,8 +139,6 @@ def bench_figures(template_path: str | Path, skeletons_path: str | Path, world_d
             lengths.append(np.linalg.norm(rest[j] - rest[p]) - true)
     used = art["scans/marker_status"] == 1
     residuals = np.linalg.norm(art["scans/marker_residuals"], axis=2)[used]
-    from scanfit.io.assets import MakeHumanAssets
-
     rotations = np.stack(list(segment_rotation_errors(bundle, art, world_dir, MakeHumanAssets()).values()))
     arms = np.tile([name.endswith("twist100") for name in SEGMENT_FRAMES], 2)
     figures |= {"segment_rotation_rms_deg": float(np.degrees(np.sqrt((rotations ** 2).mean()))),
@@ -157,11 +157,6 @@ def swap_figures(project_path: str | Path, template_path: str | Path, subject_id
     """Largest move (mm) of any joint centre of ``subject_id`` when :data:`SWAPPED_PAIR` is
     swapped in its standard scan (``swap_standard_max_move_mm``) or in another scan
     (``swap_other_max_move_mm``), against the fit of the unaltered markers."""
-    from scanfit.stages.ik import subject_markers
-
-    from scanfit.io.inputs import read_project
-    from scanfit.learning.ik import IkSettings, fit_subject
-
     project = read_project(project_path)
     bundle = load_template(template_path)
     names = bundle.template.markers.names
@@ -172,7 +167,7 @@ def swap_figures(project_path: str | Path, template_path: str | Path, subject_id
     pair = [names.index(n) for n in SWAPPED_PAIR]
 
     def fit(markers: np.ndarray) -> np.ndarray:
-        return fit_subject(bundle.skeleton, bundle.markers, rest, markers, standard).joint_centres
+        return fit_skeleton(bundle.skeleton, bundle.markers, rest, markers, standard).joint_centres
 
     clean = fit(measured)
     out = {}
@@ -186,11 +181,7 @@ def swap_figures(project_path: str | Path, template_path: str | Path, subject_id
 def ik_section(world) -> dict:
     """Bench section: fit the world's project with and (two-pose subjects) without the prior
     under ``world.folder/work/bench``, reusing the template there when it is current."""
-    from scanfit.stages import ik, template
-
-    from scanfit.errors import ScanfitError
-    from scanfit.io.inputs import read_project
-    from scanfit.learning.ik import IkSettings
+    from scanfit.stages import template
 
     folder = world.bench
     template_path = folder / "template.h5"
@@ -199,8 +190,8 @@ def ik_section(world) -> dict:
     except ScanfitError:
         template.run(template_path)
     with_prior, without = folder / "skeletons.h5", folder / "skeletons_no_prior.h5"
-    ik.run(world.project, template_path, with_prior, progress=False)
+    run_ik(world.project, template_path, with_prior, progress=False)
     two_pose = tuple(s.id for s in read_project(world.project).subjects if len(s.scans) == 2)
-    ik.run(world.project, template_path, without, IkSettings(use_prior=False), two_pose, progress=False)
+    run_ik(world.project, template_path, without, IkSettings(use_prior=False), two_pose, progress=False)
     return (bench_figures(template_path, with_prior, world.folder, without)
             | (swap_figures(world.project, template_path, two_pose[0]) if two_pose else {}))

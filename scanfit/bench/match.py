@@ -35,11 +35,20 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
+import h5py
 import numpy as np
+import trimesh
 
 from scanfit.geometry import mesh
+from scanfit.geometry.similarity import fit_similarity
 from scanfit.io.artifacts import atomic_output, file_hash, load_template, load_weights, read_artifact
+from scanfit.io.inputs import read_project, read_scan
+from scanfit.io.skeletons import read_poses, scan_markers
 from scanfit.learning import matching
+from scanfit.pipeline import match as match_stage
+from scanfit.pipeline.ik import run as run_ik
+from scanfit.pipeline.skin_init import run as run_skin_init
+from scanfit.world.novel import body_triangles
 
 POSED_DEG = 60.0
 NRICP_SCANS = 6
@@ -69,8 +78,6 @@ class TruthScans:
 
     def of(self, scan_id: str) -> dict:
         if scan_id not in self._read:
-            import h5py
-
             with h5py.File(self.world_dir / "truth" / "scans" / f"{scan_id}.h5", "r") as h5:
                 names = [n.decode() if isinstance(n, bytes) else str(n) for n in h5["pose/angle_names"][()]]
                 angles = dict(zip(names, np.degrees(h5["pose/angles"][()])))
@@ -86,11 +93,6 @@ def nricp_match(bundle, entry, known: tuple[str, ...]) -> tuple[np.ndarray, floa
 
     Returns the matched vertices (V, 3) and the wall and processor seconds it took.
     """
-    import trimesh
-    from scanfit.stages.match import scan_markers
-
-    from scanfit.io.inputs import read_scan
-
     template = bundle.template
     scan = read_scan(entry.mesh, entry.confidence)
     markers = scan_markers(entry, known, template.markers.names)
@@ -149,11 +151,6 @@ def _figures(results: dict[str, tuple[np.ndarray, np.ndarray, float, float]], tr
 def marker_floor(bundle, weights, poses: dict, truths: TruthScans, ids: tuple[str, ...]) -> dict[str, float]:
     """The ``marker_floor`` figures (see the module) over the scans ``ids``, from the template
     ``bundle``, its initial ``weights`` (V, J) and the IK ``poses`` (scan id -> Pose)."""
-    import h5py
-
-    from scanfit.io.inputs import read_project
-    from scanfit.learning.ik import kabsch
-
     template = bundle.template
 
     def warped_onto_truth(start: np.ndarray, surface: matching.ScanSurface, truth: np.ndarray) -> np.ndarray:
@@ -172,7 +169,7 @@ def marker_floor(bundle, weights, poses: dict, truths: TruthScans, ids: tuple[st
         with h5py.File(truths.world_dir / "truth" / "subjects" / f"{subject.id}.h5", "r") as h5:
             body = h5["rest_hm08_body"][()].astype(np.float64)
         truth = body[template.source_vertex]
-        scale, rotation, shift = kabsch(template.vertices, truth, False)
+        scale, rotation, shift = fit_similarity(template.vertices, truth, False)
         floor = warped_onto_truth(scale * template.vertices @ rotation.T + shift, truths.surface(body), truth)
         rest.append(np.linalg.norm(floor - truth, axis=1))
     return {"corr_rms_mm": _rms_mm(posed), "corr_rms_mm_rest": _rms_mm(rest), "n_scans": len(posed),
@@ -182,8 +179,6 @@ def marker_floor(bundle, weights, poses: dict, truths: TruthScans, ids: tuple[st
 def _compatible_confidence(vertices: np.ndarray, faces: np.ndarray, entry, settings: matching.MatchSettings
                            ) -> np.ndarray:
     """Our confidence rule (final stage) applied to another method's matched vertices (V, 3)."""
-    from scanfit.io.inputs import read_scan
-
     scan = read_scan(entry.mesh, entry.confidence)
     surface = matching.ScanSurface(scan.vertices, scan.faces, scan.confidence)
     corr = surface.closest(vertices)
@@ -206,13 +201,9 @@ def bench_figures(template_path: str | Path, weights_path: str | Path, skeletons
     """Run ``scanfit match`` (skinned) on the world's scans (or the named ones), standard
     initialisation on ``standard_scans`` and nricp on ``nricp_scans`` of them (0: none, None:
     all) into ``work`` and return the nested ``match`` figures (see the module)."""
-    from scanfit.stages import match as stage
-
-    from scanfit.world.novel import body_triangles
-
     world_dir, work = Path(world_dir), Path(work)
     bundle = load_template(template_path)
-    entries, known = stage.scan_entries(world_dir / "project.yaml", None)
+    entries, known = match_stage.scan_entries(world_dir / "project.yaml", None)
     entries = [e for e in entries if not scan_ids or e.id in scan_ids]
     ids = tuple(e.id for e in entries)
     truths = TruthScans(world_dir, body_triangles(), bundle.template.source_vertex)
@@ -223,7 +214,7 @@ def bench_figures(template_path: str | Path, weights_path: str | Path, skeletons
                 "ours": {k: same[k] for k in ("surface_rms_mm", "corr_rms_mm", "corr_rms_mm_posed", "n_scans")}}
 
     def matched(init: str, folder: Path, subset: tuple[str, ...]) -> tuple[dict, int]:
-        summary = stage.run(world_dir / "project.yaml", template_path, folder, init, weights_path, skeletons_path,
+        summary = match_stage.run(world_dir / "project.yaml", template_path, folder, init, weights_path, skeletons_path,
                             subset, settings=settings, progress=progress)
         results = {}
         for scan_id in subset:
@@ -237,7 +228,7 @@ def bench_figures(template_path: str | Path, weights_path: str | Path, skeletons
     ours, failed = matched("skinned", work / "matched", ids)
     out: dict = _figures(ours, truths) | {"n_failed": failed}
     out["marker_floor"] = marker_floor(bundle, load_weights(weights_path, bundle),
-                                       stage.read_poses(skeletons_path, bundle), truths, tuple(ours))
+                                       read_poses(skeletons_path, bundle), truths, tuple(ours))
     subset = spread(ids, standard_scans)
     if subset:
         results, failed = matched("standard", work / "matched-standard", subset)
@@ -258,7 +249,7 @@ def match_section(world) -> dict:
     """Bench section: the template, weights and IK poses under ``world.folder/work/bench`` (made
     by the earlier sections, or here when missing), then :func:`bench_figures` on every scan
     (nricp on its default subset)."""
-    from scanfit.stages import ik, skin_init, template
+    from scanfit.stages import template
 
     folder = world.bench
     template_path, weights_path = folder / "template.h5", folder / "weights.h5"
@@ -266,7 +257,7 @@ def match_section(world) -> dict:
     if not template_path.is_file():
         template.run(template_path)
     if not weights_path.is_file():
-        skin_init.run(template_path, weights_path)
+        run_skin_init(template_path, weights_path)
     if not skeletons_path.is_file():
-        ik.run(world.project, template_path, skeletons_path, progress=False)
+        run_ik(world.project, template_path, skeletons_path, progress=False)
     return bench_figures(template_path, weights_path, skeletons_path, world.folder, folder)

@@ -18,7 +18,12 @@ from __future__ import annotations
 import shutil
 from pathlib import Path
 
+import h5py
 import numpy as np
+
+from scanfit.bench.fit import fit_section
+from scanfit.bench.ppca import ppca_section
+from scanfit.io.artifacts import file_hash, load_template, read_artifact, write_artifact
 
 INPUTS = ("template.h5", "weights.h5", "skeletons.h5")
 
@@ -27,10 +32,6 @@ def write_oracle_matches(bench: Path, out: Path, truth: Path) -> list[str]:
     """For every ``bench/matched/<scan>.h5``, ``out/matched/<scan>.h5`` holding the scan's true
     correspondences (V, 3) with the real match's confidence (V,) and initial vertices, and
     copies of the template, weights and skeletons beside them; returns the scan ids."""
-    import h5py
-
-    from scanfit.io.artifacts import file_hash, load_template, read_artifact, write_artifact
-
     (out / "matched").mkdir(parents=True, exist_ok=True)
     for name in INPUTS:
         shutil.copyfile(bench / name, out / name)
@@ -54,9 +55,6 @@ def write_oracle_matches(bench: Path, out: Path, truth: Path) -> list[str]:
 
 def oracle_section(world) -> dict:
     """Bench section (module docstring): ``{"fit": ..., "ppca": ..., "n_scans": ...}``."""
-    from scanfit.bench.fit import fit_section
-    from scanfit.bench.ppca import ppca_section
-
     bench = world.bench
     missing = [n for n in INPUTS if not (bench / n).is_file()]
     if missing or not any((bench / "matched").glob("*.h5")):

@@ -22,6 +22,7 @@ same cost). The batch poses blend pairs of the world's IK poses at random.
 """
 from __future__ import annotations
 
+import os
 import resource
 import time
 from pathlib import Path
@@ -29,6 +30,9 @@ from pathlib import Path
 import numpy as np
 
 from scanfit.body.model import BodyModel
+from scanfit.io.artifacts import load_character, load_model, load_template, load_weights
+from scanfit.io.skeletons import read_poses
+from scanfit.learning import fit
 
 BATCH = 1000
 BATCH_REPEATS = 3
@@ -39,11 +43,6 @@ CHECKED = 100      # batch poses whose float32 meshes are compared with float64
 def bench_model(folder: Path) -> tuple[BodyModel, str, np.ndarray]:
     """(model, where it came from, IK poses (S, Q) of the world's scans) from the artifacts in
     ``folder`` (a world's work/bench); raises FileNotFoundError naming what is missing."""
-    from scanfit.stages.match import read_poses
-
-    from scanfit.io.artifacts import load_character, load_model, load_template, load_weights
-    from scanfit.learning import fit
-
     needed = [folder / n for n in ("template.h5", "weights.h5", "skeletons.h5")]
     missing = [str(p) for p in needed if not p.is_file()]
     if missing:
@@ -105,8 +104,6 @@ def _batch_rate(ident, poses: np.ndarray) -> tuple[float, float, float, np.ndarr
 
 def pose_section(world) -> dict:
     """Bench section: posing speed and memory at the template's size (see the module doc)."""
-    import os
-
     folder = world.bench
     try:
         model, source, poses = bench_model(folder)

@@ -25,9 +25,9 @@ variables") when one is there: the workflow's ``characters/<id>.h5``, else the f
   one and the two-pose subjects' own kinds (standing, seated). Why: the paper's Fig. 5 poses
   were "drawn from a motion capture sequence" that the 69-pose subject covers, so the model
   is asked for poses within the range it learned, never a posed subject's own; poses drawn
-  afresh from :func:`scanfit.world.poses.random_pose` (the previous choice) put the shoulder
-  27-77° from every corrective key (RBF width 34°), where k ≈ 0 and ours = ssd by construction.
-  Beside the issue's all-vertex figure, which keeps the matching stage's tangential error
+  afresh from :func:`scanfit.world.poses.random_pose` would put the shoulder 27-77° from every
+  corrective key (RBF width 34°), where k ≈ 0 and ours = ssd by construction.
+  Beside the all-vertex figure, which keeps the matching stage's tangential error
   (~10 mm in the subject's own standing scan, ``standing_rms_mm``), two figures meant to be
   free of it (identity-independent):
   ``novel_pose_surface_rms_mm`` the distance of the posed model's vertices to the true posed
@@ -43,10 +43,26 @@ Reads ``truth/`` — for benchmarking only.
 """
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
+import h5py
 import numpy as np
+
+from scanfit.bench.fit import arm_mask
+from scanfit.body.landmarks import CAESAR_LANDMARKS
+from scanfit.body.skeleton import forward_kinematics
+from scanfit.geometry import mesh
+from scanfit.io.artifacts import load_character, load_model, load_template
+from scanfit.io.inputs import read_project
+from scanfit.io.skeletons import scan_markers
+from scanfit.learning import fit, ik
+from scanfit.learning.ppca import PPCA
+from scanfit.learning.subject_fit import fit_structure, pattern_weights
+from scanfit.pipeline.fit_subject import run as fit_new_subject
+from scanfit.pipeline.ppca import load_ppca_job, run_job
+from scanfit.world.novel import body_triangles, transferred_poses
 
 HOLDOUT = 2          # two-pose subjects held out of training (the last ones)
 NOVEL_SUBJECTS = 3   # two-pose training subjects posed in novel poses
@@ -81,14 +97,11 @@ class PosedSubject:
 def _linear_parts(structure, bones: np.ndarray, weights: np.ndarray, poses: np.ndarray) -> np.ndarray:
     """(P, V, 3, 3) linear part of each vertex's blended skinning transform sum_j s_ij M_j M̄_j^-1
     at poses (P, Q): how a small dress-space displacement of the vertex moves when posed."""
-    from scanfit.body.skeleton import forward_kinematics
-    from scanfit.learning.fit import weight_matrix
-
     skel = structure.skeleton
     frames = forward_kinematics(skel, poses, bones)
     dress = forward_kinematics(skel, skel.zero_pose()[None], bones)[0]
     rot = (frames[..., :3, :3] @ np.swapaxes(dress[:, :3, :3], -1, -2)).reshape(len(poses), -1, 9)
-    w = weight_matrix(structure, weights)
+    w = fit.weight_matrix(structure, weights)
     return np.stack([np.asarray(w @ r).reshape(-1, 3, 3) for r in rot])
 
 
@@ -113,12 +126,6 @@ def novel_pose_figures(body, structure, bundle, subjects: list[PosedSubject], ma
     ``truth_pose_dependent_rms_mm.identity``: how far each subject's true pose-dependent
     deformation is from the many-pose subject's in the same pose, the most that learning its
     identity dependence can gain over transferring one person's exactly."""
-    from scanfit.bench.fit import arm_mask
-    from scanfit.geometry import mesh
-    from scanfit.learning import fit, ik
-    from scanfit.learning.subject_fit import pattern_weights
-    from scanfit.world.novel import body_triangles
-
     arm = arm_mask(bundle)
     weights = pattern_weights(structure, body.weights)
     _, _, k_many = body.character(body.subject(many_id))
@@ -130,18 +137,12 @@ def novel_pose_figures(body, structure, bundle, subjects: list[PosedSubject], ma
         "novel_pose_rms_mm", "novel_pose_change_rms_mm", "novel_pose_surface_rms_mm", "standing_rms_mm",
         "standing_surface_rms_mm")}
     triangles = body_triangles()
-
-    def surface_sq(points: np.ndarray, surfaces: list[np.ndarray]) -> np.ndarray:
-        """(P, V) squared distances of posed vertices (P, V, 3) to the true bodies' surfaces."""
-        return np.stack([((mesh.closest_points(b, triangles, x)[0] - x) ** 2).sum(axis=-1)
-                         for b, x in zip(surfaces, points)])
-
     truth_change, identity_change = [], []
     for subj in subjects:
         dress, bones, k_own = body.character(body.subject(subj.id))
         measured = np.stack([subj.standard_markers] + [p.markers for p in subj.novel])
         # IK of the standing scan and the novel poses together (shared bones), as fit-subject starts.
-        q0 = ik.fit_subject(bundle.skeleton, bundle.markers, rest, measured, 0).poses
+        q0 = ik.fit_skeleton(bundle.skeleton, bundle.markers, rest, measured, 0).poses
         truth = np.stack([subj.standard_truth] + [p.correspondence for p in subj.novel])
         surfaces = [subj.standard_body] + [p.body for p in subj.novel]
         truth_change += [((p.correspondence - p.enveloped) ** 2).sum(axis=-1) for p in subj.novel]
@@ -160,28 +161,36 @@ def novel_pose_figures(body, structure, bundle, subjects: list[PosedSubject], ma
             figures["standing_rms_mm"][name].append((residual[0] ** 2).sum(axis=-1)[None])
             figures["novel_pose_rms_mm"][name].append((residual[1:] ** 2).sum(axis=-1))
             figures["novel_pose_change_rms_mm"][name].append(((residual[1:] - carried) ** 2).sum(axis=-1))
-            surface = surface_sq(model, surfaces)
+            surface = _surface_sq(model, surfaces, triangles)
             figures["standing_surface_rms_mm"][name].append(surface[:1])
             figures["novel_pose_surface_rms_mm"][name].append(surface[1:])
+    pose_dependent = {"all": truth_change} | ({"identity": identity_change} if many_novel is not None else {})
+    return _summarised(figures, pose_dependent, arm)
+
+
+def _surface_sq(points: np.ndarray, surfaces: list[np.ndarray], triangles: np.ndarray) -> np.ndarray:
+    """(P, V) squared distances of posed vertices (P, V, 3) to the true bodies' surfaces
+    (vertices (H, 3) each, on ``triangles``)."""
+    return np.stack([((mesh.closest_points(b, triangles, x)[0] - x) ** 2).sum(axis=-1)
+                     for b, x in zip(surfaces, points)])
+
+
+def _summarised(figures: dict, truth: dict, arm: np.ndarray) -> dict:
+    """RMS (mm) of every figure's squared distances per variant, all vertices and ``arm`` (V,)
+    ones; ``truth``: the truth's pose-dependent squared sizes, ``all`` and (optionally)
+    ``identity``."""
     out = {key: {name: _rms_mm(sq) for name, sq in per.items()}
            | {f"{name}_arm": _rms_mm([s[:, arm] for s in sq]) for name, sq in per.items()}
            for key, per in figures.items()}
-    truth = {"all": _rms_mm(truth_change), "arm": _rms_mm([s[arm] for s in truth_change])}
-    if many_novel is not None:
-        truth |= {"identity": _rms_mm(identity_change), "identity_arm": _rms_mm([s[arm] for s in identity_change])}
-    return out | {"truth_pose_dependent_rms_mm": truth}
+    rows = {"all": _rms_mm(truth["all"]), "arm": _rms_mm([s[arm] for s in truth["all"]])}
+    if "identity" in truth:
+        rows |= {"identity": _rms_mm(truth["identity"]), "identity_arm": _rms_mm([s[arm] for s in truth["identity"]])}
+    return out | {"truth_pose_dependent_rms_mm": rows}
 
 
 def ppca_section(world, iterations: int = 4, folder: Path | None = None) -> dict:
     """Bench section (module docstring) on the artifacts under ``world.folder/work/bench`` (or
     ``folder``); skipped when an earlier section's artifact is missing."""
-    import time
-
-    from scanfit.stages.ppca import load_ppca_job, run_job
-
-    from scanfit.io.inputs import read_project
-    from scanfit.learning.ppca import PPCA
-
     folder = world.bench if folder is None else Path(folder)
     proj = read_project(world.project)
     needed = [folder / n for n in ("template.h5", "weights.h5", "skeletons.h5")]
@@ -209,18 +218,6 @@ def model_figures(world, model_path, character_path=None, folder: Path | None = 
     subjects but the :data:`HOLDOUT` last two-pose ones); ``character_path``: the many-pose
     subject's character, for the single_character variant (None: without it); ``folder``: where
     the template is (``world.folder/work/bench`` by default)."""
-    import time
-
-    import h5py
-    from scanfit.stages.fit_subject import run as fit_new_subject
-    from scanfit.stages.match import scan_markers
-
-    from scanfit.body.landmarks import CAESAR_LANDMARKS
-    from scanfit.io.artifacts import load_character, load_model, load_template
-    from scanfit.io.inputs import read_project
-    from scanfit.learning.subject_fit import fit_structure
-    from scanfit.world.novel import transferred_poses
-
     start = time.perf_counter()
     folder = world.bench if folder is None else Path(folder)
     proj = read_project(world.project)

@@ -21,7 +21,10 @@ import scipy.sparse as sp
 
 from scanfit.body.skeleton import Skeleton, forward_kinematics, forward_kinematics_jacobian, joint_centres
 from scanfit.body.skinning import lbs, rigid_inverse
-from scanfit.learning.ik import kabsch
+from scanfit.geometry.similarity import fit_similarity
+from scanfit.io.artifacts import load_template, load_weights, read_artifact
+from scanfit.learning.skin_weights import weight_figures
+from scanfit.pipeline.skin_init import run as run_skin_init
 
 
 def fit_pose(skeleton: Skeleton, bones: np.ndarray, dress: np.ndarray, weights: sp.csr_matrix,
@@ -34,7 +37,7 @@ def fit_pose(skeleton: Skeleton, bones: np.ndarray, dress: np.ndarray, weights: 
     from scipy.spatial.transform import Rotation
 
     q = skeleton.zero_pose()
-    _, rot, trans = kabsch(dress, target, scale=False)
+    _, rot, trans = fit_similarity(dress, target, scale=False)
     x, y, z, w = Rotation.from_matrix(rot).as_quat()
     quat = np.array([w, x, y, z]) * (1.0 if w >= 0 else -1.0)  # w >= 0: far from (1 + d0) = 0
     centre = skeleton.root_position
@@ -128,9 +131,6 @@ def bench_figures(template_path: str | Path, weights_path: str | Path, world_dir
                   ) -> dict[str, float]:
     """The ``skin_init`` figures: max_outside_region, max_sum_error, seconds (of the solve, from
     the artifact) and, when ``world_dir`` holds a world's truth, lbs_rms_mm (see the module)."""
-    from scanfit.io.artifacts import load_template, load_weights, read_artifact
-    from scanfit.learning.skin_weights import weight_figures
-
     bundle = load_template(template_path)
     weights = load_weights(weights_path, bundle)
     figures = weight_figures(weights, bundle.influence, bundle.template.mirror, bundle.skeleton.joint_mirror)
@@ -146,10 +146,10 @@ def bench_figures(template_path: str | Path, weights_path: str | Path, world_dir
 def skin_init_section(world) -> dict[str, float]:
     """Bench section: build the template and the initial weights under
     ``world.folder/work/bench`` (ignored by git in the sample project) and score them."""
-    from scanfit.stages import skin_init, template
+    from scanfit.stages import template
 
     folder = world.bench
     template_path, weights_path = folder / "template.h5", folder / "weights.h5"
     template.run(template_path)
-    skin_init.run(template_path, weights_path)
+    run_skin_init(template_path, weights_path)
     return bench_figures(template_path, weights_path, world.folder)

@@ -20,6 +20,8 @@ from typing import Callable
 import numpy as np
 
 from scanfit.errors import ScanfitError
+from scanfit.io.assets import cache_dir
+from scanfit.pipeline.check import run as run_check
 from scanfit.world.build import build_world, get_preset
 
 
@@ -57,8 +59,6 @@ def read_world_summary(folder: Path) -> dict | None:
 
 def default_world_folder(preset: str, seed: int) -> Path:
     """Where ``bench`` keeps a reusable world when no ``--world`` is given."""
-    from scanfit.io.assets import cache_dir
-
     return cache_dir() / "worlds" / f"{preset}-seed{seed}"
 
 
@@ -100,10 +100,8 @@ def world_section(world: World) -> dict:
 
 def check_section(world: World) -> dict:
     """``scanfit check`` on the world's project: every scan and marker file must read back."""
-    from scanfit.stages.check import run
-
     start = time.perf_counter()
-    summary = run(world.project)
+    summary = run_check(world.project)
     return {"n_scans_valid": len(summary["scans"]), "seconds": time.perf_counter() - start}
 
 

@@ -19,12 +19,14 @@ from __future__ import annotations
 
 import numpy as np
 
+from scanfit.errors import ScanfitError
+from scanfit.io.artifacts import load_model
+from scanfit.learning.trends import edit_weight, fit_trend, measure
+
 EDIT_KG = 10.0
 
 
 def _edits(model, trend, hold_height: bool, exact_weight: bool = False) -> dict:
-    from scanfit.learning.trends import edit_weight, measure
-
     rows = {}
     for sid in trend.subjects:
         x = model.subject(sid)
@@ -40,10 +42,6 @@ def _edits(model, trend, hold_height: bool, exact_weight: bool = False) -> dict:
 
 def trend_section(world) -> dict:
     """Bench section: +EDIT_KG weight edits of every training subject (see the module doc)."""
-    from scanfit.errors import ScanfitError
-    from scanfit.io.artifacts import load_model
-    from scanfit.learning.trends import fit_trend
-
     path = world.bench / "model.h5"
     if not path.is_file():
         return {"skipped": f"missing inputs: {path} (the ppca section's model)"}

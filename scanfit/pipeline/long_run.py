@@ -1,4 +1,4 @@
-"""What the resumable stages (fit, ppca) share while they run: signals, log, checkpoint timing.
+"""What the resumable stages (match, fit, ppca) share while they run: signals, log, checkpoint timing.
 
 A batch scheduler sends SIGTERM before it kills a job, and a user presses Ctrl-C; either is
 noted (not raised) so that the stage can finish its current step, write a checkpoint and exit
@@ -7,11 +7,34 @@ with :data:`INTERRUPTED`. Messages go to the terminal and are appended to ``<out
 from __future__ import annotations
 
 import signal
+import threading
 import time
+from contextlib import ExitStack, contextmanager
 from pathlib import Path
-from typing import Callable
+from typing import Callable, Iterator
 
 INTERRUPTED = 75  # exit status after a signal: checkpoint written, rerun to continue (EX_TEMPFAIL)
+
+
+@contextmanager
+def stop_on_signals() -> Iterator[dict]:
+    """Within the block, SIGTERM and SIGINT only record their number in the yielded dict
+    (``{"signal": None}`` until one arrives), so work can stop at a clean point. Outside the
+    main thread (where handlers cannot be installed) signals keep their usual effect."""
+    stop: dict = {"signal": None}
+    if threading.current_thread() is not threading.main_thread():
+        yield stop
+        return
+
+    def handler(signum, _frame):
+        stop["signal"] = signum
+
+    previous = {s: signal.signal(s, handler) for s in (signal.SIGTERM, signal.SIGINT)}
+    try:
+        yield stop
+    finally:
+        for s, h in previous.items():
+            signal.signal(s, h)
 
 
 class LongRun:
@@ -22,21 +45,22 @@ class LongRun:
         self.log_path = Path(out).with_name(Path(out).name + ".log")
         self.echo = echo
         self.checkpoint_every = checkpoint_every
-        self.stopped_by: int | None = None
+        self._stop: dict = {"signal": None}
         self._last_checkpoint = time.monotonic()
 
+    @property
+    def stopped_by(self) -> int | None:
+        """The number of the signal that arrived within the block, None until one does."""
+        return self._stop["signal"]
+
     def __enter__(self) -> "LongRun":
-        self._previous = {s: signal.signal(s, self._note) for s in (signal.SIGTERM, signal.SIGINT)}
-        self._log = open(self.log_path, "a")
+        self._context = ExitStack()
+        self._stop = self._context.enter_context(stop_on_signals())
+        self._log = self._context.enter_context(open(self.log_path, "a"))
         return self
 
     def __exit__(self, *exc) -> None:
-        self._log.close()
-        for s, handler in self._previous.items():
-            signal.signal(s, handler)
-
-    def _note(self, signum, _frame) -> None:
-        self.stopped_by = signum
+        self._context.close()
 
     def say(self, message: str) -> None:
         self.echo(message)
