@@ -1,23 +1,12 @@
 """``scanfit bench``: run every existing stage on a sample world and score it against the truth."""
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import click
 
-from scanfit.bench.suite import format_table, run_bench
-from scanfit.io.artifacts import atomic_output
+from scanfit.bench.suite import format_table, run_bench, write_report
 from scanfit.world.build import PRESETS
-
-
-def run(preset: str = "small", out: str | Path = "report.json", seed: int = 0,
-        world: str | Path | None = None, progress: bool = True, only: tuple[str, ...] = ()) -> dict:
-    """Write the JSON report to ``out`` and return it."""
-    report = run_bench(preset, seed, Path(world) if world else None, progress, only)
-    with atomic_output(out) as tmp:
-        tmp.write_text(json.dumps(report, indent=2))
-    return report
 
 
 @click.command("bench")
@@ -31,6 +20,7 @@ def run(preset: str = "small", out: str | Path = "report.json", seed: int = 0,
               "outputs earlier ones left in <world>/work/bench")
 def command(preset: str, seed: int, out: str, world: str | None, only: tuple[str, ...]) -> None:
     """Score the pipeline on a simulated world with ground truth; print a table, write JSON."""
-    report = run(preset, out, seed, world, only=only)
+    report = run_bench(preset, seed, Path(world) if world else None, only=only)
+    write_report(report, out)
     click.echo(format_table(report))
     click.echo(f"report written to {out}")

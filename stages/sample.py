@@ -1,17 +1,9 @@
-"""``scanfit sample build DIR``: write a simulated sample project with ground truth (DESIGN §4)."""
+"""``scanfit sample build DIR``: write a simulated sample project with ground truth."""
 from __future__ import annotations
-
-from pathlib import Path
 
 import click
 
 from scanfit.world.build import PRESETS, build_world
-
-
-def run(folder: str | Path, preset: str = "small", seed: int = 0, force: bool = False,
-        progress: bool = True) -> dict:
-    """Build the world; return its summary (see :func:`scanfit.world.build.build_world`)."""
-    return build_world(folder, preset, seed=seed, force=force, progress=progress)
 
 
 @click.group("sample")
@@ -27,7 +19,7 @@ def command() -> None:
 @click.option("--force", is_flag=True, help="replace the contents of an existing non-empty FOLDER")
 def build(folder: str, preset: str, seed: int, force: bool) -> None:
     """Write a complete scanfit project into FOLDER, and its ground truth into FOLDER/truth."""
-    summary = run(folder, preset, seed, force)
+    summary = build_world(folder, preset, seed=seed, force=force, progress=True)
     click.echo(f"{summary['n_scans']} scans of {summary['n_subjects']} subjects in {folder} "
                f"({summary['build_seconds']:.0f} s); observed fraction "
                f"{summary['observed_fraction_mean']:.2f} (min {summary['observed_fraction_min']:.2f}, "

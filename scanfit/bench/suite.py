@@ -20,6 +20,7 @@ from typing import Callable
 import numpy as np
 
 from scanfit.errors import ScanfitError
+from scanfit.io.artifacts import atomic_output
 from scanfit.io.assets import cache_dir
 from scanfit.pipeline.check import run as run_check
 from scanfit.world.build import build_world, get_preset
@@ -141,6 +142,12 @@ def run_bench(preset: str = "small", seed: int = 0, world_folder: Path | None = 
         except ScanfitError as exc:
             report[name] = {"error": str(exc)}
     return report
+
+
+def write_report(report: dict, out: str | Path) -> None:
+    """Write ``report`` as indented JSON to ``out``, atomically."""
+    with atomic_output(out) as tmp:
+        tmp.write_text(json.dumps(report, indent=2))
 
 
 def format_table(report: dict) -> str:

@@ -192,7 +192,7 @@ def _match_all(entries: list[ScanEntry], known: tuple[str, ...], start: _Start, 
     from tqdm import tqdm
 
     # The skinned template's proportions follow the subject's bones (matching.bone_stretches);
-    # artifacts made before that kept the template's and are not up to date.
+    # the parameter says so, and an artifact without it (the template's proportions) is not up to date.
     parameters = ({"init": start.label} | ({"proportions": "bone_stretches"} if start.label == "skinned" else {})
                   | settings.as_dict())
     summary: dict = {"matched": [], "skipped": [], "failed": {}, "seconds": {}, "interrupted": None,
