@@ -16,7 +16,7 @@ from __future__ import annotations
 import numpy as np
 import scipy.sparse as sp
 
-from scanfit.body.skeleton import Skeleton, forward_kinematics, joint_centres
+from scanfit.body.skeleton import Skeleton, rest_joint_centres
 from scanfit.body.source import BodySource
 from scanfit.errors import ScanfitError
 from scanfit.geometry import mesh
@@ -71,12 +71,6 @@ def _source_bones(joint: str) -> list[str]:
     return [bone.format(s=side) for bone in _SOURCE_BONES[base]]
 
 
-def _rest_centres(skeleton: Skeleton) -> np.ndarray:
-    """(J, 3) joint centres at the zero pose with the rest bones."""
-    frames = forward_kinematics(skeleton, skeleton.zero_pose()[None], skeleton.rest_bones())
-    return joint_centres(frames)[0]
-
-
 def joint_weights(source_vertex: np.ndarray, skeleton: Skeleton, assets: BodySource) -> np.ndarray:
     """MakeHuman's game_engine weights summed per skeleton joint, on template vertices.
 
@@ -99,7 +93,7 @@ def joint_weights(source_vertex: np.ndarray, skeleton: Skeleton, assets: BodySou
 
 def _split_masks(vertices: np.ndarray, skeleton: Skeleton) -> np.ndarray:
     """(V, J) bool: True where a split joint keeps a vertex (everywhere for other joints)."""
-    centres = _rest_centres(skeleton)
+    centres = rest_joint_centres(skeleton)
     keep = np.ones((len(vertices), skeleton.n_joints), dtype=bool)
     for j, name in enumerate(skeleton.joint_names):
         base, side = _split_name(name)
@@ -182,7 +176,7 @@ def deformation_regions(influence: np.ndarray, skeleton: Skeleton,
     influence: (V, J) bool from :func:`influence_regions`. Returns (V, K) bool, the union of
     the influence regions of each joint in ``joints`` and its neighbours, and the K names.
     """
-    centres = _rest_centres(skeleton)
+    centres = rest_joint_centres(skeleton)
     cols = [influence[:, _neighbours(skeleton, centres, skeleton.index(name))].any(axis=1)
             for name in joints]
     return np.stack(cols, axis=1), list(joints)

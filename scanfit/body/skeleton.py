@@ -319,6 +319,11 @@ def joint_centres(frames: np.ndarray) -> np.ndarray:
     return frames[..., :3, 3]
 
 
+def rest_joint_centres(skeleton: Skeleton) -> np.ndarray:
+    """(J, 3) joint centres, metres, at the dress pose with the rest bones."""
+    return joint_centres(forward_kinematics(skeleton, skeleton.zero_pose()[None], skeleton.rest_bones()))[0]
+
+
 def _pose_only(skeleton: Skeleton, q: np.ndarray) -> np.ndarray:
     """x = [q | 0] (P, Q + B): a pose with the bone DOFs (the carrying angles) at zero."""
     return np.concatenate([q, np.zeros((len(q), skeleton.n_bone_dofs))], axis=1)

@@ -33,7 +33,7 @@ from scanfit import __version__
 from scanfit.body.correctives import Correctives
 from scanfit.body.landmarks import Markers
 from scanfit.body.model import BodyModel
-from scanfit.body.skeleton import Skeleton, forward_kinematics, joint_centres
+from scanfit.body.skeleton import Skeleton, rest_joint_centres
 from scanfit.body.template import Template
 from scanfit.errors import ScanfitError
 from scanfit.io.assets import sha256_of
@@ -230,7 +230,7 @@ class TemplateBundle:
 def template_datasets(bundle: TemplateBundle) -> dict[str, np.ndarray]:
     """The datasets of a template artifact for ``bundle`` (see ``SCHEMAS['template']``)."""
     template, skeleton = bundle.template, bundle.skeleton
-    rest = joint_centres(forward_kinematics(skeleton, skeleton.zero_pose()[None], skeleton.rest_bones()))[0]
+    rest = rest_joint_centres(skeleton)
     return {
         "mesh/vertices": template.vertices,
         "mesh/faces": template.faces,
@@ -376,7 +376,7 @@ def model_datasets(model: BodyModel) -> dict[str, np.ndarray]:
     """The datasets of a model artifact for ``model`` (:class:`scanfit.body.model.BodyModel`);
     write it with ``write_artifact(path, "model", ..., attributes={"status": ...})``."""
     skel, corr = model.skeleton, model.correctives
-    rest = joint_centres(forward_kinematics(skel, skel.zero_pose()[None], skel.rest_bones()))[0]
+    rest = rest_joint_centres(skel)
     out = {"skeleton/joint_centre_names": list(skel.cube_names), "skeleton/joint_centres": rest,
            "faces": np.asarray(model.faces, dtype=np.int64),
            **weights_datasets(model.weights, model.joint_names),

@@ -35,7 +35,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from scanfit.body.correctives import chordal_angles
-from scanfit.body.skeleton import Skeleton, forward_kinematics, local_rotation_jacobian, local_rotations
+from scanfit.body.skeleton import Skeleton, local_rotation_jacobian, local_rotations, rest_joint_centres
 from scanfit.errors import ScanfitError
 
 # Skeleton joints a BVH joint can drive, and the skinning frame that ends each one's chain
@@ -364,7 +364,7 @@ def retarget(motion: Motion, skeleton: Skeleton, mapping: Mapping[str, str | Non
     driven = {TARGETS[t]: motion.names.index(n) for n, t in names.items() if t is not None}
     frame_target = {TARGETS[t]: t for t in TARGETS}
     rest_file = motion.rest_positions()
-    rest_ours = _rest_centres(skeleton)
+    rest_ours = rest_joint_centres(skeleton)
     if scale is None:
         rows = list(driven.values())
         ours = [skeleton.index(j) for j in driven]
@@ -393,10 +393,6 @@ def retarget(motion: Motion, skeleton: Skeleton, mapping: Mapping[str, str | Non
         error = np.maximum(error, chordal_angles(achieved, relative))
         solved_world[j] = parent_world @ achieved
     return Retargeted(q, error, scale, motion.frame_time, names)
-
-
-def _rest_centres(skeleton: Skeleton) -> np.ndarray:
-    return forward_kinematics(skeleton, skeleton.zero_pose()[None], skeleton.rest_bones())[0, :, :3, 3]
 
 
 def _rest_alignment(frame: str, frame_target: dict, driven: dict, skeleton: Skeleton,
