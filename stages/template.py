@@ -2,39 +2,11 @@
 from __future__ import annotations
 
 import time
-from pathlib import Path
 
 import click
 
-from scanfit.io import assets as mh
-from scanfit.io.artifacts import TemplateBundle, load_template, template_datasets, write_artifact
-
-
-def build_bundle(assets: mh.MakeHumanAssets, target_vertices: int = 7000) -> TemplateBundle:
-    """The template mesh M with its markers, dress skeleton and regions, from HM08."""
-    from scanfit.body.regions import deformation_regions, influence_regions
-    from scanfit.body.skeleton import Skeleton
-    from scanfit.body.template_build import build_template
-    from scanfit.learning.ik import build_marker_model
-
-    template = build_template(assets, target_vertices=target_vertices)
-    skeleton = Skeleton.from_assets(assets)
-    influence, influence_names = influence_regions(template.vertices, template.faces,
-                                                   template.source_vertex, skeleton, assets)
-    deformation, deformation_names = deformation_regions(influence, skeleton)
-    return TemplateBundle(None, template, skeleton, influence, tuple(influence_names),
-                          deformation, tuple(deformation_names),
-                          build_marker_model(assets, template, skeleton))
-
-
-def run(out: str | Path, target_vertices: int = 7000, source: str | None = None) -> TemplateBundle:
-    """Build the template and write it atomically to ``out``."""
-    assets = mh.MakeHumanAssets(source)
-    bundle = build_bundle(assets, target_vertices)
-    write_artifact(out, "template", template_datasets(bundle), template_hash=bundle.hash,
-                   parameters={"target_vertices": target_vertices},
-                   inputs={f"anny=={mh.ANNY_VERSION}": mh.ANNY_SHA256})
-    return bundle
+from scanfit.io.artifacts import load_template
+from scanfit.pipeline.template import run
 
 
 @click.group("template")

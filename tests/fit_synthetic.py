@@ -24,7 +24,7 @@ class Synthetic:
 @functools.lru_cache(maxsize=None)
 def template_bundle(vertices: int = 1500):
     """A coarse template, built once per test session."""
-    from scanfit.stages.template import build_bundle
+    from scanfit.pipeline.template import build_bundle
 
     from scanfit.io.assets import default_assets
 

@@ -8,7 +8,7 @@ from scipy.spatial.transform import Rotation
 from scanfit.body.skeleton import Skeleton, forward_kinematics, joint_centres
 from scanfit.body.skinning import rigid_points
 from scanfit.io.assets import MakeHumanAssets
-from scanfit.learning import ik
+from scanfit.learning import ik, ik_energy, joint_regressor, levenberg_marquardt, marker_model
 
 # Priors too weak to bias an exact fit; the quaternion gauge is kept.
 LOOSE = ik.IkSettings(use_prior=False, offset_sigma_m=1e3, pose_sigma_rad=1e3, clavicle_sigma_rad=1e3,
@@ -29,7 +29,7 @@ def world(skel):
     """Two markers on every joint that may carry markers, a regressor of the joints from
     synthetic bodies, and a subject in five poses with bones 5 % longer than the template's."""
     rng = np.random.default_rng(0)
-    carriers = [j for j, n in enumerate(skel.joint_names) if n not in ik._NO_MARKERS]
+    carriers = [j for j, n in enumerate(skel.joint_names) if n not in marker_model._NO_MARKERS]
     joint = np.repeat(carriers, 2)
     offsets = rng.normal(0.0, 0.06, (len(joint), 3))
     rest = rest_centres(skel, skel.rest_bones())[joint] + offsets
@@ -39,10 +39,11 @@ def world(skel):
     bodies = [skel.rest_bones() * rng.uniform(0.9, 1.1) for _ in range(30)]
     landmarks = np.stack([rest_centres(skel, b)[joint] + offsets * b[0] / skel.rest_bones()[0] for b in bodies])
     centres = np.stack([rest_centres(skel, b)[rows] for b in bodies])
-    support = ik.regressor_support(skel, joint, rest, joints, 6)
-    weights = ik.fit_joint_regressor(landmarks, centres, support, 1e-3)
-    rms = ik.cross_validated_rms(landmarks, centres, support, 1e-3)
-    model = ik.MarkerModel(joint, ik.JointRegressor(joints, weights, landmarks, centres, 1e-3, rms))
+    support = joint_regressor.regressor_support(skel, joint, rest, joints, 6)
+    weights = joint_regressor.fit_joint_regressor(landmarks, centres, support, 1e-3)
+    rms = joint_regressor.cross_validated_rms(landmarks, centres, support, 1e-3)
+    regressor = joint_regressor.JointRegressor(joints, weights, landmarks, centres, 1e-3, rms)
+    model = marker_model.MarkerModel(joint, regressor)
 
     b = skel.rest_bones() * 1.05
     b[[k for k, n in enumerate(skel.bone_dof_names) if n.endswith("carrying")]] = [0.05, -0.03, 0.02, -0.04]
@@ -56,7 +57,7 @@ def world(skel):
 
 
 def fit(skel, w, measured, settings=LOOSE, standard=None):
-    return ik.fit_subject(skel, w["model"], w["rest"], measured, standard, settings)
+    return ik.fit_skeleton(skel, w["model"], w["rest"], measured, standard, settings)
 
 
 def test_recovers_bones_and_poses_without_noise(skel, world):
@@ -127,7 +128,8 @@ def test_regressor_refits_without_missing_landmarks(world):
     usable[np.flatnonzero(r.weights[0])[0]] = False
     partial, ok = r.predict(body, usable)
     assert ok.all()
-    refit = ik.fit_joint_regressor(r.train_landmarks, r.train_centres, (r.weights != 0) & usable, r.noise_m)
+    refit = joint_regressor.fit_joint_regressor(r.train_landmarks, r.train_centres, (r.weights != 0) & usable,
+                                                r.noise_m)
     np.testing.assert_allclose(partial, refit @ body, atol=1e-9)
     assert (refit[:, ~usable] == 0).all()
     np.testing.assert_allclose(r.weights.sum(axis=1), 1.0)
@@ -142,7 +144,7 @@ def noisy_problem(skel, world, n_scans, standard):
     rows, targets, sigmas, _ = ik._prior_targets(skel, model.regressor, measured[0],
                                                  np.ones(len(measured[0]), bool), 0.003)
     assert len(rows) == len(model.regressor.joints)
-    problem = ik._Problem(skel, model.marker_joint, measured, world["rest"] * 0.1, ik.IkSettings(),
+    problem = ik_energy.Problem(skel, model.marker_joint, measured, world["rest"] * 0.1, ik.IkSettings(),
                           np.arange(len(rows)) % n_scans, rows, targets, sigmas,
                           *ik.bone_prior(skel, 1.02, 0.15), standard)
     x = problem.join(world["b"], world["q"][:n_scans] + rng.normal(0, 0.05, (n_scans, skel.n_pose_dofs)),
@@ -156,18 +158,18 @@ def test_block_step_equals_the_dense_solve(skel, world, standard):
     the dense solution, over all unknowns and over the poses alone."""
     problem, x, _ = noisy_problem(skel, world, 4, standard)
     active = np.ones(problem.measured.shape[:2], dtype=bool)
-    terms = ik._terms(problem, x, active)
+    terms = ik_energy.terms(problem, x, active)
     n_b, n_q = skel.n_bone_dofs, skel.n_pose_dofs
     poses_only = np.zeros(len(x), dtype=bool)
     poses_only[n_b:n_b + 4 * n_q] = True
     for free in (np.ones(len(x), dtype=bool), poses_only):
-        blocks, shared = ik._pose_blocks(problem, free)
+        blocks, shared = levenberg_marquardt.pose_blocks(problem, free)
         assert len(blocks) == (3 if standard is not None else 4)
         jac = terms.jac[:, free]
         h, g = (jac.T @ jac).tocsr(), jac.T @ terms.r
         dense = h.toarray() + 0.01 * np.diag(h.diagonal() + 1e-9)
         expected = np.linalg.solve(dense, -g)
-        step = ik._damped_step(h, g, 0.01, blocks, shared)
+        step = levenberg_marquardt.damped_step(h, g, 0.01, blocks, shared)
         assert np.abs(step - expected).max() < 1e-9 * np.abs(expected).max()
 
 
@@ -175,14 +177,14 @@ def test_jacobian_matches_finite_differences(skel, world):
     problem, x, rng = noisy_problem(skel, world, 2, 0)
     model, measured = world["model"], problem.measured
     # The standard scan's forearms and elbows beyond their ranges, so that those rows count.
-    low, high = ik.joint_ranges(skel)
+    low, high = ik_energy.joint_ranges(skel)
     names = skel.pose_dof_names
     n_b = skel.n_bone_dofs
     for name, value in (("forearm_l.twist", high), ("forearm_r.twist", low), ("elbow_l.flexion", low)):
         k = names.index(name)
         x[n_b + k] = value[k] + np.sign(value[k]) * 0.3
     active = np.ones(measured.shape[:2], dtype=bool)
-    terms = ik._terms(problem, x, active)
+    terms = ik_energy.terms(problem, x, active)
     h = 1e-6
     # Every bone DOF, every pose DOF of the standard scan, the other scan's clavicles (held
     # near the standard's), a sample of the offsets.
@@ -191,14 +193,14 @@ def test_jacobian_matches_finite_differences(skel, world):
     cols = np.concatenate([np.arange(n_b + n_q), clavicles,
                            rng.choice(np.arange(n_b + 2 * n_q, len(x)), 12, replace=False)])
     eye = np.eye(len(x))
-    numeric = np.stack([(ik._terms(problem, x + h * eye[k], active).r - ik._terms(problem, x - h * eye[k], active).r)
-                        / (2 * h) for k in cols], axis=1)
+    numeric = np.stack([(ik_energy.terms(problem, x + h * eye[k], active).r
+                         - ik_energy.terms(problem, x - h * eye[k], active).r) / (2 * h) for k in cols], axis=1)
     analytic = terms.jac.toarray()[:, cols]
     assert np.abs(analytic - numeric).max() < 1e-5 * max(1.0, np.abs(numeric).max())
 
 
 def test_joint_ranges_bound_hinges_from_the_straight_limb_and_the_forearm_twist(skel):
-    low, high = ik.joint_ranges(skel)
+    low, high = ik_energy.joint_ranges(skel)
     names = skel.pose_dof_names
     rest = rest_centres(skel, skel.rest_bones())
     shoulder, elbow, wrist = (rest[skel.index(n)] for n in ("shoulder_l", "elbow_l", "wrist_l"))

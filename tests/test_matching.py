@@ -117,15 +117,6 @@ def test_markers_off_the_scan_or_too_few_are_refused(case):
         mt.match(*args, few)
 
 
-def test_rigid_similarity_is_recovered():
-    rng = np.random.default_rng(2)
-    source = rng.normal(size=(20, 3))
-    rot = Rotation.from_rotvec([0.3, -1.2, 0.4]).as_matrix()
-    t = mt.similarity(source, 1.1 * source @ rot.T + [1, 2, 3])
-    np.testing.assert_allclose(t[:3, :3], 1.1 * rot, atol=1e-12)
-    np.testing.assert_allclose(t[:3, 3], [1, 2, 3], atol=1e-12)
-
-
 def test_marker_warp_meets_the_markers_smoothly_and_moves_rigidly_with_them():
     template = ellipsoid(3)
     v, f = template.vertices, template.faces

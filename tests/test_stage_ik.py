@@ -12,7 +12,7 @@ from scanfit.stages.cli import main
 from scanfit.body.skeleton import forward_kinematics
 from scanfit.body.skinning import rigid_points
 from scanfit.io.artifacts import load_template, read_artifact
-from scanfit.learning.ik import rest_offsets
+from scanfit.learning.marker_model import rest_offsets
 
 
 def make_project(folder: Path, template_path: Path) -> Path:

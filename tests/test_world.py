@@ -12,8 +12,8 @@ from scipy.spatial import cKDTree
 
 from scanfit.io.assets import default_assets
 from scanfit.io.inputs import read_markers, read_project, read_scan
+from scanfit.io.population import morph, sample_identity
 from scanfit.world.build import Preset, build_world
-from scanfit.world.identity import morph, sample_identity
 from scanfit.world.poses import anatomical_pose, random_pose
 from scanfit.world.posing import joint_angles, pose_body, pose_dependent_offsets, weight_matrix
 from scanfit.world.rig import build_rig, skinning_transforms

@@ -41,7 +41,7 @@ Shapes: V template vertices, F template faces, N scan vertices, M markers. Metre
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Callable
 
 import numpy as np
@@ -53,6 +53,8 @@ from scanfit.body.skeleton import forward_kinematics
 from scanfit.body.skinning import lbs
 from scanfit.errors import ScanfitError
 from scanfit.geometry import mesh
+from scanfit.geometry.similarity import fit_similarity
+from scanfit.learning.fit import posed
 
 # --- the schedule -----------------------------------------------------------------------------
 
@@ -311,20 +313,6 @@ class AffineSystem:
 
 # --- initialisation ---------------------------------------------------------------------------
 
-def similarity(source: np.ndarray, target: np.ndarray) -> np.ndarray:
-    """(4, 4) similarity s R x + t minimising |s R source + t - target|^2 over pairs (K, 3) (Umeyama)."""
-    mu_s, mu_t = source.mean(axis=0), target.mean(axis=0)
-    a, b = source - mu_s, target - mu_t
-    u, sing, vt = np.linalg.svd(b.T @ a)
-    d = np.diag([1.0, 1.0, np.sign(np.linalg.det(u @ vt))])
-    rot = u @ d @ vt
-    scale = float(np.trace(np.diag(sing) @ d) / (a ** 2).sum())
-    out = np.eye(4)
-    out[:3, :3] = scale * rot
-    out[:3, 3] = mu_t - scale * rot @ mu_s
-    return out
-
-
 def standard_initialisation(vertices: np.ndarray, template_markers: np.ndarray,
                             scan_markers: np.ndarray) -> np.ndarray:
     """The unposed template (V, 3) placed by the similarity fitted to the present markers.
@@ -332,8 +320,8 @@ def standard_initialisation(vertices: np.ndarray, template_markers: np.ndarray,
     template_markers (M, 3) at the template's rest vertices; scan_markers (M, 3), NaN if absent.
     """
     present = np.isfinite(scan_markers).all(axis=1)
-    t = similarity(template_markers[present], scan_markers[present])
-    return vertices @ t[:3, :3].T + t[:3, 3]
+    scale, rot, t = fit_similarity(template_markers[present], scan_markers[present])
+    return vertices @ (scale * rot).T + t
 
 
 def marker_warp(vertices: np.ndarray, faces: np.ndarray, marker_face: np.ndarray, marker_bary: np.ndarray,
@@ -432,8 +420,6 @@ def character_initialisation(fit_model, char, q: np.ndarray) -> np.ndarray:
     fit_model: :class:`scanfit.learning.fit.Model` of the character's correctives; char:
     :class:`scanfit.learning.fit.Character` (its own poses are ignored).
     """
-    from scanfit.learning.fit import posed, replace
-
     return posed(fit_model, replace(char, poses=np.asarray(q, dtype=np.float64)[None]))[0]
 
 

@@ -26,12 +26,20 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
+import h5py
 import numpy as np
+import trimesh
+import trimesh.exchange.ply
+import yaml
+from scipy.spatial import cKDTree
 
+from scanfit import __version__
+from scanfit.body.template import Template
+from scanfit.body.template_build import build_template
 from scanfit.errors import ScanfitError
+from scanfit.io import population
 from scanfit.io.artifacts import atomic_output
-from scanfit.io.assets import MakeHumanAssets
-from scanfit.world import identity as ident
+from scanfit.io.assets import MakeHumanAssets, default_assets
 from scanfit.world.poses import pose_series
 from scanfit.world.posing import Pose, PosedBody, pose_body, weight_matrix
 from scanfit.world.rig import Rig, build_rig, forward_kinematics
@@ -144,8 +152,6 @@ def _apply(transform: np.ndarray, points: np.ndarray) -> np.ndarray:
 
 
 def _write_h5(path: Path, attrs: dict, datasets: dict) -> None:
-    import h5py
-
     with atomic_output(path) as tmp:
         with h5py.File(tmp, "w") as h5:
             for key, value in attrs.items():
@@ -158,9 +164,6 @@ def _write_h5(path: Path, attrs: dict, datasets: dict) -> None:
 
 
 def _write_ply(path: Path, vertices: np.ndarray, faces: np.ndarray, confidence: np.ndarray) -> None:
-    import trimesh
-    import trimesh.exchange.ply
-
     mesh = trimesh.Trimesh(vertices, faces, process=False)
     mesh.vertex_attributes["confidence"] = confidence.astype(np.float32)
     data = trimesh.exchange.ply.export_ply(mesh, encoding="binary", include_attributes=True)
@@ -183,7 +186,7 @@ class WorldContext:
     """What every scan of a build shares: assets, template, triangles, scanner."""
 
     assets: MakeHumanAssets
-    template: object  # scanfit.body.template.Template
+    template: Template
     triangles: np.ndarray
     scanner: ScannerConfig
 
@@ -194,11 +197,9 @@ class WorldContext:
         return np.einsum("mk,mkd->md", m.bary, hm08[corners])
 
 
-def _scan_one(ctx: WorldContext, root: Path, subject_id: str, subject: ident.Identity, rest: np.ndarray,
-              rig: Rig, weights, pose: Pose, rng: np.random.Generator) -> dict:
+def _scan_one(ctx: WorldContext, root: Path, subject_id: str, subject: population.MacroIdentity,
+              rest: np.ndarray, rig: Rig, weights, pose: Pose, rng: np.random.Generator) -> dict:
     """Pose, place and scan one body; write its PLY, marker CSV and truth file."""
-    from scipy.spatial import cKDTree
-
     posed: PosedBody = pose_body(ctx.assets, subject, rest, rig, weights, pose)
     floor = np.eye(4)
     floor[:3, 3] = stand_on_floor(posed.vertices[:BODY_VERTICES])
@@ -248,8 +249,8 @@ def _build_subject(ctx: WorldContext, root: Path, index: int, n_poses: int,
                    seed: np.random.SeedSequence, on_scan: Callable[[], None]) -> tuple[dict, list[dict]]:
     rng = np.random.default_rng(seed)
     subject_id = f"s{index:02d}"
-    subject = ident.sample_identity(rng)
-    rest = ident.morph(ctx.assets, subject)
+    subject = population.sample_identity(rng)
+    rest = population.morph(ctx.assets, subject)
     rig = build_rig(ctx.assets, rest)
     weights = weight_matrix(ctx.assets, rig)
     body = rest[:BODY_VERTICES]
@@ -261,8 +262,8 @@ def _build_subject(ctx: WorldContext, root: Path, index: int, n_poses: int,
         scans.append(_scan_one(ctx, root, subject_id, subject, rest, rig, weights, pose, rng))
         on_scan()
     joints = joint_centres(rig, rig.rest)
-    target_weights = ident.macro_target_weights(subject, ctx.assets.macro_definition,
-                                                set(ident.available_targets(ctx.assets)))
+    target_weights = population.macro_target_weights(subject, ctx.assets.macro_definition,
+                                                     set(population.available_targets(ctx.assets)))
     params = subject.as_dict()
     _write_h5(root / "truth" / "subjects" / f"{subject_id}.h5",
               {"schema": "sample-truth-subject", "schema_version": TRUTH_FORMAT, "subject_id": subject_id,
@@ -304,12 +305,6 @@ def build_world(folder: str | Path, preset: Preset | str = "small", seed: int = 
     Summary keys: n_subjects, n_scans, observed_fraction_{mean,min,max}, marker_noise_mm (RMS of
     the written markers' errors), build_seconds.
     """
-    from tqdm import tqdm
-
-    from scanfit import __version__
-    from scanfit.body.template_build import build_template
-    from scanfit.io.assets import default_assets
-
     start = time.perf_counter()
     preset = get_preset(preset) if isinstance(preset, str) else preset
     if seed < 0:
@@ -318,31 +313,8 @@ def build_world(folder: str | Path, preset: Preset | str = "small", seed: int = 
     prepare_directory(root, force)
     assets = assets or default_assets()
     ctx = WorldContext(assets, build_template(assets), hm08_triangles(assets), preset.scanner)
-
-    poses_per_subject = list(preset.many_pose) + [2] * preset.two_pose
-    seeds = np.random.SeedSequence(seed).spawn(len(poses_per_subject))
-    subjects, scans = [], []
-    with tqdm(total=preset.n_scans, desc=f"sample {preset.name}", unit="scan", disable=not progress) as bar:
-        for k, (n_poses, child) in enumerate(zip(poses_per_subject, seeds)):
-            entry, subject_scans = _build_subject(ctx, root, k, n_poses, child, lambda: bar.update(1))
-            subjects.append(entry)
-            scans.extend(subject_scans)
-
-    import yaml
-
-    name = f"sample-{preset.name}"
-    config = {"scanfit_project": 1, "name": name, "units": "m", "markers": {"extra": []}, "subjects": subjects}
-    with atomic_output(root / "project.yaml") as tmp:
-        tmp.write_text(yaml.safe_dump(config, sort_keys=False))
-    layout = ", ".join(f"{n} poses" for n in preset.many_pose) + f", {preset.two_pose} × 2 poses"
-    # Generated data stays out of version control wherever a world is built (e.g. sample_project/).
-    with atomic_output(root / ".gitignore") as tmp:
-        tmp.write_text("# written by scanfit sample build: only project.yaml and README.md are sources\n"
-                       + "".join(f"/{s['id']}/\n" for s in subjects) + "/truth/\n")
-    with atomic_output(root / "README.md") as tmp:
-        tmp.write_text(_README.format(name=name, folder=root.name, preset=preset.name, seed=seed,
-                                      version=__version__, n_subjects=len(subjects),
-                                      n_scans=len(scans), layout=layout))
+    subjects, scans = _build_subjects(ctx, root, preset, seed, progress)
+    _write_project(root, preset, seed, subjects, len(scans))
 
     fractions = np.array([s["observed_fraction"] for s in scans])
     errors = np.concatenate([s["marker_error"] for s in scans])
@@ -361,3 +333,37 @@ def build_world(folder: str | Path, preset: Preset | str = "small", seed: int = 
                "template_hash": ctx.template.hash, "scanfit_version": __version__},
               {"scan_ids": np.array([s["id"] for s in scans]), "observed_fraction": fractions})
     return summary
+
+
+def _build_subjects(ctx: WorldContext, root: Path, preset: Preset, seed: int, progress: bool
+                    ) -> tuple[list[dict], list[dict]]:
+    """Every subject of the preset, each from its own child of ``seed``: their project entries
+    and their scans' summaries."""
+    from tqdm import tqdm
+
+    poses_per_subject = list(preset.many_pose) + [2] * preset.two_pose
+    seeds = np.random.SeedSequence(seed).spawn(len(poses_per_subject))
+    subjects, scans = [], []
+    with tqdm(total=preset.n_scans, desc=f"sample {preset.name}", unit="scan", disable=not progress) as bar:
+        for k, (n_poses, child) in enumerate(zip(poses_per_subject, seeds)):
+            entry, subject_scans = _build_subject(ctx, root, k, n_poses, child, lambda: bar.update(1))
+            subjects.append(entry)
+            scans.extend(subject_scans)
+    return subjects, scans
+
+
+def _write_project(root: Path, preset: Preset, seed: int, subjects: list[dict], n_scans: int) -> None:
+    """The world's project.yaml, .gitignore and README.md."""
+    name = f"sample-{preset.name}"
+    config = {"scanfit_project": 1, "name": name, "units": "m", "markers": {"extra": []}, "subjects": subjects}
+    with atomic_output(root / "project.yaml") as tmp:
+        tmp.write_text(yaml.safe_dump(config, sort_keys=False))
+    layout = ", ".join(f"{n} poses" for n in preset.many_pose) + f", {preset.two_pose} × 2 poses"
+    # Generated data stays out of version control wherever a world is built (e.g. sample_project/).
+    with atomic_output(root / ".gitignore") as tmp:
+        tmp.write_text("# written by scanfit sample build: only project.yaml and README.md are sources\n"
+                       + "".join(f"/{s['id']}/\n" for s in subjects) + "/truth/\n")
+    with atomic_output(root / "README.md") as tmp:
+        tmp.write_text(_README.format(name=name, folder=root.name, preset=preset.name, seed=seed,
+                                      version=__version__, n_subjects=len(subjects),
+                                      n_scans=n_scans, layout=layout))

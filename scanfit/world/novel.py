@@ -14,11 +14,13 @@ import json
 from dataclasses import dataclass
 from pathlib import Path
 
+import h5py
 import numpy as np
 
 from scanfit.errors import ScanfitError
-from scanfit.world import identity as ident
-from scanfit.world.build import BODY_VERTICES
+from scanfit.io import population
+from scanfit.io.assets import default_assets
+from scanfit.world.build import BODY_VERTICES, hm08_triangles
 from scanfit.world.poses import random_pose
 from scanfit.world.posing import Pose, dual_quaternion_skinning, pose_body, weight_matrix
 from scanfit.world.rig import build_rig, skinning_transforms
@@ -44,9 +46,6 @@ class NovelPose:
 def body_triangles() -> np.ndarray:
     """(T, 3) int64 triangles of the HM08 body (its quads split), over its 13380 vertices: the
     true surface of :attr:`NovelPose.body` and of the truth's ``hm08_body``."""
-    from scanfit.io.assets import default_assets
-    from scanfit.world.build import hm08_triangles
-
     # The world builder's own split, so the surface is the one the scans were sampled from.
     return hm08_triangles(default_assets())
 
@@ -55,10 +54,6 @@ class _Subject:
     """A world's subject regenerated: its identity, rest body, rig and skinning weights."""
 
     def __init__(self, world_folder: str | Path, subject_index: int):
-        import h5py
-
-        from scanfit.io.assets import default_assets
-
         folder = Path(world_folder)
         with h5py.File(folder / "truth" / "world.h5", "r") as h5:
             summary = json.loads(h5.attrs["summary"])
@@ -66,17 +61,19 @@ class _Subject:
             true_rest = h5["rest_hm08_body"][()]
         self.assets = default_assets()
         child = np.random.SeedSequence(summary["seed"]).spawn(summary["n_subjects"])[subject_index]
-        self.identity = ident.sample_identity(np.random.default_rng(child))
-        self.rest = ident.morph(self.assets, self.identity)
+        self.identity = population.sample_identity(np.random.default_rng(child))
+        self.rest = population.morph(self.assets, self.identity)
         if np.abs(self.rest[:BODY_VERTICES] - true_rest).max() > 1e-4:
-            raise ScanfitError(f"{folder}: subject s{subject_index:02d} cannot be regenerated (built by another version?)")
+            raise ScanfitError(f"{folder}: subject s{subject_index:02d} cannot be regenerated "
+                               "(built by another version?)")
         self.rig = build_rig(self.assets, self.rest)
         self.weights = weight_matrix(self.assets, self.rig)
 
     def posed(self, template, pose: Pose) -> NovelPose:
         """The subject in ``pose`` as a :class:`NovelPose` of ``template``'s vertices and markers."""
         body = pose_body(self.assets, self.identity, self.rest, self.rig, self.weights, pose)
-        plain = dual_quaternion_skinning(self.rest, self.weights, skinning_transforms(self.rig, pose.local_matrices(self.rig)))
+        plain = dual_quaternion_skinning(self.rest, self.weights,
+                                         skinning_transforms(self.rig, pose.local_matrices(self.rig)))
         full, plain = body.vertices[:BODY_VERTICES], plain[:BODY_VERTICES]
         m = template.markers
         corners = template.source_vertex[template.faces[m.face]]
@@ -98,8 +95,6 @@ def novel_poses(world_folder: str | Path, subject_index: int, template, kinds: t
 
 def scanned_pose(world_folder: str | Path, scan_id: str) -> Pose:
     """The true pose of scan ``scan_id`` of the world (its per-bone local rotations), named by the scan."""
-    import h5py
-
     path = Path(world_folder) / "truth" / "scans" / f"{scan_id}.h5"
     if not path.is_file():
         raise ScanfitError(f"{path}: no truth for scan {scan_id!r}")

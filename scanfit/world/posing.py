@@ -32,10 +32,11 @@ from dataclasses import dataclass
 
 import numpy as np
 import scipy.sparse as sp
+from scipy.spatial.transform import Rotation
 
 from scanfit.io.assets import MakeHumanAssets
-from scanfit.world.identity import Identity, cached_target
-from scanfit.world.rig import Rig, rotvec_matrix, skinning_transforms
+from scanfit.io.population import MacroIdentity, cached_target
+from scanfit.world.rig import Rig, forward_kinematics, rotvec_matrix, skinning_transforms
 
 BULGE_GAIN = 2.2
 
@@ -84,8 +85,6 @@ def joint_angles(rig: Rig, local: np.ndarray) -> dict[str, float]:
     directions minus that angle at rest, so it does not depend on which local axis the pose
     rotated about. Upper-arm elevation is measured against the posed spine_03 "up" direction.
     """
-    from scanfit.world.rig import forward_kinematics
-
     posed = forward_kinematics(rig, local)
     rest = rig.rest
 
@@ -111,7 +110,7 @@ def joint_angles(rig: Rig, local: np.ndarray) -> dict[str, float]:
     return out
 
 
-def pose_dependent_offsets(assets: MakeHumanAssets, identity: Identity,
+def pose_dependent_offsets(assets: MakeHumanAssets, identity: MacroIdentity,
                            angles: dict[str, float]) -> tuple[np.ndarray, dict[str, float]]:
     """Rest-space offsets (19158, 3), metres, of the pose-dependent targets (module doc, step 2).
 
@@ -152,8 +151,6 @@ def weight_matrix(assets: MakeHumanAssets, rig: Rig) -> sp.csr_matrix:
 
 def _quat_from_matrix(m: np.ndarray) -> np.ndarray:
     """Unit quaternions (B, 4) as (w, x, y, z) of rotation matrices (B, 3, 3)."""
-    from scipy.spatial.transform import Rotation
-
     xyzw = Rotation.from_matrix(m).as_quat()
     return np.concatenate([xyzw[:, 3:], xyzw[:, :3]], axis=1)
 
@@ -214,7 +211,7 @@ class PosedBody:
     target_weights: dict[str, float]
 
 
-def pose_body(assets: MakeHumanAssets, identity: Identity, rest_vertices: np.ndarray, rig: Rig,
+def pose_body(assets: MakeHumanAssets, identity: MacroIdentity, rest_vertices: np.ndarray, rig: Rig,
               weights: sp.csr_matrix, pose: Pose) -> PosedBody:
     """Apply the ground-truth deformation model (module doc) to one subject in one pose."""
     local = pose.local_matrices(rig)

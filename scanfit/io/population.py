@@ -1,6 +1,8 @@
-"""Identities of the sample world: MakeHuman macro parameters and the morphed rest body.
+"""MakeHuman bodies from macro parameters: sampling a population, blending its macro targets.
 
-A subject is a point in MakeHuman's macro space (gender, age, muscle, weight, height,
+The sample world's subjects and the bodies the eq. 9 joint-centre regressor is trained on
+(:func:`training_bodies`) are drawn from the same distribution (:func:`sample_identity`).
+A body is a point in MakeHuman's macro space (gender, age, muscle, weight, height,
 proportions, race mix, cup size, firmness; each in [0, 1]). Its rest mesh is the HM08 base
 mesh plus a weighted sum of macro targets, blended the way MakeHuman blends them and as
 ``targets/macrodetails/macro.json`` describes:
@@ -19,12 +21,14 @@ Target files that MakeHuman does not ship (e.g. baby proportions) are skipped, a
 from __future__ import annotations
 
 import itertools
+import warnings
 from dataclasses import asdict, dataclass
 from functools import lru_cache
 
 import numpy as np
 
-from scanfit.io.assets import MakeHumanAssets
+from scanfit.body.template import Template
+from scanfit.io.assets import MakeHumanAssets, Target
 
 RACES = ("african", "asian", "caucasian")
 MACRO_VARIABLES = ("gender", "age", "muscle", "weight", "height", "proportions", "cupsize", "firmness")
@@ -43,8 +47,8 @@ _COMBINATIONS = {
 
 
 @dataclass(frozen=True)
-class Identity:
-    """MakeHuman macro parameters of one subject, each in [0, 1]; ``race`` sums to 1."""
+class MacroIdentity:
+    """MakeHuman macro parameters of one body, each in [0, 1]; ``race`` sums to 1."""
 
     gender: float  # 0 female, 1 male
     age: float  # MakeHuman scale, 0.5 = 25 years
@@ -74,7 +78,7 @@ def age_value(years: float) -> float:
     return float(np.interp(years, knots[:, 1], knots[:, 0]))
 
 
-def sample_identity(rng: np.random.Generator) -> Identity:
+def sample_identity(rng: np.random.Generator) -> MacroIdentity:
     """Draw a plausible adult: 18-70 years, either gender, muscle and weight correlated.
 
     Muscle and weight are drawn from a correlated Gaussian (fitter people tend to be a bit
@@ -90,7 +94,7 @@ def sample_identity(rng: np.random.Generator) -> Identity:
     cupsize = float(np.clip(rng.normal(0.5, 0.15), 0.15, 0.85))
     firmness = float(np.clip(rng.normal(0.5, 0.15), 0.15, 0.85))
     race = tuple(float(x) for x in rng.dirichlet([1.5, 1.5, 1.5]))
-    return Identity(float(np.clip(gender, 0, 1)), age_value(years), float(muscle), float(weight),
+    return MacroIdentity(float(np.clip(gender, 0, 1)), age_value(years), float(muscle), float(weight),
                     height, proportions, cupsize, firmness, race)
 
 
@@ -117,7 +121,7 @@ def _part_weights(parts: list[dict], value: float) -> dict[str, float]:
     return weights
 
 
-def macro_target_weights(identity: Identity, macro: dict, available: set[str]) -> dict[str, float]:
+def macro_target_weights(identity: MacroIdentity, macro: dict, available: set[str]) -> dict[str, float]:
     """Target relpath (under ``targets/``, no suffix) -> blend weight for this identity.
 
     macro: the parsed macro.json; available: relpaths of the target files that exist.
@@ -151,7 +155,7 @@ def available_targets(assets: MakeHumanAssets) -> frozenset[str]:
     return frozenset(f[len("targets/"):-len(".target.gz")] for f in files if f.endswith(".target.gz"))
 
 
-def morph(assets: MakeHumanAssets, identity: Identity) -> np.ndarray:
+def morph(assets: MakeHumanAssets, identity: MacroIdentity) -> np.ndarray:
     """(19158, 3) float64 rest vertices of this identity, metres, MakeHuman axes.
 
     Joint cubes and helpers move with the targets too, so joint-cube centres of the result are
@@ -166,10 +170,41 @@ def morph(assets: MakeHumanAssets, identity: Identity) -> np.ndarray:
 
 
 @lru_cache(maxsize=512)
-def cached_target(assets: MakeHumanAssets, relpath: str):
+def cached_target(assets: MakeHumanAssets, relpath: str) -> Target:
     """:meth:`MakeHumanAssets.target`, memoised: a world build reuses the same few hundred."""
-    import warnings
-
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # empty targets (the average itself) are legitimate
         return assets.target(relpath)
+
+
+def training_bodies(assets: MakeHumanAssets, template: Template, joints: tuple[str, ...], n_bodies: int,
+                    seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """Landmarks (N, M, 3) and true joint-cube centres (N, C, 3) of sampled MakeHuman bodies.
+
+    joints: (C,) joint-cube names. Identities come from :func:`sample_identity` with their own
+    ``seed``; landmarks are the template markers on each morphed HM08 body. As in :func:`morph`,
+    a body is the base mesh plus its weighted targets, but only on the HM08 vertices the
+    markers and joint cubes use, and all bodies at once: one (N, T) x (T, K*3) product instead
+    of N full-mesh morphs.
+    """
+    rng = np.random.default_rng(seed)
+    m = template.markers
+    corners = template.source_vertex[m.mesh_faces[m.face]]                 # (M, 3) HM08 vertices
+    groups = [assets.vertex_groups[c] for c in joints]
+    needed = np.unique(np.concatenate([corners.ravel()] + [np.asarray(g) for g in groups]))
+    column = np.full(len(assets.vertices), -1)
+    column[needed] = np.arange(len(needed))
+    available = set(available_targets(assets))
+    weights = [macro_target_weights(sample_identity(rng), assets.macro_definition, available)
+               for _ in range(n_bodies)]
+    paths = sorted(set().union(*weights))
+    offsets = np.zeros((len(paths), len(needed), 3))
+    for t, path in enumerate(paths):
+        target = cached_target(assets, path)
+        keep = column[target.indices] >= 0
+        np.add.at(offsets[t], column[target.indices[keep]], target.offsets[keep])
+    w = np.array([[body.get(path, 0.0) for path in paths] for body in weights])    # (N, T)
+    bodies = assets.vertices[needed] + np.einsum("nt,tka->nka", w, offsets)        # (N, K, 3)
+    landmarks = np.einsum("mk,nmka->nma", m.bary, bodies[:, column[corners]])
+    centres = np.stack([bodies[:, column[g]].mean(axis=1) for g in groups], axis=1)
+    return landmarks, centres
