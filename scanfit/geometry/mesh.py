@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 import scipy.sparse as sp
+import trimesh
 from scipy.sparse.csgraph import connected_components as _cc
 
 
@@ -224,8 +225,6 @@ def closest_points(vertices: np.ndarray, faces: np.ndarray,
     Returns (closest (M, 3), face_index (M,) int64, bary (M, 3)) with bary clamped into the
     triangle (all >= 0, summing to 1), so that ``points_from_barycentric`` gives ``closest``.
     """
-    import trimesh
-
     mesh = trimesh.Trimesh(np.asarray(vertices, dtype=np.float64), np.asarray(faces), process=False)
     closest, _, tri = trimesh.proximity.closest_point(mesh, np.asarray(points, dtype=np.float64))
     tri = np.asarray(tri, dtype=np.int64)
@@ -273,50 +272,66 @@ def improve_by_flips(vertices: np.ndarray, faces: np.ndarray, max_dihedral_deg: 
     f = np.asarray(faces, dtype=np.int64).copy()
     cos_max = np.cos(np.radians(max_dihedral_deg))
     gain_min = np.radians(min_gain_deg)
-
-    def tri_normals(p, q, r):
-        n = np.cross(q - p, r - p)
-        return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
-
-    def min_angle(p, q, r):
-        return triangle_angles(np.concatenate([p, q, r]),
-                               np.arange(3 * len(p)).reshape(3, -1).T).min(axis=1)
-
     for _ in range(max_rounds):
-        pairs = _interior_edge_pairs(f)
-        a, b, c, d, t1, t2 = pairs.T
-        pa, pb, pc, pd = v[a], v[b], v[c], v[d]
-        n1, n2 = tri_normals(pa, pb, pc), tri_normals(pb, pa, pd)
-        m1, m2 = tri_normals(pa, pd, pc), tri_normals(pd, pb, pc)
-        old = np.minimum(min_angle(pa, pb, pc), min_angle(pb, pa, pd))
-        new = np.minimum(min_angle(pa, pd, pc), min_angle(pd, pb, pc))
-        deg = degrees(adjacency(f, len(v)))
-        ok = ((np.einsum("ij,ij->i", n1, n2) > cos_max)
-              & (np.einsum("ij,ij->i", m1, m2) > cos_max)
-              & (np.einsum("ij,ij->i", m1, n1 + n2) > 0)
-              & (np.einsum("ij,ij->i", m2, n1 + n2) > 0)
-              & (new - old > gain_min))
-        if protect is not None:
-            ok &= ~(protect[c] & protect[d])
-        cand = np.nonzero(ok)[0]
-        if len(cand) == 0:
-            break
-        cand = cand[np.lexsort((cand, -(new - old)[cand]))]  # best gain first, ties by index
-        existing = set(map(tuple, edges(f).tolist()))
-        used_faces: set[int] = set()
-        flipped = 0
-        for k in cand.tolist():
-            e_new = (min(c[k], d[k]), max(c[k], d[k]))
-            if (t1[k] in used_faces or t2[k] in used_faces or e_new in existing
-                    or deg[a[k]] <= 3 or deg[b[k]] <= 3):
-                continue
-            deg[[a[k], b[k]]] -= 1
-            deg[[c[k], d[k]]] += 1
-            used_faces.update((int(t1[k]), int(t2[k])))
-            existing.add(e_new)
-            f[t1[k]] = (a[k], d[k], c[k])
-            f[t2[k]] = (d[k], b[k], c[k])
-            flipped += 1
-        if flipped == 0:
+        pairs, cand = _flip_candidates(v, f, cos_max, gain_min, protect)
+        if len(cand) == 0 or _flip_greedily(f, pairs, cand, len(v)) == 0:
             break
     return f
+
+
+def _unit_normals(p: np.ndarray, q: np.ndarray, r: np.ndarray) -> np.ndarray:
+    """(K, 3) unit normals of the triangles (p, q, r), each (K, 3)."""
+    n = np.cross(q - p, r - p)
+    return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
+
+
+def _min_angles(p: np.ndarray, q: np.ndarray, r: np.ndarray) -> np.ndarray:
+    """(K,) smallest angle (radians) of each triangle (p, q, r), each (K, 3)."""
+    return triangle_angles(np.concatenate([p, q, r]), np.arange(3 * len(p)).reshape(3, -1).T).min(axis=1)
+
+
+def _flip_candidates(v: np.ndarray, f: np.ndarray, cos_max: float, gain_min: float,
+                     protect: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+    """The interior edge pairs (E, 6) of :func:`_interior_edge_pairs` and the indices of those
+    worth flipping (:func:`improve_by_flips`' conditions on shape and gain), best gain first,
+    ties by index."""
+    pairs = _interior_edge_pairs(f)
+    a, b, c, d, _, _ = pairs.T
+    pa, pb, pc, pd = v[a], v[b], v[c], v[d]
+    n1, n2 = _unit_normals(pa, pb, pc), _unit_normals(pb, pa, pd)
+    m1, m2 = _unit_normals(pa, pd, pc), _unit_normals(pd, pb, pc)
+    old = np.minimum(_min_angles(pa, pb, pc), _min_angles(pb, pa, pd))
+    new = np.minimum(_min_angles(pa, pd, pc), _min_angles(pd, pb, pc))
+    ok = ((np.einsum("ij,ij->i", n1, n2) > cos_max)
+          & (np.einsum("ij,ij->i", m1, m2) > cos_max)
+          & (np.einsum("ij,ij->i", m1, n1 + n2) > 0)
+          & (np.einsum("ij,ij->i", m2, n1 + n2) > 0)
+          & (new - old > gain_min))
+    if protect is not None:
+        ok &= ~(protect[c] & protect[d])
+    cand = np.nonzero(ok)[0]
+    return pairs, cand[np.lexsort((cand, -(new - old)[cand]))]
+
+
+def _flip_greedily(f: np.ndarray, pairs: np.ndarray, cand: np.ndarray, n_vertices: int) -> int:
+    """Flip the candidate edges ``cand`` of ``pairs`` in order, in place in the faces f (F, 3),
+    skipping those whose faces an earlier flip changed, whose new edge exists, or whose old
+    endpoints would keep fewer than three neighbours; returns how many were flipped."""
+    a, b, c, d, t1, t2 = pairs.T
+    deg = degrees(adjacency(f, n_vertices))
+    existing = set(map(tuple, edges(f).tolist()))
+    used_faces: set[int] = set()
+    flipped = 0
+    for k in cand.tolist():
+        e_new = (min(c[k], d[k]), max(c[k], d[k]))
+        if (t1[k] in used_faces or t2[k] in used_faces or e_new in existing
+                or deg[a[k]] <= 3 or deg[b[k]] <= 3):
+            continue
+        deg[[a[k], b[k]]] -= 1
+        deg[[c[k], d[k]]] += 1
+        used_faces.update((int(t1[k]), int(t2[k])))
+        existing.add(e_new)
+        f[t1[k]] = (a[k], d[k], c[k])
+        f[t2[k]] = (d[k], b[k], c[k])
+        flipped += 1
+    return flipped
