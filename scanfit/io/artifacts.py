@@ -38,6 +38,7 @@ from scanfit.body.template import Template
 from scanfit.errors import ScanfitError
 from scanfit.io.assets import sha256_of
 from scanfit.io.schema import SCHEMAS
+from scanfit.learning.marker_model import MarkerModel
 
 
 def file_hash(path: str | os.PathLike) -> str:
@@ -210,7 +211,7 @@ class TemplateBundle:
     template: :class:`scanfit.body.template.Template` with its markers; skeleton: the dress-pose
     :class:`scanfit.body.skeleton.Skeleton`; influence (V, R) bool with names (R,);
     deformation (V, D) bool with names (D,); markers: the marker IK attachment and joint-centre
-    regressor (:class:`scanfit.learning.ik.MarkerModel`).
+    regressor (:class:`scanfit.learning.marker_model.MarkerModel`).
     """
 
     path: Path | None
@@ -220,7 +221,7 @@ class TemplateBundle:
     influence_names: tuple[str, ...]
     deformation: np.ndarray
     deformation_names: tuple[str, ...]
-    markers: object
+    markers: MarkerModel
 
     @property
     def hash(self) -> str:
@@ -273,8 +274,6 @@ def load_weights(path: str | os.PathLike, bundle: TemplateBundle) -> sp.csr_matr
 
 def load_template(path: str | os.PathLike) -> TemplateBundle:
     """Read a template artifact back into library objects; the hash is checked against the mesh."""
-    from scanfit.learning.ik import MarkerModel
-
     art = read_artifact(path, "template")
     faces = art["mesh/faces"].astype(np.int64)
     markers = Markers(art.names("markers/names"), art["markers/face"].astype(np.int64),
