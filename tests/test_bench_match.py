@@ -26,8 +26,7 @@ SHORT = matching.MatchSettings(schedule=(matching.Stage(0.0, 0.1, 10.0, 0.0, 1),
 
 @pytest.fixture(scope="module")
 def bench(tmp_path_factory) -> dict:
-    from scanfit.pipeline import ik, skin_init
-    from scanfit.stages import template
+    from scanfit.pipeline import ik, skin_init, template
 
     folder = tmp_path_factory.mktemp("bench_match")
     world = folder / "world"

@@ -38,8 +38,7 @@ def built(tmp_path_factory) -> dict:
     """A small template and weights, and a project of four scans of the moved template:
     ``good`` and ``good2``, ``nomarkers`` (a marker file without rows) and ``offside`` (markers
     0.5 m off)."""
-    from scanfit.pipeline import skin_init
-    from scanfit.stages import template
+    from scanfit.pipeline import skin_init, template
 
     folder = tmp_path_factory.mktemp("match")
     template_path, weights_path = folder / "template.h5", folder / "weights.h5"

@@ -33,6 +33,7 @@ from scanfit.io.inputs import read_project
 from scanfit.learning.ik import IkSettings, fit_skeleton
 from scanfit.pipeline.ik import run as run_ik
 from scanfit.pipeline.ik import subject_markers
+from scanfit.pipeline.template import run as run_template
 
 
 def _truth_joints(path: Path, group: str) -> dict[str, np.ndarray]:
@@ -181,14 +182,12 @@ def swap_figures(project_path: str | Path, template_path: str | Path, subject_id
 def ik_section(world) -> dict:
     """Bench section: fit the world's project with and (two-pose subjects) without the prior
     under ``world.folder/work/bench``, reusing the template there when it is current."""
-    from scanfit.stages import template
-
     folder = world.bench
     template_path = folder / "template.h5"
     try:
         load_template(template_path)
     except ScanfitError:
-        template.run(template_path)
+        run_template(template_path)
     with_prior, without = folder / "skeletons.h5", folder / "skeletons_no_prior.h5"
     run_ik(world.project, template_path, with_prior, progress=False)
     two_pose = tuple(s.id for s in read_project(world.project).subjects if len(s.scans) == 2)

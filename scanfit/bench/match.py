@@ -48,6 +48,7 @@ from scanfit.learning import matching
 from scanfit.pipeline import match as match_stage
 from scanfit.pipeline.ik import run as run_ik
 from scanfit.pipeline.skin_init import run as run_skin_init
+from scanfit.pipeline.template import run as run_template
 from scanfit.world.novel import body_triangles
 
 POSED_DEG = 60.0
@@ -249,13 +250,11 @@ def match_section(world) -> dict:
     """Bench section: the template, weights and IK poses under ``world.folder/work/bench`` (made
     by the earlier sections, or here when missing), then :func:`bench_figures` on every scan
     (nricp on its default subset)."""
-    from scanfit.stages import template
-
     folder = world.bench
     template_path, weights_path = folder / "template.h5", folder / "weights.h5"
     skeletons_path = folder / "skeletons.h5"
     if not template_path.is_file():
-        template.run(template_path)
+        run_template(template_path)
     if not weights_path.is_file():
         run_skin_init(template_path, weights_path)
     if not skeletons_path.is_file():

@@ -25,6 +25,7 @@ from scanfit.geometry.similarity import fit_similarity
 from scanfit.io.artifacts import load_template, load_weights, read_artifact
 from scanfit.learning.skin_weights import weight_figures
 from scanfit.pipeline.skin_init import run as run_skin_init
+from scanfit.pipeline.template import run as run_template
 
 
 def fit_pose(skeleton: Skeleton, bones: np.ndarray, dress: np.ndarray, weights: sp.csr_matrix,
@@ -146,10 +147,8 @@ def bench_figures(template_path: str | Path, weights_path: str | Path, world_dir
 def skin_init_section(world) -> dict[str, float]:
     """Bench section: build the template and the initial weights under
     ``world.folder/work/bench`` (ignored by git in the sample project) and score them."""
-    from scanfit.stages import template
-
     folder = world.bench
     template_path, weights_path = folder / "template.h5", folder / "weights.h5"
-    template.run(template_path)
+    run_template(template_path)
     run_skin_init(template_path, weights_path)
     return bench_figures(template_path, weights_path, world.folder)
