@@ -5,17 +5,14 @@ Axes (MakeHuman's): metres, +y up, +z anterior (the body faces +z), +x the body'
 from __future__ import annotations
 
 from functools import cached_property
-from typing import TYPE_CHECKING
 
 import numpy as np
+import trimesh
 
 from scanfit.body.source import BodySource
 from scanfit.body.template import triangulate_quads
 from scanfit.errors import ScanfitError
 from scanfit.geometry import mesh
-
-if TYPE_CHECKING:
-    import trimesh
 
 UP = np.array([0.0, 1.0, 0.0])
 ANTERIOR = np.array([0.0, 0.0, 1.0])
@@ -61,8 +58,6 @@ class HM08Body:
 
     @cached_property
     def trimesh(self) -> trimesh.Trimesh:
-        import trimesh
-
         return trimesh.Trimesh(self.vertices, self.faces, process=False)
 
     def j(self, name: str) -> np.ndarray:

@@ -15,17 +15,14 @@ from __future__ import annotations
 import hashlib
 from dataclasses import dataclass, field
 from functools import cached_property
-from typing import TYPE_CHECKING
 
 import numpy as np
 import scipy.sparse as sp
+import trimesh
 
 from scanfit.body.landmarks import Markers
 from scanfit.errors import ScanfitError
 from scanfit.geometry import mesh
-
-if TYPE_CHECKING:
-    import trimesh
 
 HASH_ROUNDING = 1e-9  # metres; the hash is over positions rounded to this
 
@@ -90,8 +87,6 @@ class Template:
     @cached_property
     def trimesh(self) -> trimesh.Trimesh:
         """A read-only trimesh view of the rest pose (not re-processed: indices are kept)."""
-        import trimesh
-
         return trimesh.Trimesh(self.vertices, self.faces, process=False, validate=False)
 
 

@@ -13,6 +13,7 @@ from pathlib import Path
 from typing import Iterable
 
 import numpy as np
+import trimesh
 
 from scanfit.body.landmarks import CAESAR_LANDMARKS
 from scanfit.errors import ScanfitError
@@ -61,8 +62,6 @@ def read_scan(path: str | os.PathLike, confidence: str | os.PathLike | None = No
     Per-vertex confidence comes from ``confidence`` (a .npy or text sidecar, one value per
     vertex) if given, else from a PLY vertex property ``confidence``, else is 1 everywhere.
     """
-    import trimesh
-
     path = Path(path)
     if not path.is_file():
         raise ScanfitError(f"{path}: scan file does not exist")
