@@ -8,8 +8,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from scanfit.io.assets import default_assets
 from scanfit.learning import fit
 from scanfit.learning import skin_weights as sw
+from scanfit.pipeline.template import build_bundle
 
 
 @dataclass
@@ -23,11 +25,7 @@ class Synthetic:
 
 @functools.lru_cache(maxsize=None)
 def template_bundle(vertices: int = 1500):
-    """A coarse template, built once per test session."""
-    from scanfit.pipeline.template import build_bundle
-
-    from scanfit.io.assets import default_assets
-
+    """A coarse template, built once per test run."""
     return build_bundle(default_assets(), vertices)
 
 

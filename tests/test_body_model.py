@@ -6,6 +6,7 @@ import fit_synthetic as fs
 import numpy as np
 import pytest
 
+from scanfit.body import model as body_model
 from scanfit.body.model import BodyModel
 from scanfit.errors import ScanfitError
 from scanfit.io.artifacts import load_model, model_datasets, write_artifact
@@ -27,7 +28,7 @@ def syn():
 
 def _model(syn) -> BodyModel:
     t = syn.bundle.template
-    return BodyModel.from_character(syn.model, syn.truth, t.faces, syn.bundle.influence_names, t.hash,
+    return fit.body_model_of(syn.model, syn.truth, t.faces, syn.bundle.influence_names, t.hash,
                                     fit.Variances(v=2e-6), "s00", 1.7, 70.0)
 
 
@@ -79,8 +80,6 @@ def test_float32_path_is_within_a_micrometre(syn):
 
 
 def test_batches_larger_than_a_block_match_single_poses(syn):
-    from scanfit.body import model as body_model
-
     model = _model(syn)
     ident = model.identity(model.subject("s00"))
     q = np.repeat(syn.truth.poses, (body_model.POSE_BLOCK // 5) + 2, axis=0)
@@ -92,8 +91,6 @@ def test_batches_larger_than_a_block_match_single_poses(syn):
 def test_every_block_and_vertex_run_boundary(syn, monkeypatch):
     """Small kinematics blocks, pose blocks and vertex runs, none dividing its total: every
     pose of the batch is still the fit's posing, in float64 and float32."""
-    from scanfit.body import model as body_model
-
     monkeypatch.setattr(body_model, "KINEMATICS_BLOCK", 7)
     monkeypatch.setattr(body_model, "POSE_BLOCK", 3)
     monkeypatch.setattr(body_model, "VERTEX_CHUNK", 37)

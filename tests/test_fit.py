@@ -6,6 +6,7 @@ import fit_synthetic as fs
 import numpy as np
 import pytest
 
+from scanfit.body import correctives as cv
 from scanfit.learning import fit
 
 
@@ -142,8 +143,6 @@ def test_keys_are_chosen_again_from_the_fitted_poses():
     """Keys chosen at start poses 0.15 rad off (as IK's twists are) are chosen again, once, from
     the poses as fitted when the offsets enter the schedule; the new keys cover those poses, the
     energy keeps falling, and the fit ends nearer the truth than one keeping the start's keys."""
-    from scanfit.body import correctives as cv
-
     bundle = fs.template_bundle()
     syn = fs.make(bundle, n_scans=3, pose_error=0.15)
     calls = []

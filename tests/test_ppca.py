@@ -89,7 +89,7 @@ def test_latent_jacobian_matches_central_differences(pop):
     s = ppca.Subject(s.id, data, s.poses, s.bones)
     var = fit.Variances()
     def system(x_):
-        rs, jacs = ppca._subject_system(model, basis, s, x_, s.poses, weights, var, "latents")
+        rs, jacs = ppca.subject_system(model, basis, s, x_, s.poses, weights, var, "latents")
         return np.concatenate(rs), np.concatenate(jacs)
 
     r, jac = system(x[1])
@@ -180,7 +180,7 @@ def test_em_lowers_the_energy_and_approaches_the_truth(pop):
     # Against the noise-free truth, all vertices: better than the start.
     err = []
     shell = ppca.poser(model, state.weights)
-    for s, seg, xs, clean in zip(subjects, ppca._segments(subjects), state.latents, truth):
+    for s, seg, xs, clean in zip(subjects, ppca.segments(subjects), state.latents, truth):
         char = ppca.subject_character(state.basis, xs, state.poses[seg], state.weights)
         posed = ppca.subject_energy(model, shell, s, char, fit.Variances(), xs)[1]
         err.append(((posed - clean) ** 2).sum(axis=-1).ravel())
@@ -244,7 +244,7 @@ def small():
 def _offset_system(model, basis, x, weights, subjects, qs, rng):
     zo, omega = [], []
     for s, q, xs in zip(subjects, qs, x):
-        omega.append(ppca._omega(model, weights, ppca.subject_character(basis, xs, q, weights), q))
+        omega.append(ppca.rbf_omega(model, weights, ppca.subject_character(basis, xs, q, weights), q))
         zo += [np.r_[1.0, xs[:basis.offset_components]]] * len(q)
     omega, zo = np.concatenate(omega), np.stack(zo)
     n_t, n_v = len(omega), len(model.mirror)
@@ -259,7 +259,7 @@ def test_offset_system_is_eq2_of_each_subjects_offsets_and_its_adjoint_the_trans
     system = _offset_system(model, basis, x, weights, subjects, qs, rng)
     theta = rng.normal(size=basis.offsets.shape)
     moved = system.moves(corr, theta)
-    for seg, xs in zip(ppca._segments(subjects), x):
+    for seg, xs in zip(ppca.segments(subjects), x):
         k = np.tensordot(np.r_[1.0, xs[:basis.offset_components]], theta, 1)
         np.testing.assert_allclose(moved[seg], cv.corrected_dress(corr, np.zeros((len(model.mirror), 3)), k,
                                                                   system.omega[seg]), atol=1e-12)
@@ -273,7 +273,7 @@ def _offset_gradient(model, basis, state, subjects):
     the components')."""
     var, n_e = state.var, basis.offset_components + 1
     grad = np.zeros_like(basis.offsets)
-    for s, seg, xs in zip(subjects, ppca._segments(subjects), state.latents):
+    for s, seg, xs in zip(subjects, ppca.segments(subjects), state.latents):
         char = ppca.subject_character(basis, xs, state.poses[seg], state.weights)
         g = fit.energy(model, s.data, char, var)[1]["offsets"] - model.offset_gram @ char.offsets / var.k
         grad += np.r_[1.0, xs[:n_e - 1]][:, None, None] * g[None]

@@ -15,7 +15,6 @@ from click.testing import CliRunner
 from scanfit.stages.cli import main
 from test_trends import model as trend_model  # noqa: F401 (a fixture: the stretch/widen K = 3 model)
 
-from scanfit.body.model import BodyModel
 from scanfit.learning import fit
 from scanfit.pipeline import render, report
 
@@ -108,7 +107,7 @@ def test_character_sections_embed_pictures(synthetic):
 def test_model_section_reconstructs_the_scans_of_its_subjects(synthetic):
     s = synthetic
     t = s.bundle.template
-    body = BodyModel.from_character(s.model, s.truth, t.faces, s.bundle.influence_names, t.hash, subject_id="syn")
+    body = fit.body_model_of(s.model, s.truth, t.faces, s.bundle.influence_names, t.hash, subject_id="syn")
     fit_model = fit.template_model(s.bundle, body.correctives, body.skeleton)
     start = s.truth.poses + 0.01  # the model's own poses are solved again, from IK-like starts
     section = report.model_section(fit_model, body, [("syn", ["a", "b", "c"], s.data.targets, s.data.confidence,

@@ -6,7 +6,9 @@ import itertools
 import numpy as np
 import pytest
 
+from scanfit.bench.skin_init import fit_pose
 from scanfit.body.skeleton import forward_kinematics, joint_centres
+from scanfit.body.skinning import lbs
 from scanfit.geometry import mesh
 from scanfit.learning import skin_weights as sw
 
@@ -108,9 +110,6 @@ def test_twist_grows_along_the_upper_arm_and_forearm(solved):
 
 
 def test_bench_pose_fit_recovers_a_pose_lbs_made(solved):
-    from scanfit.bench.skin_init import fit_pose
-    from scanfit.body.skinning import lbs
-
     bundle, weights = solved
     s, dress = bundle.skeleton, bundle.template.vertices
     rng = np.random.default_rng(3)

@@ -10,7 +10,6 @@ from click.testing import CliRunner
 from scanfit.stages.cli import main
 from test_bvh import SMALL
 
-from scanfit.body.model import BodyModel
 from scanfit.io.artifacts import model_datasets, read_artifact, write_artifact
 from scanfit.learning import fit
 
@@ -19,7 +18,7 @@ from scanfit.learning import fit
 def setup(tmp_path_factory):
     syn = fs.make(fs.template_bundle(), n_scans=3)
     t = syn.bundle.template
-    model = BodyModel.from_character(syn.model, syn.truth, t.faces, syn.bundle.influence_names, t.hash,
+    model = fit.body_model_of(syn.model, syn.truth, t.faces, syn.bundle.influence_names, t.hash,
                                      subject_id="s07")
     folder = tmp_path_factory.mktemp("pose")
     path = write_artifact(folder / "model.h5", "model", model_datasets(model), template_hash=t.hash,

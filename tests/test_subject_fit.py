@@ -7,11 +7,16 @@ from dataclasses import replace
 import fit_synthetic as fs
 import numpy as np
 import pytest
+import trimesh
+from click.testing import CliRunner
 from test_ppca import population
 
 from scanfit.body.model import BodyModel
+from scanfit.io.artifacts import read_artifact, template_datasets, write_artifact
 from scanfit.learning import fit
-from scanfit.learning.subject_fit import fit_structure, fit_subject, pattern_weights
+from scanfit.learning.subject_fit import fit_identity, fit_structure, pattern_weights
+from scanfit.pipeline.fit_subject import write_outputs
+from scanfit.stages.cli import main
 
 
 @pytest.fixture(scope="module")
@@ -35,7 +40,7 @@ def test_new_subject_x_and_poses_are_recovered(setup):
     bundle, model, body, x, weights, subjects, truth = setup
     s = subjects[1]
     start = 1e3 * np.sqrt(((body.pose(np.zeros(2), s.poses) - truth[1]) ** 2).sum(axis=-1).mean())
-    result = fit_subject(body, fit_structure(body, bundle), s.data, s.poses, iterations=8)
+    result = fit_identity(body, fit_structure(body, bundle), s.data, s.poses, iterations=8)
     np.testing.assert_allclose(result.x, x[1], atol=0.05)
     err = 1e3 * np.sqrt(((result.posed - truth[1]) ** 2).sum(axis=-1).mean())
     assert err < 1.0 < start
@@ -50,11 +55,6 @@ def test_structure_refuses_another_template(setup):
 
 
 def test_cli_refuses_a_file_that_is_not_a_model(setup, tmp_path):
-    from click.testing import CliRunner
-    from scanfit.stages.cli import main
-
-    from scanfit.io.artifacts import template_datasets, write_artifact
-
     bundle = setup[0]
     template = tmp_path / "template.h5"
     write_artifact(template, "template", template_datasets(bundle), template_hash=bundle.hash)
@@ -68,14 +68,9 @@ def test_cli_refuses_a_file_that_is_not_a_model(setup, tmp_path):
 
 
 def test_outputs_are_a_subject_fit_artifact_and_meshes(setup, tmp_path):
-    import trimesh
-    from scanfit.pipeline.fit_subject import write_outputs
-
-    from scanfit.io.artifacts import read_artifact
-
     bundle, model, body, x, weights, subjects, truth = setup
     s = subjects[1]
-    result = fit_subject(body, fit_structure(body, bundle), s.data, s.poses, iterations=1)
+    result = fit_identity(body, fit_structure(body, bundle), s.data, s.poses, iterations=1)
     model_file = tmp_path / "model.h5"
     model_file.write_bytes(b"stand-in model")
     write_outputs(tmp_path / "out", result, ["a_standing", "a_seated"], 0, bundle.template.faces, bundle.hash,

@@ -16,6 +16,8 @@ from scanfit.body.model import BodyModel
 from scanfit.errors import ScanfitError
 from scanfit.io.artifacts import model_datasets, write_artifact
 from scanfit.learning import trends
+from scanfit.learning.character import body_model_of
+from scanfit.world.build import DENSITY_KG_M3
 
 
 @pytest.fixture(scope="module")
@@ -24,7 +26,7 @@ def model() -> BodyModel:
     horizontally (8 % per unit), x2 a smooth bump; 12 subjects with measured metadata."""
     syn = fs.make(fs.template_bundle(), n_scans=2)
     t = syn.bundle.template
-    base = BodyModel.from_character(syn.model, syn.truth, t.faces, syn.bundle.influence_names, t.hash)
+    base = body_model_of(syn.model, syn.truth, t.faces, syn.bundle.influence_names, t.hash)
     v = t.vertices
     n_v = len(v)
     stretch = np.zeros_like(v)
@@ -46,8 +48,6 @@ def model() -> BodyModel:
 
 
 def test_density_is_the_sample_worlds():
-    from scanfit.world.build import DENSITY_KG_M3
-
     assert trends.DENSITY_KG_M3 == DENSITY_KG_M3
 
 

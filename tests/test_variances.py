@@ -6,7 +6,11 @@ import numpy as np
 import pytest
 
 from scanfit.errors import ScanfitError
+from scanfit.geometry import mesh
+from scanfit.io.artifacts import load_character
 from scanfit.learning import fit, variances
+from scanfit.pipeline.fit import make_job, write_character
+from scanfit.pipeline.variances import run
 
 
 def test_eq_12_recovers_the_noise_and_minimises_eq_8():
@@ -25,11 +29,6 @@ def test_eq_12_recovers_the_noise_and_minimises_eq_8():
 
 
 def test_variances_stage_rewrites_the_character(tmp_path):
-    from scanfit.pipeline.fit import make_job, write_character
-    from scanfit.pipeline.variances import run
-
-    from scanfit.io.artifacts import load_character
-
     syn = fs.make(fs.template_bundle(), n_scans=2, noise_m=2e-3, hole_fraction=0.0)
     job = make_job(syn.bundle, syn.data.targets, syn.data.confidence, ("a", "b"), 0, syn.truth.poses,
                    syn.truth.bones, fit.weight_matrix(syn.model, syn.truth.weights), fit.FitSettings())
@@ -52,8 +51,6 @@ def test_eq_12_counts_the_offset_edges_inside_the_regions():
     # Eq. 11 has one 3-D Gaussian per (key, mesh edge with an end in the key's region): an edge
     # outside every region is identically zero and is not counted, an edge crossing the border
     # (k_i - 0) is. Counted here from the mesh, independently of smoothness_operator.
-    from scanfit.geometry import mesh
-
     syn = fs.make(fs.template_bundle(), n_scans=2, noise_m=2e-3, hole_fraction=0.0)
     corr, t = syn.model.correctives, syn.bundle.template
     e = mesh.edges(t.faces)

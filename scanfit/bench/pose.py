@@ -64,7 +64,7 @@ def bench_model(folder: Path) -> tuple[BodyModel, str, np.ndarray]:
         char = fit.Character(t.vertices, bundle.skeleton.rest_bones(), poses,
                              np.asarray(weights[rows, fit_model.pattern.indices]).ravel(),
                              np.zeros((fit_model.correctives.n_offsets, 3)))
-    return (BodyModel.from_character(fit_model, char, t.faces, bundle.influence_names, bundle.hash),
+    return (fit.body_model_of(fit_model, char, t.faces, bundle.influence_names, bundle.hash),
             source, poses)
 
 

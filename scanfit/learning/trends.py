@@ -18,6 +18,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+import trimesh
+from scipy.optimize import root
 
 from scanfit.body.model import BodyModel
 from scanfit.errors import ScanfitError
@@ -72,8 +74,6 @@ def fit_trend(model: BodyModel) -> Trend:
 
 def measure(model: BodyModel, x: np.ndarray) -> tuple[float, float]:
     """(height m, weight kg) of the character of x (K,) in the standard pose."""
-    import trimesh
-
     dress = model.character(np.asarray(x, dtype=np.float64))[0]
     mesh = trimesh.Trimesh(dress, model.faces, process=False)
     return float(np.ptp(dress[:, 1])), float(abs(mesh.volume) * DENSITY_KG_M3)
@@ -89,8 +89,6 @@ def edit_weight(model: BodyModel, trend: Trend, x: np.ndarray, delta_kg: float, 
     Either or both are solved by :func:`scipy.optimize.root` on the steps along a_w and a_h,
     to :data:`HEIGHT_TOLERANCE_M` and :data:`WEIGHT_TOLERANCE_KG`; raises
     :class:`ScanfitError` when the directions cannot reach them."""
-    from scipy.optimize import root
-
     x = np.asarray(x, dtype=np.float64)
     if not (hold_height or exact_weight):
         return x + delta_kg * trend.per_kg

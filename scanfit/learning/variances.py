@@ -9,10 +9,8 @@ eq. 8 is sum_i |e_i|^2 / (n d). Each term's n, checked against eqs. 5 and 9-11:
 - skeleton prior (eq. 9): one Gaussian per prior joint, d = 3;
 - weight prior (eq. 10): one Gaussian per vertex of dimension J, as the paper counts it,
   although only about a tenth of the V x J entries of U^2 s can be non-zero. Counting only
-  those (the structural non-zeros of U^2 times the influence pattern) was measured: on the small
-  world's s01 with the Jacobi offset sweeps, held-out arm RMS 9.9 mm instead of 9.6, train RMS
-  unchanged; on s00 with the exact offset solve, sigma_s 0.0114 instead of 0.0037 and the same
-  figures to 0.01 mm (train 3.11, held-out arm 8.43 mm). The paper's count is kept;
+  those (the structural non-zeros of U^2 times the influence pattern) triples sigma_s and leaves
+  the bench fit's figures unchanged to 0.01 mm (docs/benchmarks.md), so the paper's count is kept;
 - offset prior (eq. 11): one Gaussian per (key, mesh edge with an end in the key's region),
   d = 3; edges with both ends outside are identically zero and not counted.
 """
@@ -20,7 +18,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from scanfit.learning.fit import Model, Residuals, Variances
+from scanfit.learning.character import Model, Residuals, Variances
 
 
 def _sigma2(residual: np.ndarray, count: float, dimension: int, fallback: float) -> float:
@@ -33,7 +31,7 @@ def _sigma2(residual: np.ndarray, count: float, dimension: int, fallback: float)
 def estimate(res: Residuals, model: Model, previous: Variances = Variances()) -> Variances:
     """sigma_v^2, sigma_b^2, sigma_s^2, sigma_k^2 from the residuals of a fit (eq. 12).
 
-    res: :func:`scanfit.learning.fit.residuals` of the character; model: its structure (for the number
+    res: :func:`scanfit.learning.character.residuals` of the character; model: its structure (for the number
     of weight rows and joints); previous: kept for a term without data.
     """
     weighted = np.sqrt(res.data_weights)[..., None] * res.data

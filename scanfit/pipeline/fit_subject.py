@@ -19,12 +19,12 @@ from scanfit.io.artifacts import atomic_output, file_hash, load_model, load_temp
 from scanfit.io.skeletons import Pose, scan_markers
 from scanfit.learning import fit, ik
 from scanfit.learning.joint_prior import joint_centre_prior
-from scanfit.learning.subject_fit import SubjectFit, fit_structure, fit_subject
+from scanfit.learning.subject_fit import IdentityFit, fit_identity, fit_structure
 from scanfit.pipeline.match import match_scan, scan_entries
 
 
 def run(model_path: str | Path, scans: tuple[str | Path, ...], template_path: str | Path,
-        standard: int = 0, iterations: int = 10, progress: bool = True) -> tuple[SubjectFit, list[str], dict]:
+        standard: int = 0, iterations: int = 10, progress: bool = True) -> tuple[IdentityFit, list[str], dict]:
     """IK, matching and the x, q fit of one new subject's scan files (markers beside each as
     ``<stem>.markers.csv``). Returns the fit, the scan ids and the matched scans' confidence
     and vertices (for the caller's reports)."""
@@ -53,11 +53,11 @@ def run(model_path: str | Path, scans: tuple[str | Path, ...], template_path: st
         confidence.append(result.confidence)
     prior = joint_centre_prior(bundle.markers.regressor, bundle.skeleton.cube_names, measured[standard])
     data = fit.FitData(np.stack(targets), np.stack(confidence), standard, *prior)
-    result = fit_subject(body, fit_structure(body, bundle), data, skeleton_fit.poses, iterations)
+    result = fit_identity(body, fit_structure(body, bundle), data, skeleton_fit.poses, iterations)
     return result, [e.id for e in entries], {"targets": data.targets, "confidence": data.confidence}
 
 
-def write_outputs(out_dir: str | Path, result: SubjectFit, scan_ids: list[str], standard: int,
+def write_outputs(out_dir: str | Path, result: IdentityFit, scan_ids: list[str], standard: int,
                   faces: np.ndarray, template_hash: str, model_path: str | Path) -> None:
     """The fitted mesh per scan (``<out_dir>/<scan id>.ply``) and the ``subject_fit`` artifact
     ``<out_dir>/subject.h5``, each atomically."""
