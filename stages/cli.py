@@ -7,7 +7,7 @@ import sys
 
 import click
 
-from scanfit import __version__
+from scanfit import __version__, stages
 from scanfit.errors import ScanfitError
 
 
@@ -21,8 +21,6 @@ class ScanfitGroup(click.Group):
     """
 
     def list_commands(self, ctx: click.Context) -> list[str]:
-        from scanfit import stages
-
         names = (m.name for m in pkgutil.iter_modules(stages.__path__))
         return sorted(n.replace("_", "-") for n in names if n != "cli" and not n.startswith("_")
                       and self.get_command(ctx, n.replace("_", "-")) is not None)

@@ -12,9 +12,14 @@ import pytest
 import trimesh
 
 from scanfit.bench import match as bench_match
-from scanfit.io.artifacts import load_template, read_artifact
+from scanfit.bench import oracle as bench_oracle
+from scanfit.bench.suite import World
+from scanfit.io.artifacts import load_template, load_weights, read_artifact
+from scanfit.io.assets import default_assets
+from scanfit.io.skeletons import read_poses
 from scanfit.learning import matching
-from scanfit.world.build import Preset, build_world
+from scanfit.pipeline import ik, skin_init, template
+from scanfit.world.build import Preset, build_world, hm08_triangles
 from scanfit.world.scanner import ScannerConfig
 
 # One subject standing and seated, scanned coarsely; a decimated template and a short schedule.
@@ -26,8 +31,6 @@ SHORT = matching.MatchSettings(schedule=(matching.Stage(0.0, 0.1, 10.0, 0.0, 1),
 
 @pytest.fixture(scope="module")
 def bench(tmp_path_factory) -> dict:
-    from scanfit.pipeline import ik, skin_init, template
-
     folder = tmp_path_factory.mktemp("bench_match")
     world = folder / "world"
     build_world(world, TINY, seed=3, progress=False)
@@ -53,9 +56,6 @@ def _body(world: Path, scan_id: str) -> tuple[np.ndarray, np.ndarray]:
 def test_figures_match_the_truth_computed_independently(bench):
     figures, world, work = bench["figures"], bench["world"], bench["work"]
     bundle = load_template(bench["paths"]["template"])
-    from scanfit.io.assets import default_assets
-    from scanfit.world.build import hm08_triangles
-
     triangles = hm08_triangles(default_assets())
     ids = sorted(p.stem for p in (work / "matched").glob("*.h5"))
     assert len(ids) == 2 and figures["n_scans"] == 2 and figures["n_failed"] == 0
@@ -102,11 +102,6 @@ def test_a_rerun_reads_every_method_from_its_cache(bench):
 
 
 def test_marker_floor_is_the_true_markers_warp_projected_onto_the_true_surface(bench):
-    from scanfit.io.artifacts import load_weights
-    from scanfit.io.assets import default_assets
-    from scanfit.io.skeletons import read_poses
-    from scanfit.world.build import hm08_triangles
-
     floor, paths, world = bench["figures"]["marker_floor"], bench["paths"], bench["world"]
     assert floor["n_scans"] == 2 and floor["n_subjects"] == 1
     bundle = load_template(paths["template"])
@@ -131,9 +126,6 @@ def test_marker_floor_is_the_true_markers_warp_projected_onto_the_true_surface(b
 
 
 def test_oracle_matches_hold_the_true_correspondences_with_the_real_holes(bench, tmp_path):
-    from scanfit.bench import oracle as bench_oracle
-    from scanfit.bench.suite import World
-
     work, world = bench["work"], bench["world"]
     ids = bench_oracle.write_oracle_matches(work, tmp_path / "oracle", world / "truth")
     assert ids == sorted(p.stem for p in (work / "matched").glob("*.h5"))

@@ -12,6 +12,7 @@ from fit_synthetic import make, template_bundle
 
 from scanfit.bench import ppca as bp
 from scanfit.body.template_build import build_template
+from scanfit.errors import ScanfitError
 from scanfit.geometry import mesh
 from scanfit.io.assets import default_assets
 from scanfit.io.inputs import ScanEntry, Subject
@@ -77,7 +78,5 @@ def test_transferred_poses_reproduce_the_worlds_own_scans(world):
 
 
 def test_scanned_pose_of_a_missing_scan_is_a_clear_error(world):
-    from scanfit.errors import ScanfitError
-
     with pytest.raises(ScanfitError, match="no truth for scan 's00_nowhere'"):
         scanned_pose(world, "s00_nowhere")

@@ -6,8 +6,10 @@ import sys
 from pathlib import Path
 
 import pytest
+from click.testing import CliRunner
 
 from scanfit import __version__
+from scanfit.stages.cli import main
 
 SCRIPT = Path(sys.executable).with_name("scanfit")
 
@@ -35,9 +37,6 @@ def test_error_is_one_line_with_exit_code(tmp_path: Path):
 ])
 def test_learning_stages_take_the_project_folder_or_its_config(tiny_project: Path, stage: str,
                                                                extra: list[str], message: str):
-    from click.testing import CliRunner
-    from scanfit.stages.cli import main
-
     inputs = ["--template", "t.h5", "--weights", "w.h5", "--skeletons", "s.h5", "--matched", "matched"]
     for project in (tiny_project.parent, tiny_project):
         result = CliRunner().invoke(main, [stage, str(project), *inputs, *extra])

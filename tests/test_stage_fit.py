@@ -12,6 +12,8 @@ import stage_runner as runner
 
 from scanfit.errors import ScanfitError
 from scanfit.io.artifacts import read_artifact
+from scanfit.learning import fit
+from scanfit.pipeline.fit import make_job, run_job, write_character
 
 SCRIPT = """
 import sys
@@ -72,10 +74,6 @@ def test_sigint_checkpoints_too(script, tmp_path):
 
 
 def test_corrupted_checkpoint_is_refused_and_restart_recovers(tmp_path):
-    from scanfit.pipeline.fit import make_job, run_job
-
-    from scanfit.learning import fit
-
     syn = fs.make(fs.template_bundle(), n_scans=2)
     settings = fit.FitSettings(iterations=(1, 1, 1, 1), segment=1, pose_iterations=1)
     job = make_job(syn.bundle, syn.data.targets, syn.data.confidence, ("a", "b"), 0, syn.start.poses,
@@ -104,10 +102,6 @@ def test_corrupted_checkpoint_is_refused_and_restart_recovers(tmp_path):
 def test_a_checkpoint_after_the_keys_were_chosen_again_resumes_on_its_own_keys(tmp_path):
     """The keys move from the IK poses to the fitted ones as the offsets enter: a checkpoint
     written after that stores the new keys, and resuming from it gives the uninterrupted fit."""
-    from scanfit.pipeline.fit import make_job, run_job, write_character
-
-    from scanfit.learning import fit
-
     syn = fs.make(fs.template_bundle(), n_scans=2, pose_error=0.15)
     settings = fit.FitSettings(iterations=(1, 1, 3, 1), segment=1, pose_iterations=1)
     job = make_job(syn.bundle, syn.data.targets, syn.data.confidence, ("a", "b"), 0, syn.start.poses,

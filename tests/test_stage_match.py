@@ -14,10 +14,13 @@ from click.testing import CliRunner
 from scanfit.stages.cli import main
 from scipy.spatial.transform import Rotation
 
+from scanfit.body.skeleton import forward_kinematics
 from scanfit.errors import ScanfitError
 from scanfit.io.artifacts import load_template, load_weights, read_artifact
 from scanfit.learning import fit, matching
+from scanfit.pipeline import fit as fit_stage
 from scanfit.pipeline import match as stage
+from scanfit.pipeline import skin_init, template
 from scanfit.pipeline.long_run import INTERRUPTED
 
 # Two closest-point rounds: enough to test the mechanics, fast enough for a unit test.
@@ -38,8 +41,6 @@ def built(tmp_path_factory) -> dict:
     """A small template and weights, and a project of four scans of the moved template:
     ``good`` and ``good2``, ``nomarkers`` (a marker file without rows) and ``offside`` (markers
     0.5 m off)."""
-    from scanfit.pipeline import skin_init, template
-
     folder = tmp_path_factory.mktemp("match")
     template_path, weights_path = folder / "template.h5", folder / "weights.h5"
     template.run(template_path, target_vertices=1500)
@@ -189,8 +190,6 @@ def test_skinned_initialisation_keeps_each_point_at_its_fraction_along_the_bone(
     # the bone kept; the pelvis (reaching the waist and both hips) scales uniformly.
     import scipy.sparse as sp
 
-    from scanfit.body.skeleton import forward_kinematics
-
     skeleton = built["bundle"].skeleton
     b = skeleton.rest_bones()
     b[skeleton.bone_dof_names.index("knee.offset")] *= 1.25
@@ -230,8 +229,6 @@ def character(built, tmp_path_factory) -> dict:
     """A character made by ``scanfit fit``'s job builder from three poses of the template (the
     bent ones give it correctives), written complete and as a checkpoint; its dress replaced by
     the template itself."""
-    from scanfit.pipeline import fit as fit_stage
-
     bundle = built["bundle"]
     skeleton, t = bundle.skeleton, bundle.template
     weights = load_weights(built["weights"], bundle)

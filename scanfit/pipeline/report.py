@@ -15,7 +15,8 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 import trimesh
 
-from scanfit.learning import fit
+from scanfit.errors import ScanfitError
+from scanfit.learning import fit, trends
 from scanfit.pipeline import render
 
 
@@ -160,9 +161,6 @@ def weight_series_section(body_model, changes_kg: tuple[float, ...] = (-20.0, -1
     """The weight-editing series of Fig. 6: one training subject's identity moved along the
     population's height/weight trend (x regressed on the metadata, :mod:`scanfit.learning.trends`) by
     ``changes_kg``, in the dress pose, coloured by the displacement from the original (mm)."""
-    from scanfit.errors import ScanfitError
-    from scanfit.learning import trends
-
     section = Section("Weight editing at constant height (Fig. 6)")
     try:
         trend = trends.fit_trend(body_model)
