@@ -19,14 +19,13 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from scanfit.body.skeleton import Skeleton, forward_kinematics, joint_centres
+from scanfit.body.skeleton import Skeleton, forward_kinematics, joint_centres, rest_joint_centres
 from scanfit.errors import ScanfitError
 from scanfit.geometry.similarity import fit_similarity
 from scanfit.learning.ik_energy import IkSettings, Problem, terms
 from scanfit.learning.joint_regressor import JointRegressor, cube_rows
 from scanfit.learning.levenberg_marquardt import levenberg_marquardt
 from scanfit.learning.marker_model import MarkerModel, rest_offsets
-
 
 # Joints whose markers define the subject's rigid placement (the torso).
 _TORSO = ("root", "waist", "back")
@@ -193,7 +192,7 @@ def segment_targets(skeleton: Skeleton, marker_joint: np.ndarray, rest_markers: 
     left out. These are only a starting guide: they locate a raised forearm or a bent thigh
     that the marker fit, starting from the standing pose, would approach from the wrong side.
     """
-    rest = scale * joint_centres(forward_kinematics(skeleton, skeleton.zero_pose()[None], skeleton.rest_bones()))[0]
+    rest = scale * rest_joint_centres(skeleton)
     model = scale * rest_markers
     out_s, out_j, out_c = [], [], []
     for j in np.unique(marker_joint):

@@ -28,13 +28,7 @@ from functools import cached_property
 import numpy as np
 import scipy.sparse as sp
 
-from scanfit.body.skeleton import (
-    Skeleton,
-    dof_support,
-    forward_kinematics,
-    forward_kinematics_jacobian,
-    joint_centres,
-)
+from scanfit.body.skeleton import Skeleton, dof_support, forward_kinematics_jacobian, rest_joint_centres
 from scanfit.body.skinning import Kinematics, rigid_points_jacobian
 
 
@@ -105,7 +99,7 @@ def joint_ranges(skeleton: Skeleton) -> tuple[np.ndarray, np.ndarray]:
     A flexion's range is moved by the template's rest bend: the angle between the joint's bone
     and its parent's (the elbow rests bent by ~47 deg)."""
     low, high = np.full(skeleton.n_pose_dofs, -np.inf), np.full(skeleton.n_pose_dofs, np.inf)
-    centres = joint_centres(forward_kinematics(skeleton, skeleton.zero_pose()[None], skeleton.rest_bones()))[0]
+    centres = rest_joint_centres(skeleton)
     children = {p: j for j, p in enumerate(skeleton.parents) if p >= 0}
     for k, name in enumerate(skeleton.pose_dof_names):
         joint, _, role = name.partition(".")

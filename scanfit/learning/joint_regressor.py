@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from scanfit.body.skeleton import Skeleton, forward_kinematics, joint_centres
+from scanfit.body.skeleton import Skeleton, rest_joint_centres
 
 
 def cube_rows(skeleton: Skeleton) -> dict[str, int]:
@@ -110,7 +110,7 @@ def regressor_support(skeleton: Skeleton, marker_joint: np.ndarray, rest_landmar
         if p >= 0:
             adjacent[cube_of[j], cube_of[p]] = adjacent[cube_of[p], cube_of[j]] = True
     within = np.linalg.matrix_power(adjacent.astype(np.int64), reach) > 0
-    centres = joint_centres(forward_kinematics(skeleton, skeleton.zero_pose()[None], skeleton.rest_bones()))[0]
+    centres = rest_joint_centres(skeleton)
     out = np.zeros((len(joints), len(marker_joint)), dtype=bool)
     for c, cube in enumerate(joints):
         j = rows[cube]

@@ -9,7 +9,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from scanfit.body.skeleton import Skeleton, forward_kinematics, joint_centres
+from scanfit.body.skeleton import Skeleton, rest_joint_centres
 from scanfit.body.template import Template
 from scanfit.learning.joint_regressor import JointRegressor, learn_joint_regressor
 
@@ -48,7 +48,7 @@ def rest_offsets(skeleton: Skeleton, marker_joint: np.ndarray, rest_markers: np.
 
     The dress frames are pure translations, so a local offset is the marker minus its joint.
     """
-    centres = joint_centres(forward_kinematics(skeleton, skeleton.zero_pose()[None], skeleton.rest_bones()))[0]
+    centres = rest_joint_centres(skeleton)
     return rest_markers - centres[marker_joint]
 
 
