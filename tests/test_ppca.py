@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from scanfit.body import correctives as cv
-from scanfit.learning import fit, ppca
+from scanfit.learning import fit, ppca, ppca_energy
 from scanfit.learning import skin_weights as sw
 
 
@@ -223,7 +223,7 @@ def test_offset_prior_enters_the_energy_and_bounds_the_basis_step(pop, monkeypat
     e_components = ppca.total_energy(model, subjects, state)[0]
     sq_w, sq_mean = float((basis.offsets[1:] ** 2).sum()), float((basis.offsets[0] ** 2).sum())
     np.testing.assert_allclose(e_components - e_free, 0.5 * sq_w * (1e10 - precision_w), rtol=1e-9)
-    monkeypatch.setattr(ppca, "TAU_MEAN_OFFSETS", 1e-5)
+    monkeypatch.setattr(ppca_energy, "TAU_MEAN_OFFSETS", 1e-5)
     e_tight = ppca.total_energy(model, subjects, state)[0]
     np.testing.assert_allclose(e_tight - e_free, 0.5 * sq_w * (1e10 - precision_w) + 0.5 * sq_mean * (1e10 - precision_mean),
                                rtol=1e-9)

@@ -41,7 +41,7 @@ from scanfit.learning.variances import estimate
 __all__ = ["BLOCKS", "SCHEDULE", "SUM_SIGMA", "Character", "FitData", "FitSettings", "FitState", "Fitter",
            "Interrupted", "MirrorMap", "Model", "Residuals", "Variances", "body_model_of", "build_model",
            "energy", "initial_dress", "keyed_model", "minimise", "normalised_quaternions", "objective",
-           "posed", "replace", "residuals", "scan_system", "solve_dress", "solve_offsets", "solve_poses",
+           "posed", "residuals", "scan_system", "solve_dress", "solve_offsets", "solve_poses",
            "symmetrised", "template_model", "weight_matrix"]
 
 BLOCKS = ("poses", "dress", "bones", "weights", "offsets")
