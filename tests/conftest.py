@@ -52,6 +52,7 @@ def tiny_project(tmp_path: Path) -> Path:
 def template_artifact(tmp_path_factory) -> Path:
     """A template artifact built once per test session by ``scanfit template build``."""
     from click.testing import CliRunner
+
     from scanfit.stages.cli import main
 
     out = tmp_path_factory.mktemp("template") / "template.h5"

@@ -4,7 +4,7 @@ gradients, block solvers and schedule (not of the model's realism)."""
 from __future__ import annotations
 
 import functools
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -61,5 +61,5 @@ def make(bundle, n_scans: int = 4, pose_scale: float = 0.2, noise_m: float = 5e-
     poses0 = fit.normalised_quaternions(skel, q + rng.normal(scale=pose_error, size=q.shape))
     bones0 = skel.rest_bones() * bone_scale
     start = fit.Character(np.zeros_like(t.vertices), bones0, poses0, weights, np.zeros_like(offsets))
-    start = fit.symmetrised(model, fit.replace(start, dress=fit.initial_dress(model, data, bones0, poses0, weights)))
+    start = fit.symmetrised(model, replace(start, dress=fit.initial_dress(model, data, bones0, poses0, weights)))
     return Synthetic(bundle, model, truth, data, start)

@@ -2,6 +2,8 @@
 pooled figure, and the farthest-from-the-keys joint is the one a test pose turns out of range."""
 from __future__ import annotations
 
+from dataclasses import replace
+
 import fit_synthetic as fs
 import numpy as np
 
@@ -15,10 +17,10 @@ def test_heldout_per_scan_splits_the_pooled_figure_and_names_the_far_joint():
     model, truth, data = syn.model, syn.truth, syn.data
     poses = truth.poses.copy()
     poses[2, model.skeleton.pose_dof_names.index("elbow_r.flexion")] += 1.5
-    targets = fit.posed(model, fit.replace(truth, poses=poses))
+    targets = fit.posed(model, replace(truth, poses=poses))
     arm = arm_mask(syn.bundle)
     ids = ("a", "b", "c")
-    chars = {"": truth, "_k0": fit.replace(truth, offsets=np.zeros_like(truth.offsets))}
+    chars = {"": truth, "_k0": replace(truth, offsets=np.zeros_like(truth.offsets))}
     out = heldout_figures(model, chars, targets, data.confidence, poses, arm, ids)
     per = out["heldout_per_scan"]
     assert set(per) == set(ids)

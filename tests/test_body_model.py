@@ -2,6 +2,8 @@
 (:func:`scanfit.learning.fit.posed`), the character layout, float32, save/load and bad input."""
 from __future__ import annotations
 
+from dataclasses import replace
+
 import fit_synthetic as fs
 import numpy as np
 import pytest
@@ -22,7 +24,7 @@ def syn():
     for k, name in enumerate(skel.bone_dof_names):
         if name.endswith("carrying"):
             bones[k] = 0.1 * (1 + k % 3)
-    syn.truth = fit.replace(syn.truth, bones=bones)
+    syn.truth = replace(syn.truth, bones=bones)
     return syn
 
 
@@ -54,7 +56,7 @@ def test_latent_model_poses_its_character(syn):
     scale = np.concatenate([np.full(3 * n_v, 5e-3), np.full(n_b, 1e-2), np.full(len(base.mean) - 3 * n_v - n_b, 2e-3)])
     w = rng.normal(size=(len(base.mean), 3)) * scale[:, None]
     w[3 * n_v + n_b:, 2] = 0.0
-    model = fit.replace(base, components=w, offset_components=2, subject_latents=np.zeros((1, 3)))
+    model = replace(base, components=w, offset_components=2, subject_latents=np.zeros((1, 3)))
     xs = rng.normal(size=(2, 3))
     q = syn.truth.poses[:2]
     got = model.pose(xs, q)
@@ -62,7 +64,7 @@ def test_latent_model_poses_its_character(syn):
         dress, bones, offsets = model.character(x)
         c = w @ x + base.mean
         np.testing.assert_array_equal(dress.ravel(), c[:3 * n_v])
-        char = fit.replace(syn.truth, dress=dress, bones=bones, offsets=offsets, poses=q[p:p + 1])
+        char = replace(syn.truth, dress=dress, bones=bones, offsets=offsets, poses=q[p:p + 1])
         np.testing.assert_allclose(got[p], fit.posed(syn.model, char)[0], rtol=0, atol=1e-12)
     assert model.character(xs)[0].shape == (2, n_v, 3)
 
@@ -129,7 +131,7 @@ def test_a_model_artifact_without_the_linear_part_poses_with_gaussians_alone(syn
     path = write_artifact(tmp_path / "old.h5", "model", data, template_hash=model.template_hash)
     back = load_model(path)
     assert back.correctives.linear is None
-    gaussians = fit.replace(model, correctives=fit.replace(model.correctives, linear=None))
+    gaussians = replace(model, correctives=replace(model.correctives, linear=None))
     q = syn.truth.poses
     np.testing.assert_allclose(back.pose(np.zeros(0), q), gaussians.pose(np.zeros(0), q), rtol=0, atol=1e-12)
     assert np.abs(back.pose(np.zeros(0), q) - model.pose(np.zeros(0), q)).max() > 1e-6

@@ -2,6 +2,8 @@
 block solvers, symmetry, and recovery of a synthetic character."""
 from __future__ import annotations
 
+from dataclasses import replace
+
 import fit_synthetic as fs
 import numpy as np
 import pytest
@@ -28,13 +30,13 @@ def test_gradient_matches_central_differences(syn, name):
     rng = np.random.default_rng(hash(name) % 2**32)
     data = fit.FitData(syn.data.targets, syn.data.confidence, 0, np.array([3, 8]),
                        syn.data.targets[0, [10, 20]] + 0.01)
-    char = fit.replace(syn.start, offsets=syn.truth.offsets * 0.5)
+    char = replace(syn.start, offsets=syn.truth.offsets * 0.5)
     var = fit.Variances()
     _, grads = fit.energy(syn.model, data, char, var)
     d = _symmetric_direction(syn.model, char, name, rng)
     h = 1e-6 if name != "weights" else 1e-7
-    plus = fit.energy(syn.model, data, fit.replace(char, **{name: char.block(name) + h * d}), var)[0]["total"]
-    minus = fit.energy(syn.model, data, fit.replace(char, **{name: char.block(name) - h * d}), var)[0]["total"]
+    plus = fit.energy(syn.model, data, replace(char, **{name: char.block(name) + h * d}), var)[0]["total"]
+    minus = fit.energy(syn.model, data, replace(char, **{name: char.block(name) - h * d}), var)[0]["total"]
     numeric, analytic = (plus - minus) / (2 * h), float((grads[name] * d).sum())
     assert abs(numeric - analytic) <= 1e-5 * abs(analytic) + 1e-3, (numeric, analytic)
 
@@ -43,7 +45,7 @@ def test_scan_jacobian_matches_central_differences(syn):
     # The pose Jacobian of the Levenberg-Marquardt block, correctives and eq. 9 prior included.
     data = fit.FitData(syn.data.targets, syn.data.confidence, 0, np.array([3, 8]),
                        syn.data.targets[0, [10, 20]] + 0.01)
-    char = fit.replace(syn.start, offsets=syn.truth.offsets * 0.5)
+    char = replace(syn.start, offsets=syn.truth.offsets * 0.5)
     weights = data.data_weights(True)
     direction = np.random.default_rng(5).normal(size=char.poses.shape[1])
     for p in (0, 1):
@@ -55,7 +57,7 @@ def test_scan_jacobian_matches_central_differences(syn):
         shifted = [char.poses.copy(), char.poses.copy()]
         shifted[0][p] += h * direction
         shifted[1][p] -= h * direction
-        plus, minus = (fit.scan_system(syn.model, data, fit.replace(char, poses=q), fit.Variances(), p, weights,
+        plus, minus = (fit.scan_system(syn.model, data, replace(char, poses=q), fit.Variances(), p, weights,
                                         jacobian=False)[0] for q in shifted)
         np.testing.assert_allclose((plus - minus) / (2 * h), jac @ direction, atol=1e-5 * np.abs(jac @ direction).max())
 
@@ -152,7 +154,7 @@ def test_keys_are_chosen_again_from_the_fitted_poses():
         return fit.keyed_model(bundle, poses)
 
     start_model = fit.keyed_model(bundle, syn.start.poses)
-    start = fit.replace(syn.start, offsets=np.zeros((start_model.correctives.n_offsets, 3)))
+    start = replace(syn.start, offsets=np.zeros((start_model.correctives.n_offsets, 3)))
     clean = fit.posed(syn.model, syn.truth)
     ends = {}
     for again in (True, False):

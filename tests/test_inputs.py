@@ -7,11 +7,11 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 from conftest import MARKERS, write_markers, write_scan
-from scanfit.stages.cli import main
 
 from scanfit.body.landmarks import CAESAR_LANDMARKS
 from scanfit.errors import ScanfitError
 from scanfit.io.inputs import read_markers, read_project, read_scan
+from scanfit.stages.cli import main
 
 
 def run_check(project: Path, out: Path):

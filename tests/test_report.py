@@ -12,11 +12,11 @@ import numpy as np
 import pytest
 import trimesh
 from click.testing import CliRunner
-from scanfit.stages.cli import main
 from test_trends import model as trend_model  # noqa: F401 (a fixture: the stretch/widen K = 3 model)
 
 from scanfit.learning import fit
 from scanfit.pipeline import render, report
+from scanfit.stages.cli import main
 
 
 def png_pixels(png: bytes) -> np.ndarray:
@@ -81,14 +81,14 @@ def test_novel_pose_meshes_show_where_the_correctives_move_the_surface(synthetic
     poses = fit.normalised_quaternions(s.bundle.skeleton, np.random.default_rng(1).normal(
         scale=0.3, size=(5, s.bundle.skeleton.n_pose_dofs)))
     order, ssd, corrected, shift = report.novel_pose_meshes(s.model, s.truth, poses, count=3)
-    moved = fit.replace(s.truth, poses=poses[order])
+    moved = replace(s.truth, poses=poses[order])
     np.testing.assert_allclose(ssd, fit.posed(s.model, moved, use_offsets=False))
     np.testing.assert_allclose(corrected, fit.posed(s.model, moved))
-    all_shift = 1e3 * np.linalg.norm(fit.posed(s.model, fit.replace(s.truth, poses=poses))
-                                     - fit.posed(s.model, fit.replace(s.truth, poses=poses), use_offsets=False),
+    all_shift = 1e3 * np.linalg.norm(fit.posed(s.model, replace(s.truth, poses=poses))
+                                     - fit.posed(s.model, replace(s.truth, poses=poses), use_offsets=False),
                                      axis=-1).max(axis=1)
     assert list(order) == list(np.argsort(-all_shift)[:3]) and shift.max() > 0
-    _, _, _, none = report.novel_pose_meshes(s.model, fit.replace(s.truth, offsets=0 * s.truth.offsets), poses)
+    _, _, _, none = report.novel_pose_meshes(s.model, replace(s.truth, offsets=0 * s.truth.offsets), poses)
     assert np.all(none == 0)
 
 

@@ -7,12 +7,12 @@ import numpy as np
 import yaml
 from click.testing import CliRunner
 from conftest import write_markers, write_scan
-from scanfit.stages.cli import main
 
 from scanfit.body.skeleton import forward_kinematics
 from scanfit.body.skinning import rigid_points
 from scanfit.io.artifacts import load_template, read_artifact
 from scanfit.learning.marker_model import rest_offsets
+from scanfit.stages.cli import main
 
 
 def make_project(folder: Path, template_path: Path) -> Path:

@@ -4,6 +4,7 @@ from __future__ import annotations
 import csv
 import os
 import signal
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -11,7 +12,6 @@ import pytest
 import trimesh
 import yaml
 from click.testing import CliRunner
-from scanfit.stages.cli import main
 from scipy.spatial.transform import Rotation
 
 from scanfit.body.skeleton import forward_kinematics
@@ -22,6 +22,7 @@ from scanfit.pipeline import fit as fit_stage
 from scanfit.pipeline import match as stage
 from scanfit.pipeline import skin_init, template
 from scanfit.pipeline.long_run import INTERRUPTED
+from scanfit.stages.cli import main
 
 # Two closest-point rounds: enough to test the mechanics, fast enough for a unit test.
 FAST = matching.MatchSettings(schedule=(matching.Stage(0.0, 1.0, 10.0, 0.0, 1),
@@ -237,7 +238,7 @@ def character(built, tmp_path_factory) -> dict:
     job = fit_stage.make_job(bundle, np.repeat(t.vertices[None], 3, axis=0), np.ones((3, t.n_vertices)),
                              ("good", "good2", "nomarkers"), 0, poses, skeleton.rest_bones(), weights,
                              fit.FitSettings())
-    char = fit.replace(job.start, dress=t.vertices.copy(), bones=skeleton.rest_bones())
+    char = replace(job.start, dress=t.vertices.copy(), bones=skeleton.rest_bones())
     folder = tmp_path_factory.mktemp("character")
     state = fit.FitState(len(fit.SCHEDULE), 0, char, fit.Variances())
     fit_stage.write_character(job, folder / "complete.h5", state, "complete")
@@ -259,7 +260,7 @@ def test_the_character_is_posed_like_the_skinned_template_it_equals(built, chara
                                                                skeleton.rest_bones()), atol=1e-10)
     # Its corrective offsets move it.
     assert len(init.char.offsets) > 0
-    shifted = fit.replace(init.char, offsets=init.char.offsets + [0.0, 0.01, 0.0])
+    shifted = replace(init.char, offsets=init.char.offsets + [0.0, 0.01, 0.0])
     moved = matching.character_initialisation(init.model, shifted, q)
     assert not np.allclose(moved, matching.character_initialisation(init.model, init.char, q))
 

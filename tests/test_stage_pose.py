@@ -7,11 +7,11 @@ import numpy as np
 import pytest
 import trimesh
 from click.testing import CliRunner
-from scanfit.stages.cli import main
 from test_bvh import SMALL
 
 from scanfit.io.artifacts import model_datasets, read_artifact, write_artifact
 from scanfit.learning import fit
+from scanfit.stages.cli import main
 
 
 @pytest.fixture(scope="module")

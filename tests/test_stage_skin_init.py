@@ -7,10 +7,10 @@ import h5py
 import numpy as np
 import pytest
 from click.testing import CliRunner
-from scanfit.stages.cli import main
 
 from scanfit.errors import ScanfitError
 from scanfit.io.artifacts import load_template, load_weights
+from scanfit.stages.cli import main
 
 
 @pytest.fixture(scope="module")

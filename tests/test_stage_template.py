@@ -7,10 +7,10 @@ import h5py
 import numpy as np
 import pytest
 from click.testing import CliRunner
-from scanfit.stages.cli import main
 
 from scanfit.body.skeleton import forward_kinematics, joint_centres
 from scanfit.io.artifacts import load_template
+from scanfit.stages.cli import main
 
 
 @pytest.fixture(scope="module")

@@ -10,13 +10,13 @@ import numpy as np
 import pytest
 import trimesh
 from click.testing import CliRunner
-from scanfit.stages.cli import main
 
 from scanfit.body.model import BodyModel
 from scanfit.errors import ScanfitError
 from scanfit.io.artifacts import model_datasets, write_artifact
 from scanfit.learning import trends
 from scanfit.learning.character import body_model_of
+from scanfit.stages.cli import main
 from scanfit.world.build import DENSITY_KG_M3
 
 

@@ -1,6 +1,8 @@
 """Closed-form variances (eq. 12)."""
 from __future__ import annotations
 
+from dataclasses import replace
+
 import fit_synthetic as fs
 import numpy as np
 import pytest
@@ -33,7 +35,7 @@ def test_variances_stage_rewrites_the_character(tmp_path):
     job = make_job(syn.bundle, syn.data.targets, syn.data.confidence, ("a", "b"), 0, syn.truth.poses,
                    syn.truth.bones, fit.weight_matrix(syn.model, syn.truth.weights), fit.FitSettings())
     path = tmp_path / "character.h5"
-    truth = fit.replace(syn.truth, offsets=np.zeros((job.model.correctives.n_offsets, 3)))
+    truth = replace(syn.truth, offsets=np.zeros((job.model.correctives.n_offsets, 3)))
     write_character(job, path, fit.FitState(len(fit.SCHEDULE), 0, truth, fit.Variances()), "complete")
     var = run(job, path)
     _, state, _, status = load_character(path, syn.bundle)

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import resource
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import h5py
@@ -60,7 +61,7 @@ def heldout_figures(model: fit.Model, chars: dict[str, fit.Character], targets: 
     seen = data.data_weights(False) > 0
     out, per_scan, fitted = {}, {}, []
     for suffix, char in chars.items():
-        held = fit.replace(char, poses=np.asarray(poses, float))
+        held = replace(char, poses=np.asarray(poses, float))
         held = fit.solve_poses(model, data, held, fit.Variances(), iterations, trust_standard=False)
         fitted.append(held.poses)
         diff = fit.posed(model, held) - np.nan_to_num(targets)
@@ -145,8 +146,8 @@ def fit_section(world, iterations: tuple[int, ...] = (10, 20, 80, 100), subject:
     # The SSD-alone character's offsets are zero throughout: on the corrective character's keys
     # (chosen from its own fitted poses) they are zero too.
     no_offsets = np.zeros_like(state.char.offsets)
-    candidates = {"": state.char, "_ssd": fit.replace(chars["_ssd"].char, offsets=no_offsets),
-                  "_k0": fit.replace(state.char, offsets=no_offsets)}
+    candidates = {"": state.char, "_ssd": replace(chars["_ssd"].char, offsets=no_offsets),
+                  "_k0": replace(state.char, offsets=no_offsets)}
     figures |= heldout_figures(model, candidates, held.data.targets, held.data.confidence,
                                np.stack([poses[i].q for i in held.scan_ids]), arm_mask(job.bundle), held.scan_ids)
     figures["train_rms_mm_ssd"] = train_figures(models["_ssd"], job.data, chars["_ssd"].char)["train_rms_mm"]

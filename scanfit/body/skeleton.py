@@ -37,6 +37,7 @@ from scanfit.body.rotations import RotationFactor, RotationTable
 from scanfit.body.source import BodySource
 from scanfit.errors import ScanfitError
 
+
 @dataclass(frozen=True, eq=False)
 class Skeleton:
     """The skeleton's structure, DOF tables and rest bones.

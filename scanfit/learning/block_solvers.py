@@ -13,8 +13,16 @@ import scipy.sparse as sp
 from scanfit.body import correctives as cv
 from scanfit.body.skeleton import Skeleton
 from scanfit.body.skinning import kinematics
-from scanfit.learning.character import (Character, FitData, Model, Variances, blended_transforms, pose_kinematics,
-                                        prior_residual, weight_matrix)
+from scanfit.learning.character import (
+    Character,
+    FitData,
+    Model,
+    Variances,
+    blended_transforms,
+    pose_kinematics,
+    prior_residual,
+    weight_matrix,
+)
 
 
 def scan_system(model: Model, data: FitData, char: Character, var: Variances, p: int,

@@ -18,8 +18,15 @@ import numpy as np
 
 from scanfit.body import correctives as cv
 from scanfit.body.skinning import kinematics, lbs, lbs_vjp
-from scanfit.learning.character import (Character, FitData, Model, Variances, pose_kinematics, prior_residual,
-                                        weight_matrix)
+from scanfit.learning.character import (
+    Character,
+    FitData,
+    Model,
+    Variances,
+    pose_kinematics,
+    prior_residual,
+    weight_matrix,
+)
 
 SUM_SIGMA = 1e-3       # weight-row sums held to one within about this
 

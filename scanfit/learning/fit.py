@@ -30,8 +30,21 @@ import numpy as np
 
 from scanfit.body.skinning import kinematics, lbs
 from scanfit.learning.block_solvers import normalised_quaternions, scan_system, solve_dress, solve_poses
-from scanfit.learning.character import (Character, FitData, Model, Residuals, Variances, body_model_of, build_model,
-                                        keyed_model, posed, residuals, symmetrised, template_model, weight_matrix)
+from scanfit.learning.character import (
+    Character,
+    FitData,
+    Model,
+    Residuals,
+    Variances,
+    body_model_of,
+    build_model,
+    keyed_model,
+    posed,
+    residuals,
+    symmetrised,
+    template_model,
+    weight_matrix,
+)
 from scanfit.learning.energy import SUM_SIGMA, energy
 from scanfit.learning.lbfgs import Interrupted, minimise, objective
 from scanfit.learning.mirror import MirrorMap

@@ -27,8 +27,15 @@ import scipy.sparse.linalg as spl
 
 from scanfit.body import correctives as cv
 from scanfit.body.skinning import kinematics
-from scanfit.learning.character import (Character, FitData, Model, Variances, blended_transforms, pose_kinematics,
-                                        weight_matrix)
+from scanfit.learning.character import (
+    Character,
+    FitData,
+    Model,
+    Variances,
+    blended_transforms,
+    pose_kinematics,
+    weight_matrix,
+)
 from scanfit.learning.mirror import MirrorMap
 from scanfit.learning.ppca_energy import offset_ridge
 

@@ -63,8 +63,20 @@ import numpy as np
 from scanfit.learning.character import Model, Residuals, Variances, residuals
 from scanfit.learning.latent_fit import fit_latent, rbf_omega, scan_linearisation, subject_system
 from scanfit.learning.offsets import OffsetSystem, solve_offset_rows
-from scanfit.learning.ppca_energy import (TAU, TAU_MEAN_OFFSETS, Basis, PpcaState, Subject, offset_ridge, poser,
-                                          segments, subject_character, subject_energy, total_energy, weight_prior)
+from scanfit.learning.ppca_energy import (
+    TAU,
+    TAU_MEAN_OFFSETS,
+    Basis,
+    PpcaState,
+    Subject,
+    offset_ridge,
+    poser,
+    segments,
+    subject_character,
+    subject_energy,
+    total_energy,
+    weight_prior,
+)
 from scanfit.learning.ppca_steps import solve_basis, solve_bones, solve_weights, weight_objective
 from scanfit.learning.variances import estimate
 

@@ -19,8 +19,17 @@ from scanfit.learning.character import FitData, Model
 from scanfit.learning.latent_fit import subject_system
 from scanfit.learning.lbfgs import objective
 from scanfit.learning.offsets import OffsetSystem, solve_offset_rows
-from scanfit.learning.ppca_energy import (TAU, Basis, PpcaState, Subject, latent_row, poser, segments,
-                                          subject_character, total_energy)
+from scanfit.learning.ppca_energy import (
+    TAU,
+    Basis,
+    PpcaState,
+    Subject,
+    latent_row,
+    poser,
+    segments,
+    subject_character,
+    total_energy,
+)
 
 
 def weight_objective(model: Model, subjects: list[Subject], state: PpcaState

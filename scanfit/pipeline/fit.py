@@ -10,7 +10,7 @@ the same iterates as an uninterrupted run. Progress goes to ``echo`` and to ``<o
 from __future__ import annotations
 
 import json
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Callable
 
@@ -69,7 +69,7 @@ def make_job(bundle: TemplateBundle, targets: np.ndarray, confidence: np.ndarray
                        np.zeros((0, 3)) if prior_centres is None else np.asarray(prior_centres, float))
     start = fit.Character(np.zeros_like(t.vertices), np.asarray(bones, float), np.asarray(poses, float), w,
                           np.zeros((corr.n_offsets, 3)))
-    start = fit.symmetrised(model, fit.replace(start, dress=fit.initial_dress(model, data, start.bones,
+    start = fit.symmetrised(model, replace(start, dress=fit.initial_dress(model, data, start.bones,
                                                                                 start.poses, w)))
     parameters = {"settings": asdict(settings), "scans": list(scan_ids), "standard": standard}
     return FitJob(bundle, model, data, start, tuple(scan_ids), settings, dict(inputs or {}), parameters)
