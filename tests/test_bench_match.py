@@ -17,7 +17,7 @@ from scanfit.bench.suite import World
 from scanfit.io.artifacts import load_template, load_weights, read_artifact
 from scanfit.io.assets import default_assets
 from scanfit.io.skeletons import read_poses
-from scanfit.learning import matching
+from scanfit.learning import match_init, matching
 from scanfit.pipeline import ik, skin_init, template
 from scanfit.world.build import Preset, build_world, hm08_triangles
 from scanfit.world.scanner import ScannerConfig
@@ -112,7 +112,8 @@ def test_marker_floor_is_the_true_markers_warp_projected_onto_the_true_surface(b
     for scan_id in sorted(p.stem for p in (bench["work"] / "matched").glob("*.h5")):
         body, _ = _body(world, scan_id)
         truth = body[t.source_vertex]
-        start = matching.skinned_initialisation(t.vertices, weights, bundle.skeleton, poses[scan_id].q, poses[scan_id].b)
+        start = match_init.skinned_initialisation(t.vertices, weights, bundle.skeleton, poses[scan_id].q,
+                                                  poses[scan_id].b)
         warped = matching.marker_warp(start, t.faces, t.markers.face, t.markers.bary, t.markers.positions(truth))
         # the warp meets the true markers to well under their spacing
         assert np.abs(t.markers.positions(warped) - t.markers.positions(truth)).max() < 0.005

@@ -8,6 +8,7 @@ from scipy.spatial.transform import Rotation
 
 from scanfit.errors import ScanfitError
 from scanfit.geometry import mesh
+from scanfit.learning import match_init
 from scanfit.learning import matching as mt
 
 NM = 40
@@ -45,7 +46,7 @@ def case(request):
     markers = mesh.points_from_barycentric(truth, template.faces, marker_face, marker_bary)
     hole = np.linalg.norm(template.vertices - centre, axis=1) < 0.10
     surface = mt.ScanSurface(scan.vertices, scan.faces, np.full(len(scan.vertices), 0.8))
-    initial = mt.standard_initialisation(
+    initial = match_init.standard_initialisation(
         template.vertices, mesh.points_from_barycentric(template.vertices, template.faces, marker_face, marker_bary),
         markers)
     result = mt.match(initial, template.faces, marker_face, marker_bary, surface, markers)

@@ -17,7 +17,7 @@ from scipy.spatial.transform import Rotation
 from scanfit.body.skeleton import forward_kinematics
 from scanfit.errors import ScanfitError
 from scanfit.io.artifacts import load_template, load_weights, read_artifact
-from scanfit.learning import fit, matching
+from scanfit.learning import fit, match_init, matching
 from scanfit.pipeline import fit as fit_stage
 from scanfit.pipeline import match as stage
 from scanfit.pipeline import skin_init, template
@@ -177,8 +177,8 @@ def test_skinned_initialisation_at_the_rest_pose_is_the_template(built):
     bundle = built["bundle"]
     weights = load_weights(built["weights"], bundle)
     skeleton = bundle.skeleton
-    posed = matching.skinned_initialisation(bundle.template.vertices, weights, skeleton,
-                                            skeleton.zero_pose(), skeleton.rest_bones())
+    posed = match_init.skinned_initialisation(bundle.template.vertices, weights, skeleton,
+                                              skeleton.zero_pose(), skeleton.rest_bones())
     np.testing.assert_allclose(posed, bundle.template.vertices, atol=1e-12)
     entries, known = stage.scan_entries(built["project"], None)
     with pytest.raises(ScanfitError, match="no IK pose"):
@@ -195,7 +195,7 @@ def test_skinned_initialisation_keeps_each_point_at_its_fraction_along_the_bone(
     b = skeleton.rest_bones()
     b[skeleton.bone_dof_names.index("knee.offset")] *= 1.25
     b[skeleton.bone_dof_names.index("knee_l.carrying")] = np.radians(20.0)
-    np.testing.assert_allclose(matching.bone_stretches(skeleton, skeleton.rest_bones()),
+    np.testing.assert_allclose(match_init.bone_stretches(skeleton, skeleton.rest_bones()),
                                np.tile(np.eye(3), (skeleton.n_joints, 1, 1)), atol=1e-12)
     q = skeleton.zero_pose() + np.random.default_rng(4).normal(0.0, 0.3, skeleton.zero_pose().shape)
     rest = forward_kinematics(skeleton, skeleton.zero_pose()[None], skeleton.rest_bones())[0, :, :3, 3]
@@ -209,7 +209,8 @@ def test_skinned_initialisation_keeps_each_point_at_its_fraction_along_the_bone(
     thigh = sp.csr_matrix((np.ones(3), (np.arange(3), np.full(3, hip))), shape=(3, skeleton.n_joints))
     expected = (frames[hip, :3, 3] + fraction[:, None] * (frames[knee, :3, 3] - frames[hip, :3, 3])
                 + frames[hip, :3, :3] @ across)
-    np.testing.assert_allclose(matching.skinned_initialisation(points, thigh, skeleton, q, b), expected, atol=1e-12)
+    np.testing.assert_allclose(match_init.skinned_initialisation(points, thigh, skeleton, q, b), expected,
+                               atol=1e-12)
     # The pelvis: hips 25 % further from it (their offsets scaled), the waist as it was.
     b = skeleton.rest_bones()
     for a in "xyz":
@@ -217,7 +218,7 @@ def test_skinned_initialisation_keeps_each_point_at_its_fraction_along_the_bone(
     reach = [skeleton.index(n) for n in ("waist", "hip_l", "hip_r")]
     lengths = np.linalg.norm(rest[reach] - rest[root], axis=1)
     scale = (lengths[0] + 1.25 * lengths[1:].sum()) / lengths.sum()
-    np.testing.assert_allclose(matching.bone_stretches(skeleton, b)[root], scale * np.eye(3), atol=1e-12)
+    np.testing.assert_allclose(match_init.bone_stretches(skeleton, b)[root], scale * np.eye(3), atol=1e-12)
 
 
 def test_skinned_needs_weights_and_skeletons(built, tmp_path: Path):
@@ -255,14 +256,14 @@ def test_the_character_is_posed_like_the_skinned_template_it_equals(built, chara
     rng = np.random.default_rng(3)
     q = skeleton.zero_pose() + rng.normal(0.0, 0.3, skeleton.zero_pose().shape)
     weights = fit.weight_matrix(init.model, init.char.weights)
-    np.testing.assert_allclose(matching.character_initialisation(init.model, init.char, q),
-                               matching.skinned_initialisation(bundle.template.vertices, weights, skeleton, q,
-                                                               skeleton.rest_bones()), atol=1e-10)
+    np.testing.assert_allclose(match_init.character_initialisation(init.model, init.char, q),
+                               match_init.skinned_initialisation(bundle.template.vertices, weights, skeleton, q,
+                                                                 skeleton.rest_bones()), atol=1e-10)
     # Its corrective offsets move it.
     assert len(init.char.offsets) > 0
     shifted = replace(init.char, offsets=init.char.offsets + [0.0, 0.01, 0.0])
-    moved = matching.character_initialisation(init.model, shifted, q)
-    assert not np.allclose(moved, matching.character_initialisation(init.model, init.char, q))
+    moved = match_init.character_initialisation(init.model, shifted, q)
+    assert not np.allclose(moved, match_init.character_initialisation(init.model, init.char, q))
 
 
 def test_match_from_a_character(built, character, tmp_path: Path, monkeypatch):
@@ -273,7 +274,7 @@ def test_match_from_a_character(built, character, tmp_path: Path, monkeypatch):
     q = skeleton.zero_pose()
     x, y, z, w = Rotation.from_matrix(MOTION[0]).as_quat()
     q[3:7] = [w - 1.0, x, y, z]  # the root quaternion is stored as its offset from (1, 0, 0, 0)
-    q[:3] = (built["moved"] - matching.character_initialisation(init.model, init.char, q)).mean(axis=0)
+    q[:3] = (built["moved"] - match_init.character_initialisation(init.model, init.char, q)).mean(axis=0)
     pose = stage.Pose(q, skeleton.rest_bones())
     monkeypatch.setattr(stage, "read_poses", lambda path, b: {"good": pose})
     with pytest.raises(ScanfitError, match="not complete"):
@@ -287,8 +288,8 @@ def test_match_from_a_character(built, character, tmp_path: Path, monkeypatch):
     assert summary["matched"] == ["good"]
     art = read_artifact(tmp_path / "good.h5", "matched", template_hash=bundle.hash)
     assert art.attributes["init"] == "character"
-    np.testing.assert_allclose(art["initial_vertices"], matching.character_initialisation(init.model, init.char,
-                                                                                          pose.q), atol=1e-12)
+    np.testing.assert_allclose(art["initial_vertices"], match_init.character_initialisation(init.model, init.char,
+                                                                                            pose.q), atol=1e-12)
     # Posed at the scan's pose, the character is the scan: the match keeps it there.
     error = np.linalg.norm(art["vertices"] - built["moved"], axis=1)
     assert np.sqrt(np.mean(error ** 2)) < 1e-4

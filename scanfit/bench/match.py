@@ -44,7 +44,7 @@ from scanfit.geometry.similarity import fit_similarity
 from scanfit.io.artifacts import atomic_output, file_hash, load_template, load_weights, read_artifact
 from scanfit.io.inputs import read_project, read_scan
 from scanfit.io.skeletons import read_poses, scan_markers
-from scanfit.learning import matching
+from scanfit.learning import match_init, matching
 from scanfit.pipeline import match as match_stage
 from scanfit.pipeline.ik import run as run_ik
 from scanfit.pipeline.skin_init import run as run_skin_init
@@ -99,7 +99,8 @@ def nricp_match(bundle, entry, known: tuple[str, ...]) -> tuple[np.ndarray, floa
     markers = scan_markers(entry, known, template.markers.names)
     present = np.isfinite(markers).all(axis=1)
     start, cpu_start = time.perf_counter(), time.process_time()
-    initial = matching.standard_initialisation(template.vertices, template.markers.positions(template.vertices), markers)
+    initial = match_init.standard_initialisation(template.vertices, template.markers.positions(template.vertices),
+                                                 markers)
     source = trimesh.Trimesh(initial, template.faces, process=False)
     target = trimesh.Trimesh(scan.vertices, scan.faces, process=False)
     # Its threshold is in the units of the source normalised by its bounding-box diagonal.
@@ -162,8 +163,8 @@ def marker_floor(bundle, weights, poses: dict, truths: TruthScans, ids: tuple[st
     posed, rest = [], []
     for scan_id in ids:
         truth = truths.of(scan_id)
-        start = matching.skinned_initialisation(template.vertices, weights, bundle.skeleton,
-                                                poses[scan_id].q, poses[scan_id].b)
+        start = match_init.skinned_initialisation(template.vertices, weights, bundle.skeleton,
+                                                  poses[scan_id].q, poses[scan_id].b)
         floor = warped_onto_truth(start, truth["surface"], truth["correspondence"])
         posed.append(np.linalg.norm(floor - truth["correspondence"], axis=1))
     for subject in read_project(truths.world_dir / "project.yaml").subjects:

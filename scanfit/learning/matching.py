@@ -1,4 +1,4 @@
-"""Template matching (Allen, Curless & Popović 2003), initialised as in Allen et al. 2006 §3.
+"""Template matching (Allen, Curless & Popović 2003).
 
 Every template vertex i gets its own affine transform T_i (3 x 4) applied to its initial position
 h_i = (v_i, 1) (metres, homogeneous), so the matched vertex is e_i = T_i h_i. The energy is
@@ -20,18 +20,10 @@ right-hand sides. Matching alternates closest points and solves, along a schedul
 marker-dominated (the markers place the template, the data are not trusted yet) and ends
 data-dominated with a loose smoothness (Allen 2003 §4.2).
 
-Initialisation (2006 §3, Fig. 4): the *skinned* template is the template posed by linear blend
-skinning with the marker-IK pose and the initial weights, which makes the deformation left to
-the affines locally near-constant even for a bent elbow. The skinning starts from the template's
-own joint centres and stretches each bone to the subject's IK length (:func:`bone_stretches`),
-so every vertex keeps its fraction along its limb and the warp below starts from a body of the
-subject's proportions, not the template's re-pivoted. The *standard* one is the unposed
-template placed by a similarity fitted to the markers. A second pass (2006 §4.2.3) starts
-instead from a fitted character posed at the scan's pose (:func:`character_initialisation`).
-
-Before the affine fit, the initial template is carried onto the markers by the smoothest
-displacement field that does so (least-squares bi-Laplacian, a discrete thin plate:
-:func:`marker_warp`), coarse before fine. The affine smoothness alone spreads a marker's pull
+The initial template (skinned, standard or a fitted character: Allen et al. 2006 §3) comes
+from :mod:`scanfit.learning.match_init`. Before the affine fit, it is carried onto the markers
+by the smoothest displacement field that does so (least-squares bi-Laplacian, a discrete thin
+plate: :func:`marker_warp`), coarse before fine. The affine smoothness alone spreads a marker's pull
 like a membrane, in a cone that is sharp at the marker and too weak between markers, and the
 data term, which only pulls across the surface, then freezes whatever tangential offset is
 left; the thin plate spreads the 70-odd markers' offsets smoothly over the whole body first.
@@ -41,7 +33,7 @@ Shapes: V template vertices, F template faces, N scan vertices, M markers. Metre
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from typing import Callable
 
 import numpy as np
@@ -49,12 +41,8 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 from scipy.spatial import cKDTree
 
-from scanfit.body.skeleton import forward_kinematics
-from scanfit.body.skinning import lbs
 from scanfit.errors import ScanfitError
 from scanfit.geometry import mesh
-from scanfit.geometry.similarity import fit_similarity
-from scanfit.learning.fit import posed
 
 # --- the schedule -----------------------------------------------------------------------------
 
@@ -311,18 +299,7 @@ class AffineSystem:
         return float(((d[self.edges[:, 0]] - d[self.edges[:, 1]]) ** 2).sum())
 
 
-# --- initialisation ---------------------------------------------------------------------------
-
-def standard_initialisation(vertices: np.ndarray, template_markers: np.ndarray,
-                            scan_markers: np.ndarray) -> np.ndarray:
-    """The unposed template (V, 3) placed by the similarity fitted to the present markers.
-
-    template_markers (M, 3) at the template's rest vertices; scan_markers (M, 3), NaN if absent.
-    """
-    present = np.isfinite(scan_markers).all(axis=1)
-    scale, rot, t = fit_similarity(template_markers[present], scan_markers[present])
-    return vertices @ (scale * rot).T + t
-
+# --- the marker warp --------------------------------------------------------------------------
 
 def marker_warp(vertices: np.ndarray, faces: np.ndarray, marker_face: np.ndarray, marker_bary: np.ndarray,
                 scan_markers: np.ndarray, marker_weight: float = WARP_MARKER_WEIGHT) -> np.ndarray:
@@ -342,85 +319,6 @@ def marker_warp(vertices: np.ndarray, faces: np.ndarray, marker_face: np.ndarray
     # The tiny ridge keeps parts without markers (none on the template) definite.
     normal = (u.T @ u + marker_weight * (k.T @ k) + 1e-12 * sp.identity(n)).tocsc()
     return v + spla.splu(normal).solve(marker_weight * (k.T @ offsets))
-
-
-def _stretch_targets(skeleton) -> list[list[int]]:
-    """For each joint, the joints its bone reaches: the first descendants at another joint
-    centre, over every joint sharing its centre (a shoulder's twist frames share its elbow;
-    an elbow's twist frames sit at the elbow, so the wrist beyond them is the elbow's)."""
-    children: list[list[int]] = [[] for _ in skeleton.parents]
-    for j, p in enumerate(skeleton.parents):
-        if p >= 0:
-            children[p].append(j)
-    cubes = skeleton.cube_names
-
-    def reached(j: int, cube: str) -> list[int]:
-        return [d for c in children[j] for d in ([c] if cubes[c] != cube else reached(c, cube))]
-
-    return [sorted({d for k, c in enumerate(cubes) if c == cubes[j] for d in reached(k, c)})
-            for j in range(len(cubes))]
-
-
-def bone_stretches(skeleton, b: np.ndarray) -> np.ndarray:
-    """(J, 3, 3) linear maps S_j, in each joint's local frame, from the rest bones b̄ to bones
-    b (B,): what carries a template point at a fraction along its bone to the same fraction
-    along the subject's bone.
-
-    A joint whose bone reaches one joint is stretched along that bone only (S o̅ = o for the
-    offsets o̅ at b̄ and o at b, the plane across it kept: girth is the marker warp's and the
-    data's business); one reaching several (pelvis, chest) is scaled uniformly by the ratio of
-    their summed lengths; an end joint (head, hands, feet) by the ratio of its own bone's
-    length. The identity at b = b̄.
-    """
-    rest = forward_kinematics(skeleton, skeleton.zero_pose()[None], skeleton.rest_bones())[0]
-    dress = forward_kinematics(skeleton, skeleton.zero_pose()[None], b)[0]
-    out = np.tile(np.eye(3), (skeleton.n_joints, 1, 1))
-    for j, targets in enumerate(_stretch_targets(skeleton)):
-        if len(targets) == 1:
-            o_rest = rest[targets[0], :3, 3] - rest[j, :3, 3]    # rest frames are translations
-            o_dress = dress[j, :3, :3].T @ (dress[targets[0], :3, 3] - dress[j, :3, 3])
-            out[j] += np.outer(o_dress - o_rest, o_rest) / (o_rest @ o_rest)
-        elif targets:
-            out[j] *= (np.linalg.norm(dress[targets, :3, 3] - dress[j, :3, 3], axis=1).sum()
-                       / np.linalg.norm(rest[targets, :3, 3] - rest[j, :3, 3], axis=1).sum())
-        elif skeleton.parents[j] >= 0:
-            p = skeleton.parents[j]
-            while skeleton.cube_names[p] == skeleton.cube_names[j] and skeleton.parents[p] >= 0:
-                p = skeleton.parents[p]
-            out[j] *= (np.linalg.norm(dress[j, :3, 3] - dress[p, :3, 3])
-                       / np.linalg.norm(rest[j, :3, 3] - rest[p, :3, 3]))
-    return out
-
-
-def skinned_initialisation(vertices: np.ndarray, weights: sp.csr_matrix, skeleton, q: np.ndarray,
-                           b: np.ndarray) -> np.ndarray:
-    """The template (V, 3) posed by LBS (eq. 1) with weights (V, J), pose q (Q,), bones b (B,),
-    its proportions carried to the subject's bones first.
-
-    The template's rest vertices are at the rest bones b̄ (the template's own joint centres);
-    each joint's transform is M_{q,b,j} S_j M_{q̄,b̄,j}^{-1} with S_j of :func:`bone_stretches`,
-    so a vertex keeps its fraction along its bone: a thigh vertex half-way down the template's
-    thigh lands half-way down the subject's. (Dress frames at b instead keep the template's
-    proportions and only re-pivot its parts: on 8 scans of the small world 79 mm from the
-    true correspondences against 21 mm so.)
-    """
-    q = np.asarray(q, dtype=np.float64)
-    frames = forward_kinematics(skeleton, q[None], b)[0]
-    rest = forward_kinematics(skeleton, skeleton.zero_pose()[None], skeleton.rest_bones())[0]
-    stretch = np.tile(np.eye(4), (skeleton.n_joints, 1, 1))
-    stretch[:, :3, :3] = bone_stretches(skeleton, b)
-    return lbs(vertices, weights, (frames @ stretch)[None], rest)[0]
-
-
-def character_initialisation(fit_model, char, q: np.ndarray) -> np.ndarray:
-    """A fitted character (V, 3) posed at q (Q,): its dress shape with the correctives at q
-    (eq. 2), skinned with its own weights and bones (eq. 1): the learned skinning model that
-    initialises the second matching pass (2006 §4.2.3).
-
-    fit_model: :class:`scanfit.learning.fit.Model` of the character's correctives; char:
-    :class:`scanfit.learning.fit.Character` (its own poses are ignored).
-    """
-    return posed(fit_model, replace(char, poses=np.asarray(q, dtype=np.float64)[None]))[0]
 
 
 # --- matching ---------------------------------------------------------------------------------

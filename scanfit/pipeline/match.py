@@ -33,7 +33,7 @@ from scanfit.io.artifacts import (
 )
 from scanfit.io.inputs import ScanEntry, read_project, read_scan
 from scanfit.io.skeletons import Pose, read_poses, scan_markers
-from scanfit.learning import fit, matching
+from scanfit.learning import fit, match_init, matching
 from scanfit.pipeline.long_run import stop_on_signals
 
 INITS = ("skinned", "standard")
@@ -119,11 +119,12 @@ def match_scan(entry: ScanEntry, known: tuple[str, ...], bundle: TemplateBundle,
         if pose is None:
             raise ScanfitError(f"scan {entry.id}: no IK pose in the skeletons artifact (was it skipped by ik?)")
         if character is not None:
-            initial = matching.character_initialisation(character.model, character.char, pose.q)
+            initial = match_init.character_initialisation(character.model, character.char, pose.q)
         else:
-            initial = matching.skinned_initialisation(template.vertices, weights, bundle.skeleton, pose.q, pose.b)
+            initial = match_init.skinned_initialisation(template.vertices, weights, bundle.skeleton, pose.q,
+                                                        pose.b)
     else:
-        initial = matching.standard_initialisation(
+        initial = match_init.standard_initialisation(
             template.vertices, template.markers.positions(template.vertices), markers)
     result = matching.match(initial, template.faces, template.markers.face, template.markers.bary,
                             surface, markers, settings, interrupt=interrupt)
@@ -191,7 +192,7 @@ def _match_all(entries: list[ScanEntry], known: tuple[str, ...], start: _Start, 
     :func:`run`."""
     from tqdm import tqdm
 
-    # The skinned template's proportions follow the subject's bones (matching.bone_stretches);
+    # The skinned template's proportions follow the subject's bones (match_init.bone_stretches);
     # the parameter says so, and an artifact without it (the template's proportions) is not up to date.
     parameters = ({"init": start.label} | ({"proportions": "bone_stretches"} if start.label == "skinned" else {})
                   | settings.as_dict())
