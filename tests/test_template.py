@@ -105,3 +105,35 @@ def test_derived_properties(template):
     np.testing.assert_allclose(n[template.mirror] * [-1, 1, 1], n, atol=1e-9)
     with pytest.raises(ValueError):
         template.vertices[0, 0] = 1.0
+
+
+# --- the IK prior's training bodies: drawn apart from the sample world ----------------------------
+
+def test_training_bodies_come_from_their_own_uniform_generator(assets, template):
+    from scanfit.io.population import morph, sample_identity, sample_training_identity, training_bodies, training_rng
+
+    joints = ("joint-l-upper-leg", "joint-r-knee", "joint-neck")
+    landmarks, centres = training_bodies(assets, template, joints, 3, seed=11)
+    # Recompute the first bodies on the full mesh from the training generator itself.
+    rng = training_rng(11)
+    m = template.markers
+    corners = template.source_vertex[m.mesh_faces[m.face]]
+    for n in range(3):
+        body = morph(assets, sample_training_identity(rng))
+        cubes = assets.joint_cube_centres(body)
+        assert np.allclose(centres[n], [cubes[j] for j in joints], atol=1e-9)
+        assert np.allclose(landmarks[n], np.einsum("mk,mka->ma", m.bary, body[corners]), atol=1e-9)
+    # Not the world's generator: the world draws subject k from child k of SeedSequence(seed).
+    world_first = sample_identity(np.random.default_rng(np.random.SeedSequence(11).spawn(1)[0]))
+    assert sample_training_identity(training_rng(11)) != world_first
+    # Wider than the world's adults: flat over the macro ranges (std of U(0.02, 0.98) = 0.277
+    # against the world's 0.17 for muscle and weight).
+    rng = training_rng(0)
+    drawn = [sample_training_identity(rng) for _ in range(2000)]
+    world_rng = np.random.default_rng(0)
+    world = [sample_identity(world_rng) for _ in range(2000)]
+    for key in ("muscle", "weight", "height"):
+        train = np.array([getattr(i, key) for i in drawn])
+        assert np.std(train) == pytest.approx(0.96 / np.sqrt(12), rel=0.05)
+        assert np.std(train) > 1.4 * np.std([getattr(i, key) for i in world])
+        assert train.min() < 0.05 and train.max() > 0.95

@@ -1,8 +1,10 @@
 """MakeHuman bodies from macro parameters: sampling a population, blending its macro targets.
 
-The sample world's subjects and the bodies the eq. 9 joint-centre regressor is trained on
-(:func:`training_bodies`) are drawn from the same distribution (:func:`sample_identity`).
-A body is a point in MakeHuman's macro space (gender, age, muscle, weight, height,
+The sample world's subjects are drawn by :func:`sample_identity`; the bodies the eq. 9
+joint-centre regressor is trained on (:func:`training_bodies`) are drawn apart from any world,
+by :func:`sample_training_identity` (uniform over the macro ranges, a wider distribution than
+the world's) from their own seed stream (:data:`TRAINING_STREAM`), so that the IK prior never
+sees the world's body distribution or its draws. A body is a point in MakeHuman's macro space (gender, age, muscle, weight, height,
 proportions, race mix, cup size, firmness; each in [0, 1]). Its rest mesh is the HM08 base
 mesh plus a weighted sum of macro targets, blended the way MakeHuman blends them and as
 ``targets/macrodetails/macro.json`` describes:
@@ -98,6 +100,32 @@ def sample_identity(rng: np.random.Generator) -> MacroIdentity:
                     height, proportions, cupsize, firmness, race)
 
 
+def sample_training_identity(rng: np.random.Generator) -> MacroIdentity:
+    """Draw a training body for the joint-centre regressor: every macro parameter uniform.
+
+    Unlike :func:`sample_identity` (the world's adults), gender, muscle, weight, height,
+    proportions, cup size and firmness are independent and uniform over [0.02, 0.98] of
+    MakeHuman's ranges, age uniform over 18-80 years and the race mix uniform on the simplex
+    (Dirichlet(1, 1, 1)): a wider, flat distribution covering any adult a project may scan.
+    """
+    lo, hi = 0.02, 0.98
+    gender, muscle, weight, height, proportions, cupsize, firmness = rng.uniform(lo, hi, 7)
+    years = float(rng.uniform(18.0, 80.0))
+    race = tuple(float(x) for x in rng.dirichlet([1.0, 1.0, 1.0]))
+    return MacroIdentity(float(gender), age_value(years), float(muscle), float(weight), float(height),
+                         float(proportions), float(cupsize), float(firmness), race)
+
+
+# Entropy tag of the training bodies' seed stream: SeedSequence([TRAINING_STREAM, seed]) never
+# equals a world's stream (a world's subjects use children of SeedSequence(world_seed)).
+TRAINING_STREAM = 0x1A2B_0009
+
+
+def training_rng(seed: int) -> np.random.Generator:
+    """The training bodies' generator for ``seed``: its own stream, apart from every world's."""
+    return np.random.default_rng(np.random.SeedSequence([TRAINING_STREAM, seed]))
+
+
 def _part_weights(parts: list[dict], value: float) -> dict[str, float]:
     """Name -> weight of one macro variable at ``value`` (names from macro.json's parts).
 
@@ -181,13 +209,13 @@ def training_bodies(assets: MakeHumanAssets, template: Template, joints: tuple[s
                     seed: int) -> tuple[np.ndarray, np.ndarray]:
     """Landmarks (N, M, 3) and true joint-cube centres (N, C, 3) of sampled MakeHuman bodies.
 
-    joints: (C,) joint-cube names. Identities come from :func:`sample_identity` with their own
-    ``seed``; landmarks are the template markers on each morphed HM08 body. As in :func:`morph`,
+    joints: (C,) joint-cube names. Identities come from :func:`sample_training_identity` on
+    :func:`training_rng` of ``seed``, not from the world's generator; landmarks are the template markers on each morphed HM08 body. As in :func:`morph`,
     a body is the base mesh plus its weighted targets, but only on the HM08 vertices the
     markers and joint cubes use, and all bodies at once: one (N, T) x (T, K*3) product instead
     of N full-mesh morphs.
     """
-    rng = np.random.default_rng(seed)
+    rng = training_rng(seed)
     m = template.markers
     corners = template.source_vertex[m.mesh_faces[m.face]]                 # (M, 3) HM08 vertices
     groups = [assets.vertex_groups[c] for c in joints]
@@ -195,7 +223,7 @@ def training_bodies(assets: MakeHumanAssets, template: Template, joints: tuple[s
     column = np.full(len(assets.vertices), -1)
     column[needed] = np.arange(len(needed))
     available = set(available_targets(assets))
-    weights = [macro_target_weights(sample_identity(rng), assets.macro_definition, available)
+    weights = [macro_target_weights(sample_training_identity(rng), assets.macro_definition, available)
                for _ in range(n_bodies)]
     paths = sorted(set().union(*weights))
     offsets = np.zeros((len(paths), len(needed), 3))

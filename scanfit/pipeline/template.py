@@ -17,15 +17,17 @@ from scanfit.io.population import training_bodies
 from scanfit.learning.joint_regressor import regressor_joints
 from scanfit.learning.marker_model import MarkerModel, build_marker_model
 
-# The joint-centre regressor's training bodies: sampled MakeHuman bodies with their own seed
-# (the postures drawn for them use the next one).
+# The joint-centre regressor's training bodies: MakeHuman bodies drawn uniformly over the macro
+# ranges (scanfit.io.population.sample_training_identity) from their own seed stream, not from
+# the sample world's identity generator (the postures drawn for them use the next seed).
 TRAINING_BODIES = 40
 TRAINING_SEED = 2006
 
 
 def marker_model(assets: mh.MakeHumanAssets, template: Template, skeleton: Skeleton,
                  n_bodies: int = TRAINING_BODIES, seed: int = TRAINING_SEED) -> MarkerModel:
-    """The markers' joints and the eq. 9 regressor learned from ``n_bodies`` MakeHuman bodies."""
+    """The markers' joints and the eq. 9 regressor learned from ``n_bodies`` MakeHuman bodies
+    drawn apart from any world (:func:`scanfit.io.population.training_bodies`)."""
     joint_weights = split_joint_weights(template.vertices, template.source_vertex, skeleton, assets)
     landmarks, centres = training_bodies(assets, template, regressor_joints(skeleton), n_bodies, seed)
     return build_marker_model(template, skeleton, joint_weights, landmarks, centres,
