@@ -13,6 +13,7 @@ import trimesh
 
 from scanfit.bench import match as bench_match
 from scanfit.bench import oracle as bench_oracle
+from scanfit.bench.heldout import HELDOUT_LANDMARKS, heldout_project
 from scanfit.bench.suite import World
 from scanfit.io.artifacts import load_template, load_weights, read_artifact
 from scanfit.io.assets import default_assets
@@ -38,10 +39,13 @@ def bench(tmp_path_factory) -> dict:
     paths = {k: work / f"{k}.h5" for k in ("template", "weights", "skeletons")}
     template.run(paths["template"], target_vertices=1500)
     skin_init.run(paths["template"], paths["weights"])
-    ik.run(world / "project.yaml", paths["template"], paths["skeletons"], progress=False)
+    # IK and matching without the held-out landmarks, as the bench's sections run them.
+    project = heldout_project(world / "project.yaml", work / "heldout-project")
+    ik.run(project, paths["template"], paths["skeletons"], progress=False)
     run = lambda: bench_match.bench_figures(paths["template"], paths["weights"], paths["skeletons"],  # noqa: E731
-                                            world, work, nricp_scans=1, standard_scans=None, settings=SHORT)
-    return {"world": world, "work": work, "paths": paths, "run": run, "figures": run()}
+                                            world, work, nricp_scans=1, standard_scans=None, settings=SHORT,
+                                            project=project)
+    return {"world": world, "work": work, "paths": paths, "run": run, "figures": run(), "project": project}
 
 
 def _body(world: Path, scan_id: str) -> tuple[np.ndarray, np.ndarray]:
@@ -76,6 +80,49 @@ def test_figures_match_the_truth_computed_independently(bench):
     assert figures["corr_rms_mm"] < 40.0
     assert figures["corr_rms_mm"] < figures["standard"]["corr_rms_mm"]
     assert figures["seconds_per_scan"] > 0
+
+
+def test_well_posed_figures_on_the_world_computed_another_way(bench):
+    figures, world, work = bench["figures"], bench["world"], bench["work"]
+    bundle = load_template(bench["paths"]["template"])
+    t = bundle.template
+    triangles = hm08_triangles(default_assets())
+    normal, tangential, truth_dist, landmarks = [], [], [], []
+    for scan_id in sorted(p.stem for p in (work / "matched").glob("*.h5")):
+        art = read_artifact(work / "matched" / f"{scan_id}.h5", "matched", template_hash=bundle.hash)
+        body, _ = _body(world, scan_id)
+        surface = trimesh.Trimesh(body, triangles, process=False)
+        error = art["vertices"] - body[t.source_vertex]
+        # The true normal there: the normal of the true surface's face closest to the true point.
+        _, _, face = trimesh.proximity.closest_point(surface, body[t.source_vertex])
+        n = surface.face_normals[face]
+        along = (error * n).sum(axis=1)
+        normal.append(along)
+        tangential.append(np.linalg.norm(error - along[:, None] * n, axis=1))
+        truth_dist.append(trimesh.proximity.closest_point(surface, art["vertices"])[1])
+        with h5py.File(world / "truth" / "scans" / f"{scan_id}.h5", "r") as h5:
+            names = [n.decode() for n in h5["markers/names"][()]]
+            true = h5["markers/true"][()]
+        rows = [names.index(n) for n in HELDOUT_LANDMARKS]
+        placed = t.markers.positions(art["vertices"])[[t.markers.index(n) for n in HELDOUT_LANDMARKS]]
+        landmarks.append(np.linalg.norm(placed - true[rows], axis=1))
+    rms = lambda v: 1000 * np.sqrt(np.mean(np.concatenate(v) ** 2))  # noqa: E731
+    # Face normals against the figure's vertex normals: close, not equal.
+    assert figures["normal_rms_mm"] == pytest.approx(rms(normal), rel=0.05)
+    assert figures["corr_rms_mm_tangential"] == pytest.approx(rms(tangential), rel=0.05)
+    assert figures["surface_rms_mm_truth"] == pytest.approx(rms(truth_dist), rel=1e-6)
+    assert figures["heldout_landmark_rms_mm"] == pytest.approx(rms(landmarks), rel=1e-9)
+    assert figures["heldout_landmarks"] == list(HELDOUT_LANDMARKS)
+    # On the surface more than along it: the matching's error is mostly a slide.
+    assert figures["normal_rms_mm"] < figures["corr_rms_mm_tangential"]
+    assert 0 < figures["coverage_rms_mm_truth"] < 20
+    for method in ("standard", "nricp"):
+        for key in ("normal_rms_mm", "surface_rms_mm_truth", "coverage_rms_mm_truth", "heldout_landmark_rms_mm"):
+            assert np.isfinite(figures[method][key]) and np.isfinite(figures[method]["ours"][key])
+    # The withheld markers never reached the stages: IK saw the project's copy without them.
+    skeletons = read_artifact(bench["paths"]["skeletons"], "skeletons", template_hash=bundle.hash)
+    held = [t.markers.index(n) for n in HELDOUT_LANDMARKS]
+    assert (skeletons["scans/marker_status"][:, held] == 0).all()  # absent
 
 
 def test_nricp_runs_on_the_announced_subset_beside_ours(bench):

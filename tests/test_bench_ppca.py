@@ -11,6 +11,7 @@ import pytest
 from fit_synthetic import make, template_bundle
 
 from scanfit.bench import ppca as bp
+from scanfit.body.model import BodyModel
 from scanfit.body.template_build import build_template
 from scanfit.errors import ScanfitError
 from scanfit.geometry import mesh
@@ -80,3 +81,28 @@ def test_transferred_poses_reproduce_the_worlds_own_scans(world):
 def test_scanned_pose_of_a_missing_scan_is_a_clear_error(world):
     with pytest.raises(ScanfitError, match="no truth for scan 's00_nowhere'"):
         scanned_pose(world, "s00_nowhere")
+
+
+def test_offset_variants_give_mean_k_the_models_mean_offsets_for_everyone():
+    s = make(template_bundle(), n_scans=3, pose_scale=0.5)
+    model, t = s.model, s.bundle.template
+    n_b, n_k = model.skeleton.n_bone_dofs, model.correctives.n_offsets
+    rng = np.random.default_rng(4)
+    k_bar = rng.normal(0.0, 1e-3, (n_k, 3))
+    # c̄ laid out by hand: [v̄ | b | k̄], and two components that move every part.
+    mean = np.concatenate([t.vertices.ravel(), model.skeleton.rest_bones(), k_bar.ravel()])
+    components = rng.normal(0.0, 1e-3, (len(mean), 2))
+    latents = np.array([[1.0, -0.5], [0.3, 2.0]])
+    body = BodyModel(model.skeleton, t.faces, fit.weight_matrix(model, s.truth.weights), model.skeleton.joint_names,
+                     model.correctives, mean, components, 2, fit.Variances().as_array(), ("a", "b"), latents,
+                     np.full(2, np.nan), np.full(2, np.nan), s.bundle.hash)
+    own = {sid: (mean + components @ x)[3 * len(t.vertices) + n_b:].reshape(n_k, 3) for sid, x in zip("ab", latents)}
+    for sid in "ab":
+        variants = bp.offset_variants(body, sid, "b", character_offsets=k_bar * 2)
+        assert list(variants) == ["ours", "ssd", "mean_k", "single_person", "single_character"]
+        np.testing.assert_allclose(variants["mean_k"], k_bar, atol=1e-15)
+        np.testing.assert_allclose(variants["ours"], own[sid], atol=1e-15)
+        np.testing.assert_allclose(variants["single_person"], own["b"], atol=1e-15)
+        assert not variants["ssd"].any()
+        np.testing.assert_array_equal(variants["single_character"], k_bar * 2)
+    assert "single_character" not in bp.offset_variants(body, "a", "b")

@@ -12,8 +12,10 @@ each limb segment's fitted orientation is from the truth, which joint centres do
 limb's twist about its own axis): per scan and segment, the angle between the fitted frame's
 rotation from rest and the rotation that best carries the segment's template vertices to
 their true positions (:func:`segment_rotation_errors`). ``ik.swap_*_max_move_mm``: how far a swapped marker pair
-in one scan of a two-pose subject moves its joint centres (:func:`swap_figures`). Reads
-``truth/`` and is for benchmarking only.
+in one scan of a two-pose subject moves its joint centres (:func:`swap_figures`). The section
+fits the project without the landmarks the match section holds out
+(:data:`scanfit.bench.heldout.HELDOUT_LANDMARKS`, named in ``ik.heldout_landmarks``), so every
+figure here is on the reduced marker set. Reads ``truth/`` and is for benchmarking only.
 """
 from __future__ import annotations
 
@@ -23,6 +25,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 
+from scanfit.bench.heldout import HELDOUT_LANDMARKS, heldout_project
 from scanfit.body.regions import split_joint_weights
 from scanfit.body.skeleton import Skeleton, forward_kinematics, joint_centres
 from scanfit.errors import ScanfitError
@@ -180,17 +183,20 @@ def swap_figures(project_path: str | Path, template_path: str | Path, subject_id
 
 
 def ik_section(world) -> dict:
-    """Bench section: fit the world's project with and (two-pose subjects) without the prior
-    under ``world.folder/work/bench``, reusing the template there when it is current."""
+    """Bench section: fit the world's project, less the held-out landmarks
+    (:func:`scanfit.bench.heldout.heldout_project`), with and (two-pose subjects) without the
+    prior under ``world.folder/work/bench``, reusing the template there when it is current."""
     folder = world.bench
+    project = heldout_project(world.project, folder / "heldout-project")
     template_path = folder / "template.h5"
     try:
         load_template(template_path)
     except ScanfitError:
         run_template(template_path)
     with_prior, without = folder / "skeletons.h5", folder / "skeletons_no_prior.h5"
-    run_ik(world.project, template_path, with_prior, progress=False)
-    two_pose = tuple(s.id for s in read_project(world.project).subjects if len(s.scans) == 2)
-    run_ik(world.project, template_path, without, IkSettings(use_prior=False), two_pose, progress=False)
+    run_ik(project, template_path, with_prior, progress=False)
+    two_pose = tuple(s.id for s in read_project(project).subjects if len(s.scans) == 2)
+    run_ik(project, template_path, without, IkSettings(use_prior=False), two_pose, progress=False)
     return (bench_figures(template_path, with_prior, world.folder, without)
-            | (swap_figures(world.project, template_path, two_pose[0]) if two_pose else {}))
+            | (swap_figures(project, template_path, two_pose[0]) if two_pose else {})
+            | {"heldout_landmarks": list(HELDOUT_LANDMARKS)})

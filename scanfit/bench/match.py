@@ -8,6 +8,21 @@ with the same markers):
                        scan point: not over a hole) to the scan's true body surface;
 ``corr_rms_mm``        RMS distance from every matched vertex to its true correspondence;
 ``corr_rms_mm_posed``  the same over the scans with an elbow or knee bent past 60 degrees;
+``normal_rms_mm``      RMS over every matched vertex of its correspondence error's component
+                       along the true surface's normal at the true point (what a scan fit can
+                       see), also as ``corr_rms_mm_normal``; ``corr_rms_mm_tangential`` the RMS
+                       length of the rest (the slide along the surface, which only markers and
+                       smoothness can place): ``corr_rms_mm`` squared is their squares' sum;
+``surface_rms_mm_truth`` RMS distance from every matched vertex (those over scan holes too) to
+                       the true posed body surface;
+``coverage_rms_mm_truth`` RMS distance from :data:`scanfit.bench.surfaces.COVERAGE_SAMPLES` points
+                       drawn evenly by area on the true posed body surface to the matched mesh:
+                       the true surface is whole, so a part of the body the result does not
+                       reach counts, however the scan's holes fell;
+``heldout_landmark_rms_mm`` RMS distance between the matched template's markers
+                       (``template.markers``, barycentric on the template) and the true marker
+                       positions for the landmarks withheld from IK and matching
+                       (``match.heldout_landmarks``, :data:`scanfit.bench.heldout.HELDOUT_LANDMARKS`);
 ``seconds_per_scan``   mean matching time per scan on one core (processor time, single-threaded
                        numerical libraries), and ``wall_seconds_per_scan`` its wall-clock time.
 
@@ -39,6 +54,8 @@ import h5py
 import numpy as np
 import trimesh
 
+from scanfit.bench import surfaces
+from scanfit.bench.heldout import HELDOUT_LANDMARKS, heldout_project
 from scanfit.geometry import mesh
 from scanfit.geometry.similarity import fit_similarity
 from scanfit.io.artifacts import atomic_output, file_hash, load_template, load_weights, read_artifact
@@ -65,7 +82,9 @@ class TruthScans:
     ``of(scan_id)``: the true body (hm08 vertices, (H, 3) m), the correspondences (V, 3) of the
     template vertices made from ``source_vertex`` (V,), whether the scan counts as posed, and
     ``surface``, the body's :class:`scanfit.learning.matching.ScanSurface` (built once: its KD-tree is
-    most of the cost)."""
+    most of the cost), the true surface normals (V, 3) at the correspondences, the true markers
+    (``marker_names`` (M,), ``markers`` (M, 3) m) and ``samples``, points (S, 3) drawn evenly
+    on the true body's surface (:func:`scanfit.bench.surfaces.surface_samples`)."""
 
     def __init__(self, world_dir: Path, triangles: np.ndarray, source_vertex: np.ndarray):
         self.world_dir, self.triangles, self.source_vertex = Path(world_dir), triangles, source_vertex
@@ -83,8 +102,13 @@ class TruthScans:
                 names = [n.decode() if isinstance(n, bytes) else str(n) for n in h5["pose/angle_names"][()]]
                 angles = dict(zip(names, np.degrees(h5["pose/angles"][()])))
                 body = h5["hm08_body"][()].astype(np.float64)
+                marker_names = tuple(n.decode() if isinstance(n, bytes) else str(n) for n in h5["markers/names"][()])
+                markers = h5["markers/true"][()].astype(np.float64)
             self._read[scan_id] = {
                 "correspondence": body[self.source_vertex], "body": body, "surface": self.surface(body),
+                "normals": surfaces.true_normals(body, self.triangles, self.source_vertex),
+                "marker_names": marker_names, "markers": markers,
+                "samples": surfaces.surface_samples(body, self.triangles),
                 "posed": max(v for k, v in angles.items() if k.startswith(("elbow", "knee"))) > POSED_DEG}
         return self._read[scan_id]
 
@@ -129,25 +153,44 @@ def _rms_mm(values: list[np.ndarray]) -> float:
     return float(np.sqrt(np.mean(v ** 2)) * 1000) if len(v) else float("nan")
 
 
-def _figures(results: dict[str, tuple[np.ndarray, np.ndarray, float, float]], truths: TruthScans
-             ) -> dict[str, float]:
+# The figures each baseline reports for ours on its own scans too.
+COMPARED = ("surface_rms_mm", "corr_rms_mm", "corr_rms_mm_posed", "normal_rms_mm", "corr_rms_mm_normal",
+            "corr_rms_mm_tangential", "surface_rms_mm_truth", "coverage_rms_mm_truth", "heldout_landmark_rms_mm",
+            "n_scans")
+
+
+def _figures(results: dict[str, tuple[np.ndarray, np.ndarray, float, float]], truths: TruthScans,
+             template, heldout: tuple[str, ...] = HELDOUT_LANDMARKS) -> dict[str, float]:
     """Figures of one method from scan id -> (vertices (V, 3), confidence (V,), wall seconds,
-    processor seconds)."""
-    surface, corr, posed, seconds, cpu = [], [], [], [], []
+    processor seconds) of ``template`` (its faces and markers), the landmarks ``heldout`` scored."""
+    sq: dict[str, list[np.ndarray]] = {k: [] for k in ("surface", "corr", "posed", "normal", "tangential", "truth",
+                                                        "coverage", "landmark")}
+    seconds, cpu = [], []
     for scan_id, (vertices, confidence, secs, cpu_secs) in results.items():
         truth = truths.of(scan_id)
         kept = vertices[confidence > 0]
-        surface.append(np.linalg.norm(truth["surface"].closest(kept).points - kept, axis=1))
+        sq["surface"].append(np.linalg.norm(truth["surface"].closest(kept).points - kept, axis=1))
         error = np.linalg.norm(vertices - truth["correspondence"], axis=1)
-        corr.append(error)
+        sq["corr"].append(error)
         if truth["posed"]:
-            posed.append(error)
+            sq["posed"].append(error)
+        normal, tangential = surfaces.normal_tangential(vertices, truth["correspondence"], truth["normals"])
+        sq["normal"].append(normal)
+        sq["tangential"].append(tangential)
+        sq["truth"].append(surfaces.distances_to_surface(vertices, truth["body"], truths.triangles))
+        sq["coverage"].append(surfaces.coverage_distances(truth["samples"], vertices, template.faces))
+        sq["landmark"].append(surfaces.landmark_errors(template.markers, vertices, truth["marker_names"],
+                                                       truth["markers"], heldout))
         seconds.append(secs)
         cpu.append(cpu_secs)
-    return {"surface_rms_mm": _rms_mm(surface), "corr_rms_mm": _rms_mm(corr), "corr_rms_mm_posed": _rms_mm(posed),
+    rms = {k: _rms_mm(v) for k, v in sq.items()}
+    return {"surface_rms_mm": rms["surface"], "corr_rms_mm": rms["corr"], "corr_rms_mm_posed": rms["posed"],
+            "normal_rms_mm": rms["normal"], "corr_rms_mm_normal": rms["normal"],
+            "corr_rms_mm_tangential": rms["tangential"], "surface_rms_mm_truth": rms["truth"],
+            "coverage_rms_mm_truth": rms["coverage"], "heldout_landmark_rms_mm": rms["landmark"],
             "seconds_per_scan": float(np.mean(cpu)) if cpu else float("nan"),
             "wall_seconds_per_scan": float(np.mean(seconds)) if seconds else float("nan"),
-            "n_scans": len(results), "n_posed": len(posed)}
+            "n_scans": len(results), "n_posed": len(sq["posed"])}
 
 
 def marker_floor(bundle, weights, poses: dict, truths: TruthScans, ids: tuple[str, ...]) -> dict[str, float]:
@@ -199,24 +242,30 @@ def spread(ids: tuple[str, ...], n: int | None) -> tuple[str, ...]:
 def bench_figures(template_path: str | Path, weights_path: str | Path, skeletons_path: str | Path,
                   world_dir: str | Path, work: str | Path, scan_ids: tuple[str, ...] = (),
                   nricp_scans: int | None = NRICP_SCANS, standard_scans: int | None = STANDARD_SCANS,
-                  progress: bool = False, settings: matching.MatchSettings = matching.MatchSettings()) -> dict:
-    """Run ``scanfit match`` (skinned) on the world's scans (or the named ones), standard
-    initialisation on ``standard_scans`` and nricp on ``nricp_scans`` of them (0: none, None:
-    all) into ``work`` and return the nested ``match`` figures (see the module)."""
+                  progress: bool = False, settings: matching.MatchSettings = matching.MatchSettings(),
+                  project: str | Path | None = None, heldout: tuple[str, ...] = HELDOUT_LANDMARKS) -> dict:
+    """Run ``scanfit match`` (skinned) on the scans of ``project`` (default: the world's; the
+    bench gives the copy without the ``heldout`` markers, :func:`scanfit.bench.heldout.heldout_project`),
+    or the named ones, standard initialisation on ``standard_scans`` and nricp on
+    ``nricp_scans`` of them (0: none, None: all) into ``work`` and return the nested ``match``
+    figures (see the module), the landmarks ``heldout`` scored against the world's truth."""
     world_dir, work = Path(world_dir), Path(work)
+    project = world_dir / "project.yaml" if project is None else Path(project)
     bundle = load_template(template_path)
-    entries, known = match_stage.scan_entries(world_dir / "project.yaml", None)
+    entries, known = match_stage.scan_entries(project, None)
     entries = [e for e in entries if not scan_ids or e.id in scan_ids]
     ids = tuple(e.id for e in entries)
     truths = TruthScans(world_dir, body_triangles(), bundle.template.source_vertex)
 
+    def figures(results: dict) -> dict:
+        return _figures(results, truths, bundle.template, heldout)
+
     def ours_on(subset: tuple[str, ...]) -> dict:
-        same = _figures({k: v for k, v in ours.items() if k in subset}, truths)
-        return {"scans": " ".join(subset),
-                "ours": {k: same[k] for k in ("surface_rms_mm", "corr_rms_mm", "corr_rms_mm_posed", "n_scans")}}
+        same = figures({k: v for k, v in ours.items() if k in subset})
+        return {"scans": " ".join(subset), "ours": {k: same[k] for k in COMPARED}}
 
     def matched(init: str, folder: Path, subset: tuple[str, ...]) -> tuple[dict, int]:
-        summary = match_stage.run(world_dir / "project.yaml", template_path, folder, init, weights_path, skeletons_path,
+        summary = match_stage.run(project, template_path, folder, init, weights_path, skeletons_path,
                             subset, settings=settings, progress=progress)
         results = {}
         for scan_id in subset:
@@ -228,13 +277,13 @@ def bench_figures(template_path: str | Path, weights_path: str | Path, skeletons
         return results, len(summary["failed"])
 
     ours, failed = matched("skinned", work / "matched", ids)
-    out: dict = _figures(ours, truths) | {"n_failed": failed}
+    out: dict = figures(ours) | {"n_failed": failed, "heldout_landmarks": list(heldout)}
     out["marker_floor"] = marker_floor(bundle, load_weights(weights_path, bundle),
                                        read_poses(skeletons_path, bundle), truths, tuple(ours))
     subset = spread(ids, standard_scans)
     if subset:
         results, failed = matched("standard", work / "matched-standard", subset)
-        out["standard"] = (_figures(results, truths) | {"n_failed": failed}
+        out["standard"] = (figures(results) | {"n_failed": failed}
                            | ours_on(subset))
     subset = spread(ids, nricp_scans)
     if subset:
@@ -243,15 +292,17 @@ def bench_figures(template_path: str | Path, weights_path: str | Path, skeletons
             vertices, seconds, cpu_seconds = _nricp_cached(work / "matched-nricp", bundle, entry, known)
             results[entry.id] = (vertices, _compatible_confidence(vertices, bundle.template.faces, entry, settings),
                                  seconds, cpu_seconds)
-        out["nricp"] = _figures(results, truths) | ours_on(subset)
+        out["nricp"] = figures(results) | ours_on(subset)
     return out
 
 
 def match_section(world) -> dict:
     """Bench section: the template, weights and IK poses under ``world.folder/work/bench`` (made
     by the earlier sections, or here when missing), then :func:`bench_figures` on every scan
-    (nricp on its default subset)."""
+    (nricp on its default subset), IK and matching on the project without the held-out
+    landmarks (:func:`scanfit.bench.heldout.heldout_project`, as the ik section)."""
     folder = world.bench
+    project = heldout_project(world.project, folder / "heldout-project")
     template_path, weights_path = folder / "template.h5", folder / "weights.h5"
     skeletons_path = folder / "skeletons.h5"
     if not template_path.is_file():
@@ -259,5 +310,5 @@ def match_section(world) -> dict:
     if not weights_path.is_file():
         run_skin_init(template_path, weights_path)
     if not skeletons_path.is_file():
-        run_ik(world.project, template_path, skeletons_path, progress=False)
-    return bench_figures(template_path, weights_path, skeletons_path, world.folder, folder)
+        run_ik(project, template_path, skeletons_path, progress=False)
+    return bench_figures(template_path, weights_path, skeletons_path, world.folder, folder, project=project)

@@ -11,10 +11,12 @@ variables") when one is there: the workflow's ``characters/<id>.h5``, else the f
   (``scanfit fit-subject``: IK, skinned matching with the model's weights, x and q), RMS over
   their matched scans' observed vertices (paper 8.1 mm); ``novel_subject_truth_rms_mm`` the same
   fit against the true correspondences, all vertices;
-- ``novel_pose_rms_mm.{ours,ssd,single_person}`` (Fig. 5): :data:`NOVEL_SUBJECTS` two-pose
+- ``novel_pose_rms_mm.{ours,ssd,mean_k,single_person}`` (Fig. 5): :data:`NOVEL_SUBJECTS` two-pose
   training subjects put in poses none of their scans has, against the truth, after fitting
   only the pose of each variant (IK start, then Levenberg-Marquardt to the true
-  correspondences): ours = the subject's k(x); ssd = k = 0; single_person = the many-pose
+  correspondences): ours = the subject's k(x); ssd = k = 0; mean_k = the model's mean offsets
+  k̄ (the part of c̄ for k: identity-independent correctives, the same for every subject);
+  single_person = the many-pose
   subject's k transferred as it is (the subject's own v̄ and b); single_character = the same
   with the k of the many-pose subject's own character fit (§4.1, the ``character`` the model
   started from) instead of the model's k(x) for it (left out, with the reason in
@@ -112,10 +114,23 @@ def pose_dependent_difference(novel: list, reference: list) -> list[np.ndarray]:
             for p, r in zip(novel, reference, strict=True)]
 
 
+def offset_variants(body, subject_id: str, many_id: str, character_offsets: np.ndarray | None = None
+                    ) -> dict[str, np.ndarray]:
+    """Variant name -> the corrective offsets (N, 3), metres, the subject ``subject_id`` of the
+    model ``body`` is posed with in the novel poses (module docstring): ``ours`` its own k(x),
+    ``ssd`` zero, ``mean_k`` the model's k̄ (the offsets part of c̄, the same for everyone),
+    ``single_person`` the many-pose subject ``many_id``'s k(x), and, given its character's
+    ``character_offsets`` (N, 3), ``single_character``."""
+    k_own = body.character(body.subject(subject_id))[2]
+    variants = {"ours": k_own, "ssd": np.zeros_like(k_own), "mean_k": body.split(body.mean)[2],
+                "single_person": body.character(body.subject(many_id))[2]}
+    return variants | ({} if character_offsets is None else {"single_character": character_offsets})
+
+
 def novel_pose_figures(body, structure, bundle, subjects: list[PosedSubject], many_id: str,
                        iterations: int = 10, character_offsets: np.ndarray | None = None,
                        many_novel: list | None = None) -> dict:
-    """RMS (mm) of ours / ssd / single_person (and single_character, given the many-pose
+    """RMS (mm) of ours / ssd / mean_k / single_person (and single_character, given the many-pose
     character's offsets (N, 3)) in the novel poses (module docstring), all
     vertices and arms: against the true correspondences (``novel_pose_rms_mm``), their
     pose-dependent change from the subject's standing pose (``novel_pose_change_rms_mm``), in
@@ -128,18 +143,15 @@ def novel_pose_figures(body, structure, bundle, subjects: list[PosedSubject], ma
     identity dependence can gain over transferring one person's exactly."""
     arm = arm_mask(bundle)
     weights = pattern_weights(structure, body.weights)
-    _, _, k_many = body.character(body.subject(many_id))
     rest = bundle.template.markers.positions(bundle.template.vertices)
-    # Offsets every subject borrows as they are; ours and ssd are the subject's own.
-    borrowed = {"single_person": k_many} | ({} if character_offsets is None else {"single_character": character_offsets})
-    names = ("ours", "ssd", *borrowed)
+    names = tuple(offset_variants(body, body.subject_ids[0], many_id, character_offsets))
     figures = {key: {name: [] for name in names} for key in (
         "novel_pose_rms_mm", "novel_pose_change_rms_mm", "novel_pose_surface_rms_mm", "standing_rms_mm",
         "standing_surface_rms_mm")}
     triangles = body_triangles()
     truth_change, identity_change = [], []
     for subj in subjects:
-        dress, bones, k_own = body.character(body.subject(subj.id))
+        dress, bones, _ = body.character(body.subject(subj.id))
         measured = np.stack([subj.standard_markers] + [p.markers for p in subj.novel])
         # IK of the standing scan and the novel poses together (shared bones), as fit-subject starts.
         q0 = ik.fit_skeleton(bundle.skeleton, bundle.markers, rest, measured, 0).poses
@@ -149,7 +161,7 @@ def novel_pose_figures(body, structure, bundle, subjects: list[PosedSubject], ma
         if many_novel is not None:
             identity_change += pose_dependent_difference(subj.novel, many_novel)
         data = fit.FitData(truth, np.ones(truth.shape[:2]), None)
-        for name, offsets in ({"ours": k_own, "ssd": np.zeros_like(k_own)} | borrowed).items():
+        for name, offsets in offset_variants(body, subj.id, many_id, character_offsets).items():
             char = fit.Character(dress, bones, q0, weights, offsets)
             char = fit.solve_poses(structure, data, char, fit.Variances(), iterations, trust_standard=False)
             model = fit.posed(structure, char)                                   # (1 + P, V, 3)
