@@ -14,12 +14,22 @@
   its pose farthest from that joint's keys (``farthest_joint``, ``farthest_key_deg``): a pose
   far outside the training poses (beyond the RBF width, 23-34 degrees) gets no correction there;
 - ``truth_rms_mm``: the model's posed vertices against the true correspondences of the
-  training scans (all vertices, holes included) — reads ``truth/``, for benchmarking only.
+  training scans (all vertices, holes included) — reads ``truth/``, for benchmarking only;
+- ``heldout_cv``: cross-validation over the held-out poses of every many-pose subject
+  (:func:`heldout_cv`): each of its scans but the standard one is held out in exactly one of
+  :data:`CV_FOLDS` folds, and each fold fits a corrective character and an SSD-alone one by
+  their own fits on the same training scans; ``surface_rms_mm`` / ``surface_rms_mm_ssd`` (and
+  ``*_arm``) are the held-out scans' distances to their true posed surfaces, as
+  ``{"mean", "std", "n"}`` over the held-out scans;
+- ``settings``: the fit schedule the section ran, the stage's default (``settings_equal_run``).
 """
 from __future__ import annotations
 
+import multiprocessing
+import os
 import resource
 import time
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import replace
 from pathlib import Path
 
@@ -27,11 +37,14 @@ import h5py
 import numpy as np
 
 from scanfit.body import correctives as cv
+from scanfit.errors import ScanfitError
+from scanfit.geometry import mesh
 from scanfit.io.artifacts import load_character
 from scanfit.io.inputs import Subject, read_project
 from scanfit.io.skeletons import read_poses
 from scanfit.learning import fit
 from scanfit.pipeline.fit import load_job, run_job
+from scanfit.world.novel import body_triangles
 
 ARM_PREFIXES = ("shoulder", "elbow", "forearm", "wrist")
 
@@ -108,40 +121,69 @@ def _section_inputs(world, subject: str | None, folder: Path) -> tuple[Subject, 
     return chosen, heldout, needed, missing_text
 
 
+def _truth_array(world, scan_id: str, name: str) -> np.ndarray:
+    """One array of a scan's truth (``truth/scans/<scan>.h5``): ``correspondence`` (V, 3), the
+    true template correspondences, or ``hm08_body`` (B, 3), the true posed body (metres)."""
+    with h5py.File(Path(world.truth) / "scans" / f"{scan_id}.h5", "r") as h5:
+        return h5[name][()].astype(np.float64)
+
+
 def _truth_correspondences(world, scan_ids: tuple[str, ...]) -> np.ndarray:
     """(S, V, 3) the true template correspondences of the scans (``truth/``)."""
-    truth = []
-    for scan_id in scan_ids:
-        with h5py.File(Path(world.truth) / "scans" / f"{scan_id}.h5", "r") as h5:
-            truth.append(h5["correspondence"][()])
-    return np.stack(truth)
+    return np.stack([_truth_array(world, i, "correspondence") for i in scan_ids])
 
 
-def fit_section(world, iterations: tuple[int, ...] = (10, 20, 80, 100), subject: str | None = None,
-                folder: Path | None = None) -> dict:
+# The bench fits with the stage's schedule (``scanfit fit --iterations``' default, the same as
+# FitSettings'), so its figures are those of a user's `scanfit run`.
+FIT_ITERATIONS = fit.FitSettings().iterations
+# Folds of held-out poses per many-pose subject. Leave-one-pose-out (9 folds a subject on the
+# small world, two fits each) would take well over the CV's 10-minute budget on 2 cores; 3 folds
+# of 3 poses, two folds at a time, keep within it (docs/benchmarks.md) and still hold every
+# varied pose out once.
+CV_FOLDS = 3
+CV_WORKERS = 2
+BLAS_THREADS = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
+SSD_BASELINE = ("own fit without correctives (FitSettings.correctives False, k = 0 throughout) on the same "
+                "training scans, IK poses and schedule; scored on the same held-out scans and vertices, "
+                "its poses fitted from the same IK start")
+
+
+def _fit_pair(world, subject: str, needed: list[Path], folder: Path, holdout: tuple[str, ...],
+              name: str, iterations: tuple[int, ...]) -> tuple[dict, dict, dict, object]:
+    """Fit ``subject`` twice on the same scans (those not in ``holdout``), schedule and inputs:
+    with correctives (suffix '') and without (suffix '_ssd', ``FitSettings.correctives`` False:
+    the SSD-alone character by its own fit), written to ``folder/<name><suffix>.h5``. Returns
+    (suffix -> fit state, suffix -> model, suffix -> (wall, CPU) seconds, the corrective fit's job)."""
+    states, models, seconds, jobs = {}, {}, {}, {}
+    for suffix, correctives in (("", True), ("_ssd", False)):
+        start, cpu = time.perf_counter(), time.process_time()
+        settings = fit.FitSettings(iterations=iterations, correctives=correctives)
+        job = load_job(world.project, subject, *needed, folder / "matched", settings, holdout=holdout)
+        out = folder / f"{name}{suffix}.h5"
+        run_job(job, out, restart=True, echo=lambda _m: None)
+        seconds[suffix] = (time.perf_counter() - start, time.process_time() - cpu)
+        corr, states[suffix], _, _ = load_character(out, job.bundle)
+        models[suffix], jobs[suffix] = fit.template_model(job.bundle, corr), job
+    return states, models, seconds, jobs[""]
+
+
+def fit_section(world, iterations: tuple[int, ...] = FIT_ITERATIONS, subject: str | None = None,
+                folder: Path | None = None, cv_folds: int = CV_FOLDS) -> dict:
     """Bench section: fit the world's first many-pose subject (or ``subject``) from the
     artifacts the earlier sections left under ``world.folder/work/bench`` (or ``folder``: template,
-    weights, skeletons, matched/), holding out the scans named in :data:`HELDOUT`; skipped when an
-    input is missing. The schedule's iterations are tuned on another many-pose subject than the
-    reported one (docs/benchmarks.md)."""
+    weights, skeletons, matched/), holding out the scans named in :data:`HELDOUT`, then
+    ``cv_folds`` folds of held-out poses of every many-pose subject (:func:`heldout_cv`; 0: none);
+    skipped when an input is missing."""
     folder = world.bench if folder is None else Path(folder)
     subject, heldout, needed, missing = _section_inputs(world, subject, folder)
     if missing:
         return {"skipped": f"missing inputs: {missing}"}
-    chars, models, seconds = {}, {}, {}
-    for suffix, correctives in (("", True), ("_ssd", False)):
-        start = time.perf_counter()
-        settings = fit.FitSettings(iterations=iterations, correctives=correctives)
-        args = (world.project, subject.id, needed[0], needed[1], needed[2], folder / "matched", settings)
-        job = load_job(*args, holdout=heldout)
-        out = folder / f"character_{subject.id}{suffix}.h5"
-        run_job(job, out, restart=True, echo=lambda _m: None)
-        seconds[suffix] = time.perf_counter() - start
-        corr, chars[suffix], _, _ = load_character(out, job.bundle)
-        models[suffix] = fit.template_model(job.bundle, corr)
+    chars, models, seconds, job = _fit_pair(world, subject.id, needed, folder, heldout,
+                                            f"character_{subject.id}", iterations)
     state, model = chars[""], models[""]
     figures = train_figures(model, job.data, state.char, _truth_correspondences(world, job.scan_ids))
-    held = load_job(*args, holdout=tuple(i for i in job.scan_ids))
+    held = load_job(world.project, subject.id, *needed, folder / "matched", job.settings,
+                    holdout=tuple(i for i in job.scan_ids))
     poses = read_poses(needed[2], job.bundle)
     # The SSD-alone character's offsets are zero throughout: on the corrective character's keys
     # (chosen from its own fitted poses) they are zero too.
@@ -152,8 +194,129 @@ def fit_section(world, iterations: tuple[int, ...] = (10, 20, 80, 100), subject:
                                np.stack([poses[i].q for i in held.scan_ids]), arm_mask(job.bundle), held.scan_ids)
     figures["train_rms_mm_ssd"] = train_figures(models["_ssd"], job.data, chars["_ssd"].char)["train_rms_mm"]
     v = state.var
-    figures |= {"seconds": seconds[""], "seconds_ssd": seconds["_ssd"], "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+    figures |= {"seconds": seconds[""][0], "seconds_ssd": seconds["_ssd"][0],
+                "cpu_seconds": seconds[""][1], "cpu_seconds_ssd": seconds["_ssd"][1],
                 "variances": {"sigma_v_mm": 1e3 * float(np.sqrt(v.v)), "sigma_b_mm": 1e3 * float(np.sqrt(v.b)),
                               "sigma_s": float(np.sqrt(v.s)), "sigma_k_mm": 1e3 * float(np.sqrt(v.k))},
-                "subject": subject.id, "n_train": len(job.scan_ids), "n_heldout": len(held.scan_ids)}
+                "subject": subject.id, "n_train": len(job.scan_ids), "n_heldout": len(held.scan_ids),
+                "settings": {"iterations": list(iterations), "keys_from_fitted_poses": job.settings.keys_from_fitted_poses,
+                             "settings_equal_run": tuple(iterations) == FIT_ITERATIONS},
+                "ssd_baseline": SSD_BASELINE}
+    if cv_folds > 0:
+        figures["heldout_cv"] = heldout_cv(world, needed, folder, cv_folds, iterations)
+    figures["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     return figures
+
+
+def pose_folds(scan_ids: tuple[str, ...], standard: str, n_folds: int) -> list[tuple[str, ...]]:
+    """Every scan of ``scan_ids`` but ``standard`` dealt in turn (scan order) into ``n_folds``
+    folds (fewer when there are fewer varied scans: one scan a fold, leave-one-pose-out), so
+    each varied pose is held out exactly once and the standard scan never (the fit needs it)."""
+    varied = [s for s in scan_ids if s != standard]
+    if n_folds < 1 or not varied:
+        raise ScanfitError(f"pose folds: want n_folds >= 1 and a varied scan, got {n_folds} folds of {len(varied)} scans")
+    k = min(n_folds, len(varied))
+    return [tuple(varied[f::k]) for f in range(k)]
+
+
+def spread(values) -> dict:
+    """``{"mean", "std", "n"}`` of per-scan figures: their mean, their sample standard deviation
+    (ddof 1; NaN below two values) and their count; NaN values (no vertex seen) left out."""
+    x = np.asarray([v for v in values if np.isfinite(v)], float)
+    return {"mean": float(x.mean()) if len(x) else float("nan"),
+            "std": float(x.std(ddof=1)) if len(x) > 1 else float("nan"), "n": int(len(x))}
+
+
+def surface_distances_sq(posed: np.ndarray, bodies: np.ndarray, triangles: np.ndarray) -> np.ndarray:
+    """(H, V) squared distances (m^2) of posed template vertices (H, V, 3) to the true posed
+    bodies' surfaces (H, B, 3 vertices on ``triangles`` (T, 3)): every vertex, holes included."""
+    return np.stack([((mesh.closest_points(b, triangles, x)[0] - x) ** 2).sum(axis=-1)
+                     for b, x in zip(bodies, posed)])
+
+
+def _fold_scores(pairs: dict, held, start_poses: np.ndarray, bodies: np.ndarray, triangles: np.ndarray,
+                 arm: np.ndarray, iterations: int = 10) -> dict[str, dict[str, float]]:
+    """Per held-out scan of ``held`` (a fit job of the fold's scans), for each suffix of
+    ``pairs`` (suffix -> (model, character)): only the poses fitted from ``start_poses`` (H, Q)
+    to the matched scans, then the RMS (mm) to the true surface ``bodies`` (H, B, 3), all and
+    arm vertices, and against the matched scan over its observed vertices."""
+    data = held.data
+    seen = data.data_weights(False) > 0
+    rows = {scan_id: {} for scan_id in held.scan_ids}
+    for suffix, (model, char) in pairs.items():
+        solved = fit.solve_poses(model, data, replace(char, poses=np.asarray(start_poses, float)),
+                                 fit.Variances(), iterations, trust_standard=False)
+        posed = fit.posed(model, solved)
+        surface = surface_distances_sq(posed, bodies, triangles)
+        diff = posed - np.nan_to_num(data.targets)
+        for h, scan_id in enumerate(held.scan_ids):
+            rows[scan_id] |= {f"surface_rms_mm{suffix}": 1e3 * float(np.sqrt(surface[h].mean())),
+                              f"surface_rms_mm{suffix}_arm": 1e3 * float(np.sqrt(surface[h, arm].mean())),
+                              f"rms_mm{suffix}": _rms_mm(diff[h], seen[h])}
+    return rows
+
+
+CV_FIGURES = ("surface_rms_mm", "surface_rms_mm_ssd", "surface_rms_mm_arm", "surface_rms_mm_ssd_arm",
+              "rms_mm", "rms_mm_ssd")
+
+
+def cv_summary(per_scan: dict[str, dict[str, float]]) -> dict:
+    """The CV figures over the held-out scans: :func:`spread` of each of :data:`CV_FIGURES`,
+    and ``arm_gain_pct``, the spread of each scan's ``100 (surface_rms_mm_arm /
+    surface_rms_mm_ssd_arm - 1)`` (paired: negative where the correctives help)."""
+    rows = list(per_scan.values())
+    out = {key: spread([r[key] for r in rows]) for key in CV_FIGURES}
+    out["arm_gain_pct"] = spread([100.0 * (r["surface_rms_mm_arm"] / r["surface_rms_mm_ssd_arm"] - 1.0) for r in rows])
+    return out
+
+
+def _cv_fold(world, subject: str, k: int, fold: tuple[str, ...], needed: list[Path], folder: Path,
+             iterations: tuple[int, ...]) -> tuple[dict, float, float]:
+    """One fold of :func:`heldout_cv`: the corrective and the SSD-alone characters of ``subject``
+    fitted without the scans of ``fold`` (:func:`_fit_pair`), scored on them (:func:`_fold_scores`)
+    against their true posed bodies. Returns (scan id -> figures, wall seconds, CPU seconds)."""
+    start, cpu = time.perf_counter(), time.process_time()
+    states, models, _, job = _fit_pair(world, subject, needed, folder, fold, f"cv/character_{subject}_fold{k}",
+                                       iterations)
+    held = load_job(world.project, subject, *needed, folder / "matched", job.settings, holdout=job.scan_ids)
+    bodies = np.stack([_truth_array(world, i, "hm08_body") for i in held.scan_ids])
+    poses = read_poses(needed[2], job.bundle)
+    pairs = {suffix: (models[suffix], states[suffix].char) for suffix in ("", "_ssd")}
+    rows = _fold_scores(pairs, held, np.stack([poses[i].q for i in held.scan_ids]), bodies, body_triangles(),
+                        arm_mask(job.bundle))
+    rows = {i: r | {"subject": subject, "fold": k} for i, r in rows.items()}
+    return rows, time.perf_counter() - start, time.process_time() - cpu
+
+
+def heldout_cv(world, needed: list[Path], folder: Path, n_folds: int, iterations: tuple[int, ...],
+               workers: int = CV_WORKERS) -> dict:
+    """Cross-validated held-out poses of every many-pose subject (more than two scans): each fold
+    of :func:`pose_folds` fitted and scored by :func:`_cv_fold` (``workers`` folds at a time, each
+    in its own process with one BLAS thread; 1: in this process); :func:`cv_summary` of them all,
+    with ``per_scan`` rows (each with its ``subject`` and ``fold``), ``folds``, ``seconds`` (wall)
+    and ``cpu_seconds`` (the folds' CPU added up: the budget's measure on a shared machine)."""
+    many = [s for s in read_project(world.project).subjects if len(s.scans) > 2]
+    (folder / "cv").mkdir(parents=True, exist_ok=True)
+    folds = {s.id: pose_folds(tuple(e.id for e in s.scans), s.standard_scan, n_folds) for s in many}
+    tasks = [(world, sid, k, fold, needed, folder, iterations) for sid, fs in folds.items() for k, fold in enumerate(fs)]
+    start = time.perf_counter()
+    if workers > 1 and len(tasks) > 1:
+        # The folds are independent fits: on a 2-core machine two at a time halve the CV's wall
+        # time. Spawned workers read the BLAS thread count at start, so set it before the pool.
+        saved = {v: os.environ.get(v) for v in BLAS_THREADS}
+        os.environ.update({v: "1" for v in BLAS_THREADS})
+        try:
+            with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+                results = list(pool.map(_cv_fold, *zip(*tasks)))
+        finally:
+            for v, value in saved.items():
+                if value is None:
+                    os.environ.pop(v, None)
+                else:
+                    os.environ[v] = value
+    else:
+        results = [_cv_fold(*t) for t in tasks]
+    per_scan = {i: r for rows, _, _ in results for i, r in rows.items()}
+    return cv_summary(per_scan) | {"per_scan": per_scan, "folds": {s: [list(f) for f in fs] for s, fs in folds.items()},
+                                   "n_folds": n_folds, "workers": workers, "seconds": time.perf_counter() - start,
+                                   "cpu_seconds": sum(r[2] for r in results)}

@@ -61,4 +61,6 @@ def oracle_section(world) -> dict:
         return {"skipped": f"missing inputs under {bench}: {', '.join(missing) or 'matched/'}"}
     out = bench / "oracle"
     ids = write_oracle_matches(bench, out, Path(world.truth))
-    return {"fit": fit_section(world, folder=out), "ppca": ppca_section(world, folder=out), "n_scans": len(ids)}
+    # No cross-validation here: the real section's folds say how held-out poses spread, and
+    # repeating them on oracle matches would double the bench's longest part.
+    return {"fit": fit_section(world, folder=out, cv_folds=0), "ppca": ppca_section(world, folder=out), "n_scans": len(ids)}
