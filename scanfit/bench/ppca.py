@@ -200,7 +200,11 @@ def _summarised(figures: dict, truth: dict, arm: np.ndarray) -> dict:
     return out | {"truth_pose_dependent_rms_mm": rows}
 
 
-def ppca_section(world, iterations: int = 4, folder: Path | None = None) -> dict:
+# The stage's EM sweeps (``scanfit ppca --iterations``' default, PPCA's), as a user's run has.
+PPCA_ITERATIONS = PPCA().iterations
+
+
+def ppca_section(world, iterations: int = PPCA_ITERATIONS, folder: Path | None = None) -> dict:
     """Bench section (module docstring) on the artifacts under ``world.folder/work/bench`` (or
     ``folder``); skipped when an earlier section's artifact is missing."""
     folder = world.bench if folder is None else Path(folder)
@@ -215,14 +219,17 @@ def ppca_section(world, iterations: int = 4, folder: Path | None = None) -> dict
     character = next((p for p in (folder / "characters" / f"{many}.h5", folder / f"character_{many}.h5")
                       if p.is_file()), None)
     start = time.perf_counter()
-    est = PPCA(iterations=iterations)
+    # As the stage: without a character, eq. 12 re-estimates the variances at sweep 1.
+    est = PPCA(iterations=iterations, variance_iteration=None if character else 1)
     job = load_ppca_job(world.project, *needed[:3], folder / "matched", est, character,
                         holdout_subjects=tuple(s.id for s in held))
     run_job(job, folder / "model.h5", restart=True, echo=lambda _m: None)
     figures = model_figures(world, folder / "model.h5", character, folder)
     return figures | {"train_seconds": time.perf_counter() - start - figures["evaluation_seconds"],
                       "n_components": est.n_components, "offset_components": est.offset_components_of(job.subjects),
-                      "iterations": iterations, "character": None if character is None else str(character)}
+                      "iterations": iterations, "character": None if character is None else str(character),
+                      "settings": {"iterations": iterations, "variance_iteration": est.variance_iteration,
+                                   "settings_equal_run": iterations == PPCA_ITERATIONS}}
 
 
 def model_figures(world, model_path, character_path=None, folder: Path | None = None) -> dict:
