@@ -95,3 +95,38 @@ def test_bench_settings_are_the_stages_defaults():
     assert inspect.signature(bench_fit.fit_section).parameters["iterations"].default == stage_fit
     assert (inspect.signature(bench_ppca.ppca_section).parameters["iterations"].default
             == _click_default(ppca_stage.command, "iterations"))
+
+
+def test_fold_scores_vanish_on_the_truth_and_bound_the_baseline_by_its_correspondences():
+    """The true character on its own posed surface scores zero; the SSD-alone one (offsets
+    zeroed) scores more, and its distance to the surface is at most its distance to the true
+    correspondences (which lie on that surface), recomputed here with trimesh at its own poses."""
+    import trimesh
+    from dataclasses import replace
+    from types import SimpleNamespace
+
+    import fit_synthetic as fs
+    from scanfit.learning import fit
+
+    syn = fs.make(fs.template_bundle(), n_scans=3, hole_fraction=0.0)
+    model, truth = syn.model, syn.truth
+    posed = fit.posed(model, truth)
+    faces = syn.bundle.template.faces
+    held = SimpleNamespace(data=fit.FitData(posed, np.ones(posed.shape[:2]), None), scan_ids=("a", "b", "c"))
+    ssd = replace(truth, offsets=np.zeros_like(truth.offsets))
+    arm = bench_fit.arm_mask(syn.bundle)
+    rows = bench_fit._fold_scores({"": (model, truth), "_ssd": (model, ssd)}, held, truth.poses, posed, faces, arm)
+    assert set(rows) == {"a", "b", "c"}
+    ssd_solved = fit.solve_poses(model, held.data, ssd, fit.Variances(), 10, trust_standard=False)
+    ssd_posed = fit.posed(model, ssd_solved)
+    for h, scan_id in enumerate(held.scan_ids):
+        row = rows[scan_id]
+        assert row["surface_rms_mm"] < 1e-3 and row["rms_mm"] < 1e-3
+        assert row["surface_rms_mm_ssd"] > 0.1
+        surface = trimesh.Trimesh(posed[h], faces, process=False)
+        closest = trimesh.proximity.closest_point(surface, ssd_posed[h])[0]
+        want = 1e3 * np.sqrt(((closest - ssd_posed[h]) ** 2).sum(axis=1).mean())
+        assert row["surface_rms_mm_ssd"] == pytest.approx(want, rel=1e-6)
+        want_arm = 1e3 * np.sqrt(((closest - ssd_posed[h])[arm] ** 2).sum(axis=1).mean())
+        assert row["surface_rms_mm_ssd_arm"] == pytest.approx(want_arm, rel=1e-6)
+        assert row["surface_rms_mm_ssd"] <= row["rms_mm_ssd"] + 1e-9
