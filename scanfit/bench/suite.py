@@ -19,6 +19,7 @@ from typing import Callable
 
 import numpy as np
 
+from scanfit.bench.world import identity_pose_dependent_figures
 from scanfit.errors import ScanfitError
 from scanfit.io.artifacts import atomic_output
 from scanfit.io.assets import cache_dir
@@ -96,7 +97,9 @@ def world_section(world: World) -> dict:
             "observed_fraction_max": s["observed_fraction_max"],
             "marker_noise_mm": float(np.sqrt(np.mean(errors**2)) * 1000),
             "marker_missing_fraction": missing / total,
-            "build_seconds": s["build_seconds"], "reused": s["reused"]}
+            "build_seconds": s["build_seconds"], "reused": s["reused"],
+            # The truth's identity-dependent soft tissue (scanfit.bench.world).
+            **identity_pose_dependent_figures(world.folder)}
 
 
 def check_section(world: World) -> dict:

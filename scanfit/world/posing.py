@@ -19,7 +19,15 @@ that fitting the model to the simulated scans is not an inverse crime):
    * seated hip correction: ``buttocks/buttocks-volume-decr`` (the buttocks flatten on the
      seat), θ = mean hip flexion of both legs, a = smoothstep(θ / 90°), g = 0.5 + weight;
    * deltoid when the arm is raised: ``arms/{l,r}-upperarm-shoulder-muscle-incr``,
-     θ = elevation of the upper arm above the rest, a = smoothstep(θ / 100°), g = 0.3 + muscle.
+     θ = elevation of the upper arm above the rest, a = smoothstep(θ / 100°), g = 0.3 + muscle;
+   * identity-dependent soft tissue (``soft_tissue.py``): smooth displacement fields along the
+     rest normals whose size follows the subject's fat, muscle, sex and stature (flexor bulging
+     and extensor flattening with elbow flexion, tissue pressed behind the bent knee, the seated
+     thigh flattened and spread, buttocks flattened, belly, waist, groin and lower back with
+     trunk flexion, the flanks with sideways bending, the chin with neck flexion, deltoid,
+     latissimus, chest and the back of the upper arm with raised arms), each an ease-out ramp
+     of its angle times a peak displacement; recorded in the truth as ``soft_tissue/<field>``
+     target weights (signed peak metres).
 3. Skinning: dual-quaternion skinning (Kavan et al. 2007) of v with MakeHuman's own
    ``game_engine`` weights and the subject's rig (``rig.py``) posed by per-bone local rotations.
    DQS keeps volume at bent joints where LBS collapses, so even without step 2 an LBS model
@@ -35,9 +43,10 @@ import scipy.sparse as sp
 from scipy.spatial.transform import Rotation
 
 from scanfit.io.assets import MakeHumanAssets
-from scanfit.io.population import MacroIdentity, cached_target
+from scanfit.io.population import MacroIdentity, cached_target, morph
 from scanfit.world.rig import Rig, forward_kinematics, rotvec_matrix, skinning_transforms
 
+from scanfit.world.soft_tissue import TissueFields, smoothstep, soft_tissue, soft_tissue_offsets, tissue_fields
 BULGE_GAIN = 2.2
 
 
@@ -59,12 +68,6 @@ class Pose:
         return rotvec_matrix(rotvecs)
 
 
-def smoothstep(x: np.ndarray | float) -> np.ndarray:
-    """0 below 0, 1 above 1, 3x² - 2x³ between: a C¹ activation."""
-    x = np.clip(x, 0.0, 1.0)
-    return x * x * (3 - 2 * x)
-
-
 def _angle_between(a: np.ndarray, b: np.ndarray) -> float:
     cos = np.dot(a, b) / (np.linalg.norm(a) * np.linalg.norm(b))
     return float(np.arccos(np.clip(cos, -1.0, 1.0)))
@@ -83,7 +86,9 @@ def joint_angles(rig: Rig, local: np.ndarray) -> dict[str, float]:
 
     Flexion of a hinge is the angle between the parent bone's and the child bone's posed
     directions minus that angle at rest, so it does not depend on which local axis the pose
-    rotated about. Upper-arm elevation is measured against the posed spine_03 "up" direction.
+    rotated about. Upper-arm elevation is measured against the posed spine_03 "up" direction;
+    ``spine_flex`` and ``spine_bend_{l,r}`` are spine_03's forward and sideways lean in the
+    pelvis's rest axes beyond their rest values, ``neck_flex`` neck_01's forward lean on spine_03.
     """
     posed = forward_kinematics(rig, local)
     rest = rig.rest
@@ -107,14 +112,32 @@ def joint_angles(rig: Rig, local: np.ndarray) -> dict[str, float]:
         arm = direction(posed, f"upperarm_{s}")
         arm_rest = direction(rest, f"upperarm_{s}")
         out[f"arm_raise_{s}"] = max(0.0, _angle_between(arm_rest, up_rest) - _angle_between(arm, up))
+    lean, lean_rest = _lean(rig, posed, "spine_03", "pelvis"), _lean(rig, rest, "spine_03", "pelvis")
+    out["spine_flex"] = max(0.0, lean[0] - lean_rest[0])
+    out["spine_bend_l"] = max(0.0, lean[1] - lean_rest[1])
+    out["spine_bend_r"] = max(0.0, lean_rest[1] - lean[1])
+    neck, neck_rest = _lean(rig, posed, "neck_01", "spine_03"), _lean(rig, rest, "neck_01", "spine_03")
+    out["neck_flex"] = max(0.0, neck[0] - neck_rest[0])
     return out
 
 
-def pose_dependent_offsets(assets: MakeHumanAssets, identity: MacroIdentity,
-                           angles: dict[str, float]) -> tuple[np.ndarray, dict[str, float]]:
+def _lean(rig: Rig, frames: np.ndarray, bone: str, base: str) -> tuple[float, float]:
+    """Forward and leftward lean (radians; 0, 0 = straight up) of an upward bone, seen in the
+    rest-aligned axes of ``base`` (the pelvis for the trunk, spine_03 for the neck)."""
+    b = rig.index(base)
+    d = rig.frames[b] @ frames[b, :3, :3].T @ frames[rig.index(bone), :3, 1]
+    return float(np.arctan2(d[2], d[1])), float(np.arctan2(d[0], d[1]))
+
+
+def pose_dependent_offsets(assets: MakeHumanAssets, identity: MacroIdentity, angles: dict[str, float],
+                           rest_vertices: np.ndarray | None = None, fields: TissueFields | None = None
+                           ) -> tuple[np.ndarray, dict[str, float]]:
     """Rest-space offsets (19158, 3), metres, of the pose-dependent targets (module doc, step 2).
 
-    Returns the offsets and the weight given to each target (for the truth files).
+    rest_vertices (19158, 3): the subject's rest mesh (default: ``morph(identity)``), where the
+    soft-tissue fields live; fields: those fields precomputed on it (``tissue_fields``).
+    Returns the offsets and the weight given to each target (for the truth files; the
+    soft-tissue fields' as ``soft_tissue/<name>``, in signed peak metres).
     """
     m, w = identity.muscle, identity.weight
     bulge = 0.2 + BULGE_GAIN * m**2
@@ -133,7 +156,11 @@ def pose_dependent_offsets(assets: MakeHumanAssets, identity: MacroIdentity,
         if weight > 0:
             target = cached_target(assets, path)
             np.add.at(offsets, target.indices, weight * target.offsets)
-    return offsets, weights
+    if fields is None:
+        fields = tissue_fields(assets, morph(assets, identity) if rest_vertices is None else rest_vertices)
+    tissue, tissue_weights = soft_tissue_offsets(fields, soft_tissue(identity), angles)
+    weights |= {f"soft_tissue/{name}": w for name, w in tissue_weights.items()}
+    return offsets + tissue, weights
 
 
 def weight_matrix(assets: MakeHumanAssets, rig: Rig) -> sp.csr_matrix:
@@ -216,7 +243,7 @@ def pose_body(assets: MakeHumanAssets, identity: MacroIdentity, rest_vertices: n
     """Apply the ground-truth deformation model (module doc) to one subject in one pose."""
     local = pose.local_matrices(rig)
     angles = joint_angles(rig, local)
-    offsets, target_weights = pose_dependent_offsets(assets, identity, angles)
+    offsets, target_weights = pose_dependent_offsets(assets, identity, angles, rest_vertices)
     transforms = skinning_transforms(rig, local)
     posed = dual_quaternion_skinning(rest_vertices + offsets, weights, transforms)
     return PosedBody(posed, transforms, angles, target_weights)

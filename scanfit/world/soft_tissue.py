@@ -1,0 +1,300 @@
+"""Identity-dependent soft tissue of the sample world: how a body's fat and muscle respond to pose.
+
+Each identity gets soft-tissue parameters from its MakeHuman macro values (:func:`soft_tissue`),
+and each pose a set of smooth displacement fields on the HM08 vertices, added in rest space
+before skinning (:mod:`scanfit.world.posing`): field k moves vertex i along its rest normal n_i
+by
+
+    d_i = a_k(θ) · m_k(identity) · w_i · p(t_i) · g(r_i · u) · n_i
+
+* w_i: the vertex's MakeHuman ``game_engine`` skinning weight to the field's bones (a smooth
+  region of influence that ignores the rig posing the truth);
+* t_i: the vertex's position along the segment between two joint-cube centres of the subject
+  (0 at the first, 1 at the second); p a flat-topped bump centred at c of half-width h (1 within
+  h / 2, a smoothstep down to 0 at h);
+* r_i: the unit radial direction from that segment to the vertex, u the side the field acts
+  on (the flexor side, the back of the thigh, ...), g(x) = ((1 + x) / 2)^e, a smooth fall-off
+  around the limb (e = 0: the whole girth), or |x|^e for fields acting on both flanks;
+* a_k in [0, 1]: an ease-out ramp of the field's driving angle θ (``posing.joint_angles``,
+  θ ≥ 0), a = 1 − (1 − θ/θ_full)² up to θ_full and 1 beyond: continuous in pose, zero in the
+  rest pose, growing from the first degrees of flexion (a muscle thickens as it shortens) and
+  levelling off smoothly (C¹) at full flexion;
+* m_k: the peak displacement in metres (signed: positive bulges out, negative flattens), a
+  linear function of the identity's soft-tissue parameters; the spatial part is scaled to a
+  peak of 1, so m_k is the field's largest displacement.
+
+Left and right fields use the same formulas on mirrored joints, so mirrored poses give mirrored
+deformations.
+
+Soft-tissue parameters (:class:`SoftTissue`), from the macro values:
+
+* BMI ≈ 22 · (0.5 + weight): MakeHuman's weight macro spans 50 % to 150 % of the average
+  weight for a body's height (its ``minweight`` / ``maxweight`` targets);
+* body fat % from BMI, age and sex by Deurenberg, Weststrate & Seidell 1991 (Br J Nutr 65:105):
+  BF = 1.2 BMI + 0.23 age − 10.8 sex − 5.4; ``fat`` = (BF − 10) / 35, clipped to [0, 1];
+* its distribution: android (abdominal) in men, gynoid (hips, buttocks, thighs) in women
+  (Vague 1956; Karastergiou et al. 2012, Biol Sex Differ 3:13): abdominal share 0.55 + 0.45 sex,
+  gluteofemoral share 1 − 0.45 sex; upper-arm share 1 − 0.35 sex (women's triceps skinfold is
+  nearly twice men's at the same BMI: NHANES reference data, Fryar et al. 2016, median ~22 vs
+  ~12 mm);
+* ``muscle``: the muscle macro, scaled by sex (men carry ~40 % more upper-body skeletal muscle;
+  Janssen et al. 2000, J Appl Physiol 89:81): muscle · (0.8 + 0.4 sex);
+* ``scale``: limb size with stature, 0.85 + 0.3 · height macro (a displacement grows with the
+  limb's radius).
+
+Magnitudes (peak, at full activation; "fat" etc. are the parameters above) and their sources:
+
+* biceps/brachialis bulge with elbow flexion, 2 + 18 muscle mm (~3 mm thin to ~20 mm
+  muscular): ISAK anthropometry's flexed-and-tensed minus relaxed arm girth is ~1 cm in lean
+  untrained adults and 3–4 cm in muscular men (Norton & Olds 1996, *Anthropometrica*); a
+  girth change Δ concentrated on the front of the arm is a peak displacement of about Δ / 2.
+  With it the whole upper-arm girth, 0.5 + 6 muscle mm (Δ / 2π of the same girth change);
+  the triceps stretched flat over the flexed elbow, −(1 + 5 muscle + 6 fat) mm; the forearm
+  flexors bunching below the elbow, 1 + 10 muscle mm;
+* knee flexion: tissue pressed together behind the knee, 1 + 10 muscle + 14 fat mm; the calf
+  thickening as gastrocnemius shortens, 0.5 + 5 muscle + 3 fat mm;
+* seated (hip flexion): the back of the thigh flattened on the seat, −(2 + 36 gluteofemoral
+  fat) mm, and spread to the flanks, 1 + 24 gluteofemoral fat mm; the buttocks flattened,
+  −(3 + 36 gluteofemoral fat) mm. Soft-tissue displacement at the thigh of 1–3 cm (Peters et
+  al. 2010, Gait Posture 31:1; Camomilla et al. 2017, J Biomech 62:1) and sub-dermal tissue
+  under the ischial tuberosities compressed to about half its thickness when seated
+  (Linder-Ganz et al. 2007, J Biomech 40:1443), on 1–4 cm of gluteal and thigh fat;
+* trunk flexion (hips plus spine: seated or bent): the belly pushed forward, 1 + 38 abdominal
+  fat mm (1–3 cm in a high-BMI subject, the brief's figure: seated waist girth exceeds
+  standing girth by several centimetres in overweight adults; not taken from one study), and
+  the waist to the flanks, 1 + 24 abdominal fat mm;
+* raised arms: the fat of the back of the upper arm falling away from the humerus once the arm
+  is above the shoulder, 1 + 22 arm fat mm (up to about half the 10–40 mm triceps skinfolds of
+  NHANES adults, Fryar et al. 2016; a design value, no study measures the sag itself); deltoid bunching over the shoulder, 2 + 12 muscle mm (as the biceps, a
+  contracting muscle's girth); the chest stretched and flattened below the clavicle,
+  −(1 + 8 fat + 6 muscle) mm.
+"""
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from scanfit.geometry.mesh import vertex_normals
+from scanfit.io.assets import MakeHumanAssets
+from scanfit.io.population import MacroIdentity
+
+BODY_VERTICES = 13380  # HM08 `body` group: vertices 0..13379; the helpers get no soft tissue
+MM = 1e-3
+
+
+@dataclass(frozen=True)
+class SoftTissue:
+    """Soft-tissue parameters of one identity (module doc), derived from its macro values.
+
+    bmi kg/m²; body_fat percent; fat, abdominal_fat, gluteofemoral_fat, arm_fat, muscle in [0, ~1.2];
+    scale: limb-size factor (~0.85–1.15).
+    """
+
+    bmi: float
+    body_fat: float
+    fat: float
+    abdominal_fat: float
+    gluteofemoral_fat: float
+    arm_fat: float
+    muscle: float
+    scale: float
+
+
+def soft_tissue(identity: MacroIdentity) -> SoftTissue:
+    """The identity's :class:`SoftTissue` (module doc: the formulas and their sources)."""
+    sex = float(np.clip(identity.gender, 0.0, 1.0))
+    bmi = 22.0 * (0.5 + identity.weight)
+    body_fat = float(np.clip(1.2 * bmi + 0.23 * identity.age_years - 10.8 * sex - 5.4, 3.0, 60.0))
+    fat = float(np.clip((body_fat - 10.0) / 35.0, 0.0, 1.0))
+    return SoftTissue(bmi=bmi, body_fat=body_fat, fat=fat, abdominal_fat=fat * (0.55 + 0.45 * sex),
+                      gluteofemoral_fat=fat * (1.0 - 0.45 * sex), arm_fat=fat * (1.0 - 0.35 * sex),
+                      muscle=float(identity.muscle * (0.8 + 0.4 * sex)),
+                      scale=0.85 + 0.3 * float(identity.height))
+
+
+@dataclass(frozen=True)
+class Field:
+    """One displacement field's geometry and drive (module doc).
+
+    bones: game_engine bones whose weights are its region; segment: two joint-cube names;
+    centre, half_width: the bump along the segment; side: 'flexor' (towards the other bone of
+    the joint: from the joint cube ``toward[0]`` to ``toward[1]``) or 'extensor' (away from it),
+    'front', 'back', 'up', 'lateral' (both flanks, |x|: e = 2 keeps it smooth where x = 0),
+    'around' (the whole girth); exponent e of g;
+    angle: the driving angle's key in ``joint_angles`` (or 'trunk'); full: radians of full
+    activation; magnitude: peak in metres as a function of :class:`SoftTissue`.
+    """
+
+    name: str
+    bones: tuple[str, ...]
+    segment: tuple[str, str]
+    centre: float
+    half_width: float
+    side: str
+    exponent: float
+    angle: str
+    full: float
+    magnitude: Callable[[SoftTissue], float]
+    toward: tuple[str, str] = ("", "")
+
+
+def _side_fields(s: str) -> list[Field]:
+    """The fields of body side s ('l' or 'r'); joint cubes and bones of that side."""
+    j = {k: f"joint-{s}-{k}" for k in ("shoulder", "elbow", "hand", "upper-leg", "knee", "ankle", "clavicle")}
+    r = np.radians
+    return [
+        Field(f"biceps_{s}", (f"upperarm_{s}",), (j["shoulder"], j["elbow"]), 0.6, 0.7, "flexor", 0.5,
+              f"elbow_{s}", r(95), lambda t: (2 + 18 * t.muscle) * MM * t.scale, (j["elbow"], j["hand"])),
+        Field(f"triceps_{s}", (f"upperarm_{s}",), (j["shoulder"], j["elbow"]), 0.55, 0.7, "extensor", 0.5,
+              f"elbow_{s}", r(95), lambda t: -(1 + 5 * t.muscle + 6 * t.fat) * MM * t.scale,
+              (j["elbow"], j["hand"])),
+        Field(f"forearm_{s}", (f"lowerarm_{s}",), (j["elbow"], j["hand"]), 0.3, 0.6, "flexor", 0.5,
+              f"elbow_{s}", r(95), lambda t: (1 + 10 * t.muscle) * MM * t.scale, (j["elbow"], j["shoulder"])),
+        Field(f"knee_back_{s}", (f"thigh_{s}", f"calf_{s}"), (j["upper-leg"], j["knee"]), 1.0, 0.45, "back", 0.5,
+              f"knee_{s}", r(120), lambda t: (1 + 10 * t.muscle + 14 * t.fat) * MM * t.scale),
+        Field(f"thigh_seat_{s}", (f"thigh_{s}",), (j["upper-leg"], j["knee"]), 0.45, 0.75, "back", 0.5,
+              f"hip_{s}", r(90), lambda t: -(2 + 36 * t.gluteofemoral_fat) * MM * t.scale),
+        Field(f"thigh_spread_{s}", (f"thigh_{s}",), (j["upper-leg"], j["knee"]), 0.4, 0.75, "lateral", 2.0,
+              f"hip_{s}", r(90), lambda t: (1 + 24 * t.gluteofemoral_fat) * MM * t.scale),
+        Field(f"buttock_{s}", ("pelvis", f"thigh_{s}"), (j["upper-leg"], j["knee"]), -0.05, 0.5, "back", 0.5,
+              f"hip_{s}", r(90), lambda t: -(3 + 36 * t.gluteofemoral_fat) * MM * t.scale),
+        Field(f"upperarm_girth_{s}", (f"upperarm_{s}",), (j["shoulder"], j["elbow"]), 0.5, 0.8, "around", 0.0,
+              f"elbow_{s}", r(95), lambda t: (0.5 + 6 * t.muscle) * MM * t.scale),
+        Field(f"calf_girth_{s}", (f"calf_{s}",), (j["knee"], j["ankle"]), 0.3, 0.6, "around", 0.0,
+              f"knee_{s}", r(120), lambda t: (0.5 + 5 * t.muscle + 3 * t.fat) * MM * t.scale),
+        Field(f"deltoid_{s}", (f"upperarm_{s}", f"clavicle_{s}"), (j["shoulder"], j["elbow"]), 0.1, 0.55, "up",
+              0.5, f"arm_raise_{s}", r(110), lambda t: (2 + 12 * t.muscle) * MM * t.scale),
+        Field(f"triceps_sag_{s}", (f"upperarm_{s}",), (j["shoulder"], j["elbow"]), 0.5, 0.7, "extensor", 0.5,
+              f"arm_raise_{s}", r(110), lambda t: (1 + 22 * t.arm_fat) * MM * t.scale, (j["elbow"], j["hand"])),
+        Field(f"groin_{s}", ("pelvis", f"thigh_{s}"), (j["upper-leg"], j["knee"]), 0.0, 0.35, "front", 0.5,
+              f"hip_{s}", r(90), lambda t: -(1 + 18 * t.abdominal_fat) * MM * t.scale),
+        Field(f"flank_{s}", ("spine_01", "spine_02", "pelvis"), ("joint-pelvis", "joint-spine-1"), 0.4, 0.5,
+              "side", 2.0, f"spine_bend_{s}", r(15), lambda t: (1 + 20 * t.abdominal_fat) * MM * t.scale),
+        Field(f"latissimus_{s}", ("spine_03", f"clavicle_{s}", f"upperarm_{s}"), (j["shoulder"], j["elbow"]), -0.1,
+              0.45, "back", 0.5, f"arm_raise_{s}", r(110), lambda t: (1 + 10 * t.muscle) * MM * t.scale),
+        Field(f"chest_{s}", ("spine_03", f"clavicle_{s}"), (j["clavicle"], j["shoulder"]), 0.7, 0.8, "front",
+              0.5, f"arm_raise_{s}", r(110), lambda t: -(1 + 8 * t.fat + 6 * t.muscle) * MM * t.scale),
+    ]
+
+
+FIELDS: tuple[Field, ...] = tuple(_side_fields("l") + _side_fields("r") + [
+    Field("belly", ("pelvis", "spine_01", "spine_02"), ("joint-pelvis", "joint-spine-1"), 0.3, 0.6, "front", 0.5,
+          "trunk", np.radians(95), lambda t: (1 + 38 * t.abdominal_fat) * MM * t.scale),
+    Field("lower_back", ("pelvis", "spine_01", "spine_02"), ("joint-pelvis", "joint-spine-1"), 0.4, 0.6, "back",
+          0.5, "trunk", np.radians(95), lambda t: -(1 + 14 * t.abdominal_fat) * MM * t.scale),
+    Field("chin", ("neck_01", "head"), ("joint-neck", "joint-head"), -0.1, 0.6, "front", 0.5, "neck_flex",
+          np.radians(35), lambda t: (0.5 + 14 * t.fat) * MM * t.scale),
+    Field("waist", ("pelvis", "spine_01", "spine_02"), ("joint-pelvis", "joint-spine-1"), 0.35, 0.5, "lateral", 2.0,
+          "trunk", np.radians(95), lambda t: (1 + 24 * t.abdominal_fat) * MM * t.scale)])
+
+
+def _bump(t: np.ndarray, centre: float, half_width: float) -> np.ndarray:
+    """Flat-topped bump: 1 within ``half_width`` / 2 of ``centre``, 0 beyond ``half_width``, a
+    smoothstep between (C¹): soft tissue moves over a whole stretch of a segment, not at a point."""
+    return smoothstep(2.0 * (half_width - np.abs(t - centre)) / half_width)
+
+
+_CENTRAL = {"pelvis", "spine_01", "spine_02", "spine_03", "neck_01", "head"}
+_FIXED_SIDES = {"front": (0.0, 0.0, 1.0), "back": (0.0, 0.0, -1.0), "up": (0.0, 1.0, 0.0)}
+
+
+def _side_direction(field: Field, axis: np.ndarray, cubes: dict[str, np.ndarray], sign_x: float) -> np.ndarray:
+    """(3,) unit direction (perpendicular to the segment ``axis``) the field acts towards."""
+    if field.side in ("flexor", "extensor"):
+        # The concave side of the joint's rest bend: towards the joint's other bone.
+        hinge, other = field.toward
+        side = cubes[other] - cubes[hinge]
+        side = side if field.side == "flexor" else -side
+    elif field.side == "around":
+        return np.zeros(3)
+    elif field.side in ("lateral", "side"):
+        side = np.array([sign_x, 0.0, 0.0])
+    else:
+        side = np.asarray(_FIXED_SIDES[field.side])
+    side = side - axis * (side @ axis)
+    return side / np.linalg.norm(side)
+
+
+@dataclass(frozen=True)
+class TissueFields:
+    """The spatial parts of :data:`FIELDS` on one subject's rest mesh: names (K,), bases (K, N, 3)
+    unit-peak displacements (N = 19158 HM08 vertices, zero off the body)."""
+
+    names: tuple[str, ...]
+    bases: np.ndarray
+
+
+def tissue_fields(assets: MakeHumanAssets, rest_vertices: np.ndarray) -> TissueFields:
+    """Spatial parts of every field on a subject's (19158, 3) rest vertices, metres (module doc)."""
+    body = rest_vertices[:BODY_VERTICES]
+    normals = vertex_normals(body, _triangles(assets))
+    cubes = assets.joint_cube_centres(rest_vertices)
+    skin = assets.skinning_weights("game_engine")
+    bases = np.zeros((len(FIELDS), len(rest_vertices), 3))
+    for k, field in enumerate(FIELDS):
+        region = np.zeros(len(rest_vertices))
+        for bone in field.bones:
+            idx, w = skin[bone]
+            np.add.at(region, idx, w)
+        region = region[:BODY_VERTICES]
+        sign_x = -1.0 if field.name.endswith("_r") else 1.0
+        if field.name.endswith(("_l", "_r")) and set(field.bones) & _CENTRAL:
+            # A central bone is shared by both sides: keep this side's half, blended across 5 cm.
+            region = region * smoothstep(0.5 + sign_x * body[:, 0] / 0.05)
+        start, end = cubes[field.segment[0]], cubes[field.segment[1]]
+        axis = (end - start) / np.linalg.norm(end - start)
+        rel = body - start
+        t = rel @ axis / np.linalg.norm(end - start)
+        radial = rel - np.outer(rel @ axis, axis)
+        radial /= np.maximum(np.linalg.norm(radial, axis=1, keepdims=True), 1e-9)
+        facing = radial @ _side_direction(field, axis, cubes, sign_x)
+        # Both flanks for 'lateral'; otherwise a smooth fall-off around the limb, zero only
+        # on the far side: ((1 + cos) / 2)^e.
+        facing = np.abs(facing) if field.side == "lateral" else np.clip(0.5 * (1.0 + facing), 0.0, 1.0)
+        spatial = region * _bump(t, field.centre, field.half_width) * facing**field.exponent
+        peak = spatial.max()
+        if peak > 0:
+            bases[k, :BODY_VERTICES] = (spatial / peak)[:, None] * normals
+    return TissueFields(tuple(f.name for f in FIELDS), bases)
+
+
+def _triangles(assets: MakeHumanAssets) -> np.ndarray:
+    """(T, 3) triangles of the HM08 body (its quads split), for the rest normals."""
+    quads = assets.body_faces
+    return np.concatenate([quads[:, [0, 1, 2]], quads[:, [0, 2, 3]]])
+
+
+def smoothstep(x: np.ndarray | float) -> np.ndarray:
+    """0 below 0, 1 above 1, 3x² - 2x³ between: a C¹ activation."""
+    x = np.clip(x, 0.0, 1.0)
+    return x * x * (3 - 2 * x)
+
+
+def trunk_flexion(angles: dict[str, float]) -> float:
+    """Radians the trunk folds onto the thighs: mean hip flexion plus spine flexion (≥ 0)."""
+    return max(0.0, 0.5 * (angles["hip_l"] + angles["hip_r"]) + angles.get("spine_flex", 0.0))
+
+
+def ramp(x: np.ndarray | float) -> np.ndarray:
+    """0 below 0, 1 above 1, 1 - (1 - x)² between: the fields' activation (module doc)."""
+    x = np.clip(x, 0.0, 1.0)
+    return 1.0 - (1.0 - x) ** 2
+
+
+def field_weights(tissue: SoftTissue, angles: dict[str, float]) -> dict[str, float]:
+    """Field name -> a_k(θ) · m_k (metres, signed) for a subject in a pose (``joint_angles``)."""
+    out = {}
+    for field in FIELDS:
+        theta = trunk_flexion(angles) if field.angle == "trunk" else angles[field.angle]
+        out[field.name] = float(ramp(theta / field.full)) * float(field.magnitude(tissue))
+    return out
+
+
+def soft_tissue_offsets(fields: TissueFields, tissue: SoftTissue, angles: dict[str, float]
+                        ) -> tuple[np.ndarray, dict[str, float]]:
+    """Rest-space offsets (19158, 3) metres of every field, and each field's weight (metres)."""
+    weights = field_weights(tissue, angles)
+    coefficients = np.array([weights[n] for n in fields.names])
+    return np.einsum("k,kna->na", coefficients, fields.bases), weights

@@ -1,0 +1,127 @@
+"""The sample world's identity-dependent soft tissue and the bench figure of its size."""
+from __future__ import annotations
+
+from dataclasses import replace
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+
+from scanfit.bench.world import arm_vertices, identity_pose_dependent_figures
+from scanfit.io.assets import default_assets
+from scanfit.io.population import morph, sample_identity
+from scanfit.world.posing import pose_dependent_offsets
+from scanfit.world.soft_tissue import BODY_VERTICES, field_weights, soft_tissue, soft_tissue_offsets, tissue_fields
+
+SIDES = ("l", "r")
+REST = {f"{k}_{s}": 0.0 for k in ("elbow", "knee", "hip", "arm_raise", "spine_bend") for s in SIDES} | {
+    "spine_flex": 0.0, "neck_flex": 0.0}
+SEATED = REST | {"hip_l": np.radians(88), "hip_r": np.radians(88), "knee_l": np.radians(88),
+                 "knee_r": np.radians(88), "elbow_l": np.radians(35), "elbow_r": np.radians(35),
+                 "spine_flex": np.radians(8)}
+BENT = REST | {"elbow_l": np.radians(90), "elbow_r": np.radians(90), "arm_raise_l": np.radians(30)}
+
+
+@pytest.fixture(scope="module")
+def assets():
+    return default_assets()
+
+
+def _identity(**values):
+    return replace(sample_identity(np.random.default_rng(5)), **values)
+
+
+def test_parameters_follow_the_build():
+    lean, heavy = soft_tissue(_identity(weight=0.2, gender=1.0)), soft_tissue(_identity(weight=0.9, gender=1.0))
+    assert heavy.bmi > lean.bmi and heavy.fat > lean.fat
+    man, woman = soft_tissue(_identity(weight=0.6, gender=1.0)), soft_tissue(_identity(weight=0.6, gender=0.0))
+    assert woman.body_fat > man.body_fat  # Deurenberg: 10.8 points for sex
+    assert man.abdominal_fat / man.fat > woman.abdominal_fat / woman.fat
+    assert woman.gluteofemoral_fat / woman.fat > man.gluteofemoral_fat / man.fat
+    assert soft_tissue(_identity(muscle=0.9)).muscle > soft_tissue(_identity(muscle=0.2)).muscle
+
+
+def test_no_deformation_at_rest_and_continuous_in_pose(assets):
+    identity = _identity()
+    fields = tissue_fields(assets, morph(assets, identity))
+    offsets, _ = soft_tissue_offsets(fields, soft_tissue(identity), REST)
+    assert np.abs(offsets).max() == 0.0
+    assert np.abs(offsets[BODY_VERTICES:]).max() == 0.0
+    steps = [soft_tissue_offsets(fields, soft_tissue(identity), REST | {"elbow_l": a})[0]
+             for a in np.radians([40.0, 40.01, 90.0])]
+    assert np.abs(steps[1] - steps[0]).max() < 1e-5       # no jump for a hundredth of a degree
+    assert np.abs(steps[2]).max() > np.abs(steps[0]).max()
+
+
+def test_mirrored_poses_give_mirrored_deformations(assets):
+    # MakeHuman's base mesh is left/right symmetric: vertex i mirrors to its reflection's neighbour.
+    rest = assets.vertices
+    body = rest[:BODY_VERTICES]
+    mirror = cKDTree(body).query(body * [-1.0, 1.0, 1.0])[1]
+    fields = tissue_fields(assets, rest)
+    tissue = soft_tissue(_identity())
+    left, _ = soft_tissue_offsets(fields, tissue, BENT)
+    flipped = {(k[:-1] + {"l": "r", "r": "l"}[k[-1]] if k.endswith(("_l", "_r")) else k): v for k, v in BENT.items()}
+    right, _ = soft_tissue_offsets(fields, tissue, flipped)
+    reflected = right[:BODY_VERTICES][mirror] * [-1.0, 1.0, 1.0]
+    assert np.abs(left[:BODY_VERTICES]).max() > 5e-3
+    assert np.abs(reflected - left[:BODY_VERTICES]).max() < 1e-3
+
+
+def test_biceps_grows_with_muscle_and_belly_with_fat(assets):
+    bulge = [field_weights(soft_tissue(_identity(muscle=m)), BENT)["biceps_l"] for m in (0.1, 0.5, 0.9)]
+    assert bulge[0] < bulge[1] < bulge[2] and bulge[2] > 0.012 and bulge[0] < 0.006
+    thin = field_weights(soft_tissue(_identity(weight=0.15, gender=1.0)), SEATED)["belly"]
+    heavy = field_weights(soft_tissue(_identity(weight=0.92, gender=1.0, age=0.6)), SEATED)["belly"]
+    assert thin < 0.01 and 0.01 < heavy < 0.035
+    # The field's peak is where a vertex moves that far, along its normal, outwards.
+    identity = _identity(weight=0.92, gender=1.0, age=0.6)
+    rest = morph(assets, identity)
+    offsets, _ = soft_tissue_offsets(tissue_fields(assets, rest), soft_tissue(identity),
+                                     REST | {"hip_l": np.radians(88), "hip_r": np.radians(88)} | {"spine_flex": 0.2})
+    front = offsets[:BODY_VERTICES, 2].max()
+    assert 0.01 < front < 0.04
+
+
+def _write_truth(folder: Path, assets, identities, scans: dict[str, tuple[str, dict]]) -> list[np.ndarray]:
+    """A truth folder with just what the figure reads; returns the subjects' rest meshes."""
+    (folder / "truth" / "subjects").mkdir(parents=True)
+    (folder / "truth" / "scans").mkdir(parents=True)
+    rests = []
+    for k, identity in enumerate(identities):
+        rest = morph(assets, identity)
+        rests.append(rest)
+        values = identity.as_dict()
+        with h5py.File(folder / "truth" / "subjects" / f"s{k:02d}.h5", "w") as h5:
+            h5["identity/names"] = np.array(list(values), dtype=h5py.string_dtype())
+            h5["identity/values"] = np.array(list(values.values()))
+            h5["rest_hm08_body"] = rest[:BODY_VERTICES].astype(np.float32)
+    for scan_id, (pose_name, angles) in scans.items():
+        with h5py.File(folder / "truth" / "scans" / f"{scan_id}.h5", "w") as h5:
+            h5.attrs["pose_name"] = pose_name
+            h5["pose/angle_names"] = np.array(list(angles), dtype=h5py.string_dtype())
+            h5["pose/angles"] = np.array(list(angles.values()))
+    return rests
+
+
+def test_identity_pose_dependent_figure_recomputed(tmp_path, assets):
+    identities = [_identity(muscle=0.2, weight=0.3, gender=0.0), _identity(muscle=0.85, weight=0.8, gender=1.0)]
+    rests = _write_truth(tmp_path, assets, identities,
+                         {"s00_standing": ("standing", REST), "s00_seated": ("seated", SEATED),
+                          "s01_bent": ("pose02-bent-elbows", BENT)})
+    figures = identity_pose_dependent_figures(tmp_path, assets)
+    assert figures["identity_pose_dependent_n_poses"] == 2
+    # With two subjects each one's distance from their mean is half their difference.
+    source, arm = arm_vertices(assets)
+    squared, squared_arm = [], []
+    for angles in (SEATED, BENT):
+        a, b = (pose_dependent_offsets(assets, i, angles, r)[0][source] for i, r in zip(identities, rests))
+        half = np.sum(((a - b) / 2) ** 2, axis=1)
+        squared.append(half.mean())
+        squared_arm.append(half[arm].mean())
+    assert figures["identity_pose_dependent_rms_mm"] == pytest.approx(1e3 * np.sqrt(np.mean(squared)), rel=1e-9)
+    assert figures["identity_pose_dependent_rms_mm_arm"] == pytest.approx(1e3 * np.sqrt(np.mean(squared_arm)),
+                                                                          rel=1e-9)
+    assert figures["identity_pose_dependent_rms_mm_arm"] > 1.0
