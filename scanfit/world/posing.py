@@ -45,8 +45,8 @@ from scipy.spatial.transform import Rotation
 from scanfit.io.assets import MakeHumanAssets
 from scanfit.io.population import MacroIdentity, cached_target, morph
 from scanfit.world.rig import Rig, forward_kinematics, rotvec_matrix, skinning_transforms
-
 from scanfit.world.soft_tissue import TissueFields, smoothstep, soft_tissue, soft_tissue_offsets, tissue_fields
+
 BULGE_GAIN = 2.2
 
 
