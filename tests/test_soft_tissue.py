@@ -9,10 +9,12 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from scanfit.bench.world import arm_vertices, identity_pose_dependent_figures
+from scanfit.bench.world import arm_vertices, identity_pose_dependent_figures, soft_tissue_picture
 from scanfit.io.assets import default_assets
 from scanfit.io.population import morph, sample_identity
+from scanfit.world.build import Preset, build_world
 from scanfit.world.posing import pose_dependent_offsets
+from scanfit.world.scanner import ScannerConfig
 from scanfit.world.soft_tissue import BODY_VERTICES, field_weights, soft_tissue, soft_tissue_offsets, tissue_fields
 
 SIDES = ("l", "r")
@@ -125,3 +127,14 @@ def test_identity_pose_dependent_figure_recomputed(tmp_path, assets):
     assert figures["identity_pose_dependent_rms_mm_arm"] == pytest.approx(1e3 * np.sqrt(np.mean(squared_arm)),
                                                                           rel=1e-9)
     assert figures["identity_pose_dependent_rms_mm_arm"] > 1.0
+
+
+def test_picture_of_two_identities_is_a_png(tmp_path, assets):
+    # Two subjects, each standing and seated, scanned coarsely.
+    preset = Preset("pair", (), 2, replace(ScannerConfig(), edge_m=0.02, surface_samples_per_m2=60_000.0))
+    build_world(tmp_path / "w", preset, seed=4, assets=assets, progress=False)
+    out = soft_tissue_picture(tmp_path / "w", tmp_path / "pictures" / "soft_tissue.png", assets)
+    data = out.read_bytes()
+    assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 10_000
+    figures = identity_pose_dependent_figures(tmp_path / "w", assets)
+    assert figures["identity_pose_dependent_n_poses"] == 2 and figures["identity_pose_dependent_rms_mm"] > 0.5

@@ -16,6 +16,9 @@
   (:func:`scanfit.bench.fit.arm_mask`: the influence regions of the shoulder, elbow, forearm
   and wrist frames);
 - ``identity_pose_dependent_n_poses``: how many poses the two are over.
+
+:func:`soft_tissue_picture` draws the report picture of the same thing: the world's leanest and
+fattest subjects in the same poses, coloured by their pose-dependent deformation.
 Reads ``truth/`` — for benchmarking only.
 """
 from __future__ import annotations
@@ -33,9 +36,14 @@ from scanfit.body.template_build import build_template
 from scanfit.errors import ScanfitError
 from scanfit.io.assets import MakeHumanAssets, default_assets
 from scanfit.io.population import MacroIdentity, morph
+from scanfit.pipeline.render import heat_map_row
 from scanfit.world.build import BODY_VERTICES
+from scanfit.world.novel import transferred_poses
 from scanfit.world.posing import pose_dependent_offsets
-from scanfit.world.soft_tissue import tissue_fields
+from scanfit.world.soft_tissue import soft_tissue, tissue_fields
+
+# The poses of the picture: the first scan of the world of each kind (pose names).
+PICTURE_POSES = ("seated", "bent-elbows", "raised-arms")
 
 
 def _text(values) -> list[str]:
@@ -95,3 +103,41 @@ def identity_pose_dependent_figures(world_folder: str | Path, assets: MakeHumanA
     return {"identity_pose_dependent_rms_mm": 1e3 * float(np.sqrt(total / len(poses))),
             "identity_pose_dependent_rms_mm_arm": 1e3 * float(np.sqrt(total_arm / len(poses))),
             "identity_pose_dependent_n_poses": len(poses)}
+
+
+def _picture_scans(truth: Path) -> list[str]:
+    """Scan ids of the first scan of each kind of :data:`PICTURE_POSES` the world has."""
+    names = {}
+    for path in sorted((truth / "scans").glob("*.h5")):
+        with h5py.File(path, "r") as h5:
+            names[path.stem] = str(h5.attrs["pose_name"])
+    return [next(s for s, n in names.items() if n.endswith(kind)) for kind in PICTURE_POSES
+            if any(n.endswith(kind) for n in names.values())]
+
+
+def soft_tissue_picture(world_folder: str | Path, out: str | Path, assets: MakeHumanAssets | None = None) -> Path:
+    """Write a PNG to ``out``: the world's subjects with the least and the most body fat
+    (:func:`scanfit.world.soft_tissue.soft_tissue`) posed alike in the world's first seated,
+    bent-elbow and raised-arm scans (those it has), each body coloured by the length (mm) of
+    its true pose-dependent deformation (``correspondence - enveloped`` of
+    :class:`scanfit.world.novel.NovelPose`) on the template's vertices. Returns ``out``."""
+    truth = Path(world_folder) / "truth"
+    assets = assets or default_assets()
+    paths = sorted((truth / "subjects").glob("*.h5"))
+    scans = _picture_scans(truth)
+    if len(paths) < 2 or not scans:
+        raise ScanfitError(f"{truth}: needs two subjects and a seated, bent-elbow or raised-arm scan")
+    fat = [soft_tissue(truth_identity(p)).body_fat for p in paths]
+    template = build_template(assets)
+    meshes, values, titles = [], [], []
+    for k in (int(np.argmin(fat)), int(np.argmax(fat))):
+        for pose in transferred_poses(world_folder, k, template, tuple(scans)):
+            meshes.append(pose.correspondence)
+            values.append(1e3 * np.linalg.norm(pose.correspondence - pose.enveloped, axis=1))
+            titles.append(f"{paths[k].stem} ({fat[k]:.0f} % fat)\n{pose.name}")
+    vmax = max(5.0, float(np.percentile(np.concatenate(values), 99.5)))
+    png = heat_map_row(meshes, template.faces, values, titles, vmax, "pose-dependent deformation (mm)")
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_bytes(png)
+    return out

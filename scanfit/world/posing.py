@@ -36,6 +36,7 @@ that fitting the model to the simulated scans is not an inverse crime):
 """
 from __future__ import annotations
 
+import hashlib
 from dataclasses import dataclass
 
 import numpy as np
@@ -129,6 +130,20 @@ def _lean(rig: Rig, frames: np.ndarray, bone: str, base: str) -> tuple[float, fl
     return float(np.arctan2(d[2], d[1])), float(np.arctan2(d[0], d[1]))
 
 
+_FIELDS_CACHE: dict[tuple[int, str], TissueFields] = {}
+
+
+def _cached_fields(assets: MakeHumanAssets, rest_vertices: np.ndarray) -> TissueFields:
+    """:func:`tissue_fields` of a rest mesh, kept for the last few meshes: a world poses each
+    subject several times, and the fields depend on its rest mesh only."""
+    key = (id(assets), hashlib.sha1(np.ascontiguousarray(rest_vertices).tobytes()).hexdigest())
+    if key not in _FIELDS_CACHE:
+        if len(_FIELDS_CACHE) >= 4:
+            _FIELDS_CACHE.pop(next(iter(_FIELDS_CACHE)))
+        _FIELDS_CACHE[key] = tissue_fields(assets, rest_vertices)
+    return _FIELDS_CACHE[key]
+
+
 def pose_dependent_offsets(assets: MakeHumanAssets, identity: MacroIdentity, angles: dict[str, float],
                            rest_vertices: np.ndarray | None = None, fields: TissueFields | None = None
                            ) -> tuple[np.ndarray, dict[str, float]]:
@@ -157,7 +172,7 @@ def pose_dependent_offsets(assets: MakeHumanAssets, identity: MacroIdentity, ang
             target = cached_target(assets, path)
             np.add.at(offsets, target.indices, weight * target.offsets)
     if fields is None:
-        fields = tissue_fields(assets, morph(assets, identity) if rest_vertices is None else rest_vertices)
+        fields = _cached_fields(assets, morph(assets, identity) if rest_vertices is None else rest_vertices)
     tissue, tissue_weights = soft_tissue_offsets(fields, soft_tissue(identity), angles)
     weights |= {f"soft_tissue/{name}": w for name, w in tissue_weights.items()}
     return offsets + tissue, weights
