@@ -13,10 +13,10 @@ from scipy.spatial import cKDTree
 from scanfit.io.assets import default_assets
 from scanfit.io.inputs import read_markers, read_project, read_scan
 from scanfit.io.population import morph, sample_identity
-from scanfit.world.build import Preset, build_world
+from scanfit.world.build import Preset, build_world, joint_centres
 from scanfit.world.poses import anatomical_pose, random_pose
 from scanfit.world.posing import joint_angles, pose_body, pose_dependent_offsets, weight_matrix
-from scanfit.world.rig import build_rig, skinning_transforms
+from scanfit.world.rig import build_rig, draw_joint_offsets, forward_kinematics, skinning_transforms
 from scanfit.world.scanner import ScannerConfig
 
 # One subject in its standing and seated poses, scanned coarsely: a few seconds per build.
@@ -165,3 +165,89 @@ def test_biceps_bulge_grows_with_muscle(assets):
     assert bulges[0] < bulges[1] < bulges[2]
     assert bulges[2] > 2.5 * bulges[0]
     assert bulges[2] > 0.01  # a muscular arm bulges by more than a centimetre
+
+
+# --- the truth's own rig and joint centres --------------------------------------------------------
+
+def _names(ds) -> list[str]:
+    return [n.decode() if isinstance(n, bytes) else str(n) for n in ds[()]]
+
+
+def test_truth_is_posed_by_a_rig_the_model_does_not_use(world):
+    folder, summary = world
+    assert summary["rig"] == "default"
+    with h5py.File(folder / "truth" / "world.h5", "r") as h5:
+        assert h5.attrs["rig"] == "default"
+    with h5py.File(folder / "truth" / "subjects" / "s00.h5", "r") as h5:
+        assert h5.attrs["rig"] == "default"
+        bones = _names(h5["rig/bones"])
+    # The default rig's twist bones and five-bone spine, none of game_engine's bone names.
+    assert {"upperarm02.L", "lowerarm02.R", "spine05", "spine01", "neck02"} <= set(bones)
+    assert not {"upperarm_l", "spine_03", "thigh_r"} & set(bones)
+
+
+def test_true_joint_centres_are_the_joint_cubes_moved_by_the_subject_offsets(world, assets):
+    folder, _ = world
+    # Regenerate the subject's rest mesh without the world's code: its identity is the first
+    # draw of its child seed.
+    child = np.random.SeedSequence(3).spawn(1)[0]
+    cubes = assets.joint_cube_centres(morph(assets, sample_identity(np.random.default_rng(child))))
+    with h5py.File(folder / "truth" / "subjects" / "s00.h5", "r") as h5:
+        rest = dict(zip(_names(h5["rest_joints/names"]), h5["rest_joints/positions"][()]))
+        offsets = dict(zip(_names(h5["joint_offsets/names"]), h5["joint_offsets/values"][()]))
+    assert {"joint-l-upper-leg", "joint-r-shoulder", "joint-l-elbow", "joint-spine-2"} <= set(offsets)
+    for cube, centre in rest.items():
+        assert np.allclose(centre - cubes[cube], offsets.get(cube, np.zeros(3)), atol=1e-9), cube
+    moved = np.array([np.linalg.norm(offsets[c]) for c in ("joint-l-upper-leg", "joint-r-upper-leg")])
+    assert np.all(moved > 1e-4) and np.all(moved < 0.06)
+    # Posed truth joints are these moved centres carried rigidly: the hip-to-knee distance of
+    # every scan is the rest one.
+    thigh = np.linalg.norm(rest["joint-l-upper-leg"] - rest["joint-l-knee"])
+    for _, _, truth in _scans(folder):
+        pos = dict(zip([n.decode() if isinstance(n, bytes) else str(n) for n in truth["joints/names"]],
+                       truth["joints/positions"]))
+        assert np.linalg.norm(pos["joint-l-upper-leg"] - pos["joint-l-knee"]) == pytest.approx(thigh, abs=1e-9)
+
+
+def test_joint_offsets_have_the_literature_spread():
+    rng = np.random.default_rng(0)
+    draws = [draw_joint_offsets(rng) for _ in range(4000)]
+    hip_l = np.array([d["joint-l-upper-leg"] for d in draws])
+    hip_r = np.array([d["joint-r-upper-leg"] for d in draws])
+    knee = np.array([d["joint-l-knee"] for d in draws])
+    # 10 mm per axis at the hip (3-D RMS ~17 mm), 5 mm at the knee.
+    assert np.allclose(hip_l.std(axis=0), 0.010, rtol=0.05)
+    assert np.allclose(knee.std(axis=0), 0.005, rtol=0.05)
+    assert np.sqrt(np.mean(np.sum(hip_l**2, axis=1))) == pytest.approx(0.010 * np.sqrt(3), rel=0.05)
+    # Left and right share half their variance, mirrored across the mid-plane.
+    corr = [np.corrcoef(hip_l[:, k], hip_r[:, k])[0, 1] for k in range(3)]
+    assert corr[0] == pytest.approx(-0.5, abs=0.05) and corr[1] == pytest.approx(0.5, abs=0.05)
+    spine = np.array([d["joint-spine-2"] for d in draws])
+    assert np.all(spine[:, 0] == 0)
+
+
+def test_the_pose_library_means_the_same_pose_on_either_rig(assets):
+    rest = morph(assets, sample_identity(np.random.default_rng(1)))
+    default, game = build_rig(assets, rest, "default"), build_rig(assets, rest, "game_engine")
+    for kind in ("bent-elbows", "raised-arms", "any"):
+        centres = []
+        for rig in (default, game):
+            pose = random_pose(rig, np.random.default_rng(4), "p", kind)
+            frames = forward_kinematics(rig, pose.local_matrices(rig))
+            centres.append(joint_centres(rig, frames))
+        common = sorted(set(centres[0]) & set(centres[1]))
+        err = np.array([np.linalg.norm(centres[0][c] - centres[1][c]) for c in common])
+        # Same angles, two rigs: the joints agree to the rigs' own differences in axes and
+        # spine layout (a couple of centimetres at the hands), not to a different pose.
+        assert np.sqrt(np.mean(err**2)) < 0.015 and err.max() < 0.03, (kind, err.max())
+
+
+def test_twists_and_the_spine_bend_are_spread_over_the_rigs_bones(assets):
+    rest = morph(assets, sample_identity(np.random.default_rng(1)))
+    rig = build_rig(assets, rest, "default")
+    pose = anatomical_pose(rig, "p", {"shoulder_twist_l": 40.0, "spine_flex": 20.0})
+    for bone in ("upperarm01.L", "upperarm02.L"):
+        assert np.allclose(pose.rotations[bone], [0.0, np.radians(20.0), 0.0], atol=1e-9)
+    for bone in ("spine04", "spine03", "spine02", "spine01"):
+        assert np.linalg.norm(pose.rotations[bone]) == pytest.approx(np.radians(5.0), abs=1e-9)
+    assert "spine05" not in pose.rotations and "upperarm01.R" not in pose.rotations

@@ -24,7 +24,7 @@ from scanfit.errors import ScanfitError
 from scanfit.io.artifacts import atomic_output
 from scanfit.io.assets import cache_dir
 from scanfit.pipeline.check import run as run_check
-from scanfit.world.build import build_world, get_preset
+from scanfit.world.build import TRUTH_FORMAT, build_world, get_preset
 
 
 @dataclass(frozen=True)
@@ -56,7 +56,8 @@ def read_world_summary(folder: Path) -> dict | None:
     if not path.is_file() or not (folder / "project.yaml").is_file():
         return None
     with h5py.File(path, "r") as h5:
-        return json.loads(h5.attrs["summary"])
+        # A world written in an older truth format (e.g. posed by another rig) is another world.
+        return json.loads(h5.attrs["summary"]) | {"truth_format": int(h5.attrs.get("schema_version", 0))}
 
 
 def default_world_folder(preset: str, seed: int) -> Path:
@@ -72,14 +73,16 @@ def obtain_world(preset: str, seed: int, folder: Path | None = None, progress: b
     get_preset(preset)
     folder = Path(folder) if folder is not None else default_world_folder(preset, seed)
     summary = read_world_summary(folder)
-    if summary is not None and summary["preset"] == preset and summary["seed"] == seed:
+    if (summary is not None and summary["preset"] == preset and summary["seed"] == seed
+            and summary["truth_format"] == TRUTH_FORMAT):
         return World(folder, summary | {"reused": True})
     summary = build_world(folder, preset, seed=seed, force=summary is not None, progress=progress)
     return World(folder, summary | {"reused": False})
 
 
 def world_section(world: World) -> dict:
-    """Figures of the world itself: scans, observed fraction, marker noise, build time."""
+    """Figures of the world itself: the rig posing its truth, scans, observed fraction, marker
+    noise, build time."""
     import h5py
 
     errors, missing, total = [], 0, 0
@@ -91,7 +94,7 @@ def world_section(world: World) -> dict:
             total += len(present)
     errors = np.concatenate(errors)
     s = world.summary
-    return {"n_subjects": s["n_subjects"], "n_scans": s["n_scans"],
+    return {"rig": s["rig"], "n_subjects": s["n_subjects"], "n_scans": s["n_scans"],
             "observed_fraction_mean": s["observed_fraction_mean"],
             "observed_fraction_min": s["observed_fraction_min"],
             "observed_fraction_max": s["observed_fraction_max"],

@@ -8,7 +8,7 @@ Layout of a built world (paths relative to its folder)::
     s00/s00_standing.ply                 scan: PLY with a per-vertex float `confidence`
     s00/s00_standing.markers.csv         markers: name,x,y,z in metres; missing ones absent
     truth/world.h5                       preset, seed, scanner parameters, per-scan summary
-    truth/subjects/s00.h5                identity, rest rig and joint centres, height, weight
+    truth/subjects/s00.h5                identity, rest rig (its name, joint offsets) and joint centres
     truth/scans/s00_standing.h5          correspondences, joint centres, pose, placement, markers
 
 No stage reads ``truth/``; only ``scanfit bench`` and the tests do. Truth schemas are in
@@ -42,22 +42,20 @@ from scanfit.io.artifacts import atomic_output
 from scanfit.io.assets import MakeHumanAssets, default_assets
 from scanfit.world.poses import pose_series
 from scanfit.world.posing import Pose, PosedBody, pose_body, weight_matrix
-from scanfit.world.rig import Rig, build_rig, forward_kinematics
+from scanfit.world.rig import TRUTH_RIG, Rig, body_bones, build_rig, draw_joint_offsets, forward_kinematics
 from scanfit.world.scanner import ScannerConfig, noisy_markers, random_placement, scan_surface, stand_on_floor
 
 BODY_VERTICES = 13380  # HM08 `body` group: vertices 0..13379
 DENSITY_KG_M3 = 1010.0
-TRUTH_FORMAT = 1
-# Bones whose ends are recorded as true joint centres: all but fingers and toes.
-_DETAIL_BONES = ("thumb", "index", "middle", "ring", "pinky", "ball")
+TRUTH_FORMAT = 2
 
 TRUTH_SCAN_DATASETS = {
     "correspondence": "(V, 3) float64 m: true position of every template vertex on this scan's body, world, no noise",
     "observed": "(V,) bool: a kept scan vertex lies within 0.75 scan edges of the true position",
     "hm08_body": "(13380, 3) float32 m: the whole true posed HM08 body, world",
     "template_source_vertex": "(V,) int64: HM08 index of each template vertex",
-    "joints/names": "(C,) str: MakeHuman joint-cube names at the rig's bone ends (no fingers / toes)",
-    "joints/positions": "(C, 3) float64 m: true joint centres, world",
+    "joints/names": "(C,) str: MakeHuman joint-cube names at the truth rig's trunk and limb bone ends",
+    "joints/positions": "(C, 3) float64 m: true joint centres (joint offsets applied), world",
     "pose/bones": "(B,) str: the simulator rig's bones",
     "pose/rotvec": "(B, 3) float64 rad: per-bone local rotation vectors, in each bone's rest frame",
     "pose/angle_names": "(A,) str", "pose/angles": "(A,) float64 rad: angles driving the pose targets",
@@ -70,7 +68,10 @@ TRUTH_SCAN_DATASETS = {
 TRUTH_SUBJECT_DATASETS = {
     "identity/names": "(P,) str", "identity/values": "(P,) float64: MakeHuman macro parameters",
     "macro_targets/names": "(T,) str", "macro_targets/weights": "(T,) float64: blended macro targets",
-    "rest_joints/names": "(C,) str", "rest_joints/positions": "(C, 3) float64 m: rest joint centres, MakeHuman axes",
+    "rest_joints/names": "(C,) str",
+    "rest_joints/positions": "(C, 3) float64 m: rest joint centres (joint offsets applied), MakeHuman axes",
+    "joint_offsets/names": "(K,) str: joint cubes moved",
+    "joint_offsets/values": "(K, 3) float64 m: each true joint centre minus its joint-cube centre",
     "rig/bones": "(B,) str", "rig/parent": "(B,) int64", "rig/head": "(B, 3) m", "rig/tail": "(B, 3) m",
     "rig/frames": "(B, 3, 3): bone rest frames (columns X, Y, Z)",
     "rest_hm08_body": "(13380, 3) float32 m: the rest body",
@@ -134,10 +135,12 @@ def _volume(vertices: np.ndarray, triangles: np.ndarray) -> float:
 
 
 def joint_centres(rig: Rig, frames: np.ndarray) -> dict[str, np.ndarray]:
-    """Joint-cube name -> (3,) centre for posed (or rest) bone frames (B, 4, 4); no fingers/toes."""
+    """Joint-cube name -> (3,) centre for posed (or rest) bone frames (B, 4, 4), at the ends of
+    the rig's trunk and limb bones (:func:`scanfit.world.rig.body_bones`)."""
     out: dict[str, np.ndarray] = {}
+    keep = set(body_bones(rig))
     for b, name in enumerate(rig.names):
-        if name.startswith(_DETAIL_BONES):
+        if name not in keep:
             continue
         length = np.linalg.norm(rig.tail[b] - rig.head[b])
         if rig.head_joint[b]:
@@ -245,13 +248,32 @@ def _scan_one(ctx: WorldContext, root: Path, subject_id: str, subject: populatio
             "marker_error": np.linalg.norm(measured - true_markers, axis=1)[present]}
 
 
+@dataclass(frozen=True)
+class SubjectBody:
+    """A world subject before posing: identity, rest vertices (19158, 3) m, its truth rig and the
+    joint offsets (cube name -> (3,) m) the rig was built with."""
+
+    identity: population.MacroIdentity
+    rest: np.ndarray
+    rig: Rig
+    joint_offsets: dict[str, np.ndarray]
+
+
+def subject_body(assets: MakeHumanAssets, rng: np.random.Generator) -> SubjectBody:
+    """Draw one subject from ``rng``: its identity, then its joint offsets, then its rig
+    (:data:`scanfit.world.rig.TRUTH_RIG`); the scans' draws follow on the same ``rng``."""
+    identity = population.sample_identity(rng)
+    rest = population.morph(assets, identity)
+    offsets = draw_joint_offsets(rng)
+    return SubjectBody(identity, rest, build_rig(assets, rest, TRUTH_RIG, offsets), offsets)
+
+
 def _build_subject(ctx: WorldContext, root: Path, index: int, n_poses: int,
                    seed: np.random.SeedSequence, on_scan: Callable[[], None]) -> tuple[dict, list[dict]]:
     rng = np.random.default_rng(seed)
     subject_id = f"s{index:02d}"
-    subject = population.sample_identity(rng)
-    rest = population.morph(ctx.assets, subject)
-    rig = build_rig(ctx.assets, rest)
+    drawn = subject_body(ctx.assets, rng)
+    subject, rest, rig = drawn.identity, drawn.rest, drawn.rig
     weights = weight_matrix(ctx.assets, rig)
     body = rest[:BODY_VERTICES]
     volume = _volume(body, ctx.triangles)
@@ -267,13 +289,15 @@ def _build_subject(ctx: WorldContext, root: Path, index: int, n_poses: int,
     params = subject.as_dict()
     _write_h5(root / "truth" / "subjects" / f"{subject_id}.h5",
               {"schema": "sample-truth-subject", "schema_version": TRUTH_FORMAT, "subject_id": subject_id,
-               "muscle": subject.muscle, "age_years": subject.age_years, "height_m": entry["height_m"],
+               "rig": rig.rig, "muscle": subject.muscle, "age_years": subject.age_years, "height_m": entry["height_m"],
                "weight_kg": entry["weight_kg"], "volume_m3": volume},
               {"identity/names": np.array(list(params)), "identity/values": np.array(list(params.values())),
                "macro_targets/names": np.array(list(target_weights)),
                "macro_targets/weights": np.array(list(target_weights.values())),
                "rest_joints/names": np.array(list(joints)),
                "rest_joints/positions": np.array(list(joints.values())),
+               "joint_offsets/names": np.array(list(drawn.joint_offsets)),
+               "joint_offsets/values": np.array(list(drawn.joint_offsets.values())),
                "rig/bones": np.array(rig.names), "rig/parent": rig.parent, "rig/head": rig.head,
                "rig/tail": rig.tail, "rig/frames": rig.frames,
                "rest_hm08_body": body.astype(np.float32)})
@@ -291,7 +315,8 @@ the same command with `--force` regenerates it identically.
 - `project.yaml` is the scanfit project config; each subject folder holds its scans
   (PLY with a per-vertex `confidence`) and marker CSVs (`name,x,y,z`, metres).
 - Bodies are MakeHuman HM08 identities posed by the simulator's own ground truth (dual-quaternion
-  skinning plus pose-dependent, muscle-scaled MakeHuman targets), placed at random and scanned
+  skinning with MakeHuman's `{rig}` rig, its joint centres moved per subject, plus
+  pose-dependent, muscle-scaled MakeHuman targets), placed at random and scanned
   by four virtual heads (occlusion and grazing-angle holes, random dropouts, ~1 mm noise).
 - `truth/` holds the ground truth (correspondences, joint centres, poses, identities, scanner
   parameters). No pipeline stage reads it; only `scanfit bench` does, to score the stages.
@@ -302,8 +327,9 @@ def build_world(folder: str | Path, preset: Preset | str = "small", seed: int = 
                 assets: MakeHumanAssets | None = None, progress: bool = True) -> dict:
     """Build a sample world into ``folder`` and return its summary (also in ``truth/world.h5``).
 
-    Summary keys: n_subjects, n_scans, observed_fraction_{mean,min,max}, marker_noise_mm (RMS of
-    the written markers' errors), build_seconds.
+    Summary keys: rig (the MakeHuman rig posing the truth), n_subjects, n_scans,
+    observed_fraction_{mean,min,max}, marker_noise_mm (RMS of the written markers' errors),
+    build_seconds.
     """
     start = time.perf_counter()
     preset = get_preset(preset) if isinstance(preset, str) else preset
@@ -318,7 +344,8 @@ def build_world(folder: str | Path, preset: Preset | str = "small", seed: int = 
 
     fractions = np.array([s["observed_fraction"] for s in scans])
     errors = np.concatenate([s["marker_error"] for s in scans])
-    summary = {"preset": preset.name, "seed": seed, "n_subjects": len(subjects), "n_scans": len(scans),
+    summary = {"preset": preset.name, "seed": seed, "rig": TRUTH_RIG,
+               "n_subjects": len(subjects), "n_scans": len(scans),
                "observed_fraction_mean": float(fractions.mean()),
                "observed_fraction_min": float(fractions.min()),
                "observed_fraction_max": float(fractions.max()),
@@ -326,7 +353,7 @@ def build_world(folder: str | Path, preset: Preset | str = "small", seed: int = 
                "marker_missing_fraction": float(1 - len(errors) / (len(scans) * len(ctx.template.markers.names))),
                "build_seconds": time.perf_counter() - start}
     _write_h5(root / "truth" / "world.h5",
-              {"schema": "sample-truth-world", "schema_version": TRUTH_FORMAT,
+              {"schema": "sample-truth-world", "schema_version": TRUTH_FORMAT, "rig": TRUTH_RIG,
                "summary": json.dumps(summary), "scanner": json.dumps(preset.scanner.as_dict()),
                "preset": json.dumps({"name": preset.name, "many_pose": preset.many_pose,
                                      "two_pose": preset.two_pose}),
@@ -365,5 +392,5 @@ def _write_project(root: Path, preset: Preset, seed: int, subjects: list[dict], 
                        + "".join(f"/{s['id']}/\n" for s in subjects) + "/truth/\n")
     with atomic_output(root / "README.md") as tmp:
         tmp.write_text(_README.format(name=name, folder=root.name, preset=preset.name, seed=seed,
-                                      version=__version__, n_subjects=len(subjects),
+                                      version=__version__, n_subjects=len(subjects), rig=TRUTH_RIG,
                                       n_scans=n_scans, layout=layout))

@@ -1,11 +1,12 @@
 """Extra, novel poses of a sample world's subject with ground truth, for benchmarks only.
 
-The subject's identity is regenerated exactly as :func:`scanfit.world.build.build_world` made
-it (same seed sequence, checked against the truth's rest body), then posed by the simulator's
+The subject's identity and truth rig (with its joint offsets) are regenerated exactly as
+:func:`scanfit.world.build.build_world` made them (:func:`scanfit.world.build.subject_body`
+on the same seed sequence, checked against the truth's rest body), then posed by the simulator's
 ground-truth model in poses none of its scans has: freshly drawn ones of a kind of
 :func:`scanfit.world.poses.random_pose` (:func:`novel_poses`), or the poses another subject
 was scanned in, read from the truth (:func:`transferred_poses`: the per-bone local rotations,
-in each bone's rest frame, carry over between MakeHuman rigs). Nothing here is written into
+in each bone's rest frame, carry over between subjects of the same rig). Nothing here is written into
 the world.
 """
 from __future__ import annotations
@@ -18,12 +19,11 @@ import h5py
 import numpy as np
 
 from scanfit.errors import ScanfitError
-from scanfit.io import population
 from scanfit.io.assets import default_assets
-from scanfit.world.build import BODY_VERTICES, hm08_triangles
+from scanfit.world.build import BODY_VERTICES, hm08_triangles, subject_body
 from scanfit.world.poses import random_pose
 from scanfit.world.posing import Pose, dual_quaternion_skinning, pose_body, weight_matrix
-from scanfit.world.rig import build_rig, skinning_transforms
+from scanfit.world.rig import skinning_transforms
 
 
 @dataclass(frozen=True)
@@ -61,12 +61,11 @@ class _Subject:
             true_rest = h5["rest_hm08_body"][()]
         self.assets = default_assets()
         child = np.random.SeedSequence(summary["seed"]).spawn(summary["n_subjects"])[subject_index]
-        self.identity = population.sample_identity(np.random.default_rng(child))
-        self.rest = population.morph(self.assets, self.identity)
+        drawn = subject_body(self.assets, np.random.default_rng(child))
+        self.identity, self.rest, self.rig = drawn.identity, drawn.rest, drawn.rig
         if np.abs(self.rest[:BODY_VERTICES] - true_rest).max() > 1e-4:
             raise ScanfitError(f"{folder}: subject s{subject_index:02d} cannot be regenerated "
                                "(built by another version?)")
-        self.rig = build_rig(self.assets, self.rest)
         self.weights = weight_matrix(self.assets, self.rig)
 
     def posed(self, template, pose: Pose) -> NovelPose:

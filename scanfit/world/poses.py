@@ -7,6 +7,15 @@ rest axes (x to the body's left, y up, z forward) and carried along by the paren
 local = F_bᵀ · R_anat · F_b for the bone's rest frame F_b. Left-side angles mirror to the
 right by reflecting the rotation across x = 0. Elbow flexion turns about the rig's own elbow
 hinge (the lower-arm bone's local X axis), twists about the bone's own axis (local Y).
+
+The library names its segments by ``game_engine`` bones (plus ``spine``, the whole trunk's
+bend), and :data:`CHAINS` expresses each segment on the bones of the posed rig: a share of the
+segment's body-axis rotations, of its twists (local Y) and of its hinge flexion (local X) per
+bone. On the ``default`` rig the trunk's bend and twist spread evenly over its four vertebra
+bones (spine04 .. spine01; game_engine: spine_01 .. spine_03), the neck's over neck01 .. neck03,
+and a limb's twist is split half and half between its proximal bone and its twist bone
+(upperarm01 / upperarm02 and so on), the way the rig's weights expect; so the same angles give
+the same pose on either rig, up to the rigs' own joint placement and bone axes.
 """
 from __future__ import annotations
 
@@ -39,6 +48,33 @@ JOINT_LIMITS: dict[str, tuple[float, float]] = {
 
 _X, _Y, _Z = np.eye(3)
 
+# rig -> segment -> ((bone, share of the body-axis rotations, of the twists about local Y, of
+# the hinge about local X), ...) in parent-to-child order; a segment not listed is one bone of
+# its own name with the whole of every rotation.
+_Share = tuple[str, float, float, float]
+
+
+def _default_chains() -> dict[str, tuple[_Share, ...]]:
+    out: dict[str, tuple[_Share, ...]] = {
+        "spine": tuple((b, 0.25, 0.25, 0.25) for b in ("spine04", "spine03", "spine02", "spine01")),
+        "neck_01": tuple((b, 1 / 3, 1 / 3, 1 / 3) for b in ("neck01", "neck02", "neck03")),
+    }
+    for s, side in (("l", "L"), ("r", "R")):
+        for segment, first, twist in (("upperarm", "upperarm01", "upperarm02"),
+                                      ("lowerarm", "lowerarm01", "lowerarm02"),
+                                      ("thigh", "upperleg01", "upperleg02")):
+            out[f"{segment}_{s}"] = ((f"{first}.{side}", 1.0, 0.5, 1.0), (f"{twist}.{side}", 0.0, 0.5, 0.0))
+        for segment, bone in (("clavicle", "clavicle"), ("hand", "wrist"), ("calf", "lowerleg01"),
+                              ("foot", "foot")):
+            out[f"{segment}_{s}"] = ((f"{bone}.{side}", 1.0, 1.0, 1.0),)
+    return out
+
+
+CHAINS: dict[str, dict[str, tuple[_Share, ...]]] = {
+    "game_engine": {"spine": tuple((b, 1 / 3, 1 / 3, 1 / 3) for b in ("spine_01", "spine_02", "spine_03"))},
+    "default": _default_chains(),
+}
+
 
 def _limits(angle: str) -> tuple[float, float]:
     key = angle[:-2] + "_s" if angle.endswith(("_l", "_r")) else angle
@@ -46,7 +82,7 @@ def _limits(angle: str) -> tuple[float, float]:
 
 
 def _anatomical_rotations(a: dict[str, float]) -> dict[str, list[tuple[str, np.ndarray, float]]]:
-    """Left-side (and central) bone -> ordered (frame, axis, radians) rotations.
+    """Segment (a game_engine bone, or ``spine``) -> ordered (frame, axis, radians) rotations.
 
     frame is "body" (rest body axes) or "local" (the bone's own axes).
     """
@@ -54,9 +90,8 @@ def _anatomical_rotations(a: dict[str, float]) -> dict[str, list[tuple[str, np.n
         return np.radians(a.get(name, 0.0))
 
     out: dict[str, list[tuple[str, np.ndarray, float]]] = {}
-    for bone in ("spine_01", "spine_02", "spine_03"):
-        out[bone] = [("body", _X, get("spine_flex") / 3), ("body", -_Z, get("spine_bend") / 3),
-                     ("local", _Y, get("spine_twist") / 3)]
+    out["spine"] = [("body", _X, get("spine_flex")), ("body", -_Z, get("spine_bend")),
+                    ("local", _Y, get("spine_twist"))]
     out["neck_01"] = [("body", _X, get("neck_flex")), ("local", _Y, get("neck_twist"))]
     for s in ("l", "r"):
         out[f"clavicle_{s}"] = [("body", _Z, get(f"clavicle_raise_{s}"))]
@@ -73,37 +108,47 @@ def _anatomical_rotations(a: dict[str, float]) -> dict[str, list[tuple[str, np.n
     return out
 
 
+def _bone_rotation(frame: np.ndarray, right: bool, steps, shares: tuple[float, float, float]) -> np.ndarray:
+    """(3, 3) local rotation of one bone of rest frame ``frame`` (3, 3) given its segment's
+    (frame, axis, radians) ``steps`` and its (body, twist, hinge) ``shares`` of them."""
+    mirror = np.diag([-1.0, 1.0, 1.0])
+    local = np.eye(3)
+    for kind, axis, angle in steps:
+        share = shares[0] if kind == "body" else shares[1] if axis[1] else shares[2]
+        if angle == 0 or share == 0:
+            continue
+        if kind == "body":
+            # A left-side body-axis rotation, reflected for the right: R' = M R M.
+            body = Rotation.from_rotvec(axis * angle * share).as_matrix()
+            if right:
+                body = mirror @ body @ mirror
+            step = frame.T @ body @ frame
+        else:
+            # Left and right frames are mirror images with X flipped (MPFB's rolls), so a
+            # local rotation mirrors to rotvec (x, -y, -z).
+            rv = axis * angle * share * (np.array([1.0, -1.0, -1.0]) if right else 1.0)
+            step = Rotation.from_rotvec(rv).as_matrix()
+        local = local @ step
+    return local
+
+
 def anatomical_pose(rig: Rig, name: str, angles: dict[str, float]) -> Pose:
-    """A :class:`Pose` from anatomical angles (degrees; keys of JOINT_LIMITS, ``_s`` -> ``_l``/``_r``).
+    """A :class:`Pose` from anatomical angles (degrees; keys of JOINT_LIMITS, ``_s`` -> ``_l``/``_r``),
+    on the bones of ``rig`` (through :data:`CHAINS`).
 
     Angles outside JOINT_LIMITS are clipped to them. Right-side angles are given as if for the
     left side (e.g. positive shoulder_raise_r raises the right arm too).
     """
     clipped = {k: float(np.clip(v, *_limits(k))) for k, v in angles.items()}
-    mirror = np.diag([-1.0, 1.0, 1.0])
+    chains = CHAINS[rig.rig]
     rotations = {}
-    for bone, steps in _anatomical_rotations(clipped).items():
-        frame = rig.frames[rig.index(bone)]
-        right = bone.endswith("_r")
-        local = np.eye(3)
-        for kind, axis, angle in steps:
-            if angle == 0:
-                continue
-            if kind == "body":
-                # A left-side body-axis rotation, reflected for the right: R' = M R M.
-                body = Rotation.from_rotvec(axis * angle).as_matrix()
-                if right:
-                    body = mirror @ body @ mirror
-                step = frame.T @ body @ frame
-            else:
-                # Left and right frames are mirror images with X flipped (MPFB's rolls), so a
-                # local rotation mirrors to rotvec (x, -y, -z).
-                rv = axis * angle * (np.array([1.0, -1.0, -1.0]) if right else 1.0)
-                step = Rotation.from_rotvec(rv).as_matrix()
-            local = local @ step
-        rv = Rotation.from_matrix(local).as_rotvec()
-        if np.linalg.norm(rv) > 0:
-            rotations[bone] = rv
+    for segment, steps in _anatomical_rotations(clipped).items():
+        right = segment.endswith("_r")
+        for bone, *shares in chains.get(segment, ((segment, 1.0, 1.0, 1.0),)):
+            local = _bone_rotation(rig.frames[rig.index(bone)], right, steps, tuple(shares))
+            rv = Rotation.from_matrix(local).as_rotvec()
+            if np.linalg.norm(rv) > 0:
+                rotations[rig.names[rig.index(bone)]] = rv
     return Pose(name, rotations)
 
 

@@ -28,8 +28,9 @@ that fitting the model to the simulated scans is not an inverse crime):
      latissimus, chest and the back of the upper arm with raised arms), each an ease-out ramp
      of its angle times a peak displacement; recorded in the truth as ``soft_tissue/<field>``
      target weights (signed peak metres).
-3. Skinning: dual-quaternion skinning (Kavan et al. 2007) of v with MakeHuman's own
-   ``game_engine`` weights and the subject's rig (``rig.py``) posed by per-bone local rotations.
+3. Skinning: dual-quaternion skinning (Kavan et al. 2007) of v with the MakeHuman weights of
+   the subject's rig (``rig.py``: the ``default`` rig, not the model's ``game_engine``) posed by
+   per-bone local rotations.
    DQS keeps volume at bent joints where LBS collapses, so even without step 2 an LBS model
    cannot reproduce these shapes exactly.
 4. Placement: a rigid motion of the whole posed body (``scanner.py``).
@@ -179,9 +180,10 @@ def pose_dependent_offsets(assets: MakeHumanAssets, identity: MacroIdentity, ang
 
 
 def weight_matrix(assets: MakeHumanAssets, rig: Rig) -> sp.csr_matrix:
-    """(19158, B) sparse skinning weights in the rig's bone order, rows summing to 1 where weighted."""
+    """(19158, B) sparse skinning weights of ``rig.rig`` in the rig's bone order, rows summing to 1
+    where weighted."""
     rows, cols, vals = [], [], []
-    for bone, (idx, w) in assets.skinning_weights("game_engine").items():
+    for bone, (idx, w) in assets.skinning_weights(rig.rig).items():
         rows.append(idx)
         cols.append(np.full(len(idx), rig.index(bone)))
         vals.append(w)
