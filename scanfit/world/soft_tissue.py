@@ -3,7 +3,7 @@
 Each identity gets soft-tissue parameters from its MakeHuman macro values (:func:`soft_tissue`),
 and each pose a set of smooth displacement fields on the HM08 vertices, added in rest space
 before skinning (:mod:`scanfit.world.posing`): field k moves vertex i along its rest normal n_i
-by
+(averaged over its neighbourhood, so that creases are not pinched) by
 
     d_i = a_k(θ) · m_k(identity) · w_i · p(t_i) · g(r_i · u) · n_i
 
@@ -14,7 +14,8 @@ by
   h / 2, a smoothstep down to 0 at h);
 * r_i: the unit radial direction from that segment to the vertex, u the side the field acts
   on (the flexor side, the back of the thigh, ...), g(x) = ((1 + x) / 2)^e, a smooth fall-off
-  around the limb (e = 0: the whole girth), or |x|^e for fields acting on both flanks;
+  around the limb (e ≥ 1, or e = 0: the whole girth; a power below 1 would put a cusp on the
+  far side), or |x|^e with e = 2 for fields acting on both flanks;
 * a_k in [0, 1]: an ease-out ramp of the field's driving angle θ (``posing.joint_angles``,
   θ ≥ 0), a = 1 − (1 − θ/θ_full)² up to θ_full and 1 beyond: continuous in pose, zero in the
   rest pose, growing from the first degrees of flexion (a muscle thickens as it shortens) and
@@ -42,32 +43,51 @@ Soft-tissue parameters (:class:`SoftTissue`), from the macro values:
 * ``scale``: limb size with stature, 0.85 + 0.3 · height macro (a displacement grows with the
   limb's radius).
 
-Magnitudes (peak, at full activation; "fat" etc. are the parameters above) and their sources:
+Some fields take their spatial part from a MakeHuman local target instead (``Field.target``:
+its offsets scaled to a peak of 1, e.g. ``legs/l-upperleg-scale-horiz-incr`` for a seated
+thigh spreading sideways), broad shape changes of the same tissue.
 
-* biceps/brachialis bulge with elbow flexion, 2 + 18 muscle mm (~3 mm thin to ~20 mm
-  muscular): ISAK anthropometry's flexed-and-tensed minus relaxed arm girth is ~1 cm in lean
-  untrained adults and 3–4 cm in muscular men (Norton & Olds 1996, *Anthropometrica*); a
-  girth change Δ concentrated on the front of the arm is a peak displacement of about Δ / 2.
-  With it the whole upper-arm girth, 0.5 + 6 muscle mm (Δ / 2π of the same girth change);
-  the triceps stretched flat over the flexed elbow, −(1 + 5 muscle + 6 fat) mm; the forearm
-  flexors bunching below the elbow, 1 + 10 muscle mm;
+Magnitudes (peak, at full activation; "fat" etc. are the parameters above) and their sources.
+Where a field and a target act on the same tissue their peaks add; the sums are the figures
+the sources bound:
+
+* elbow flexion: biceps/brachialis bulge, 2 + 18 muscle mm, plus the arm deepening
+  front-to-back (``upperarm-scale-depth-incr``), 0.5 + 8 muscle mm, and the whole girth,
+  0.5 + 6 muscle mm: ~3 mm on a thin arm to ~2.5 cm on a muscular one. ISAK anthropometry's
+  flexed-and-tensed minus relaxed arm girth is ~1 cm in lean untrained adults and 3–4 cm in
+  muscular men (Norton & Olds 1996, *Anthropometrica*); a girth change Δ concentrated on the
+  front of the arm is a peak displacement of about Δ / 2. The triceps stretched flat over the
+  flexed elbow, −(1 + 5 muscle + 6 fat) mm; the forearm flexors bunching below the elbow,
+  1 + 10 muscle mm;
 * knee flexion: tissue pressed together behind the knee, 1 + 10 muscle + 14 fat mm; the calf
-  thickening as gastrocnemius shortens, 0.5 + 5 muscle + 3 fat mm;
-* seated (hip flexion): the back of the thigh flattened on the seat, −(2 + 36 gluteofemoral
-  fat) mm, and spread to the flanks, 1 + 24 gluteofemoral fat mm; the buttocks flattened,
-  −(3 + 36 gluteofemoral fat) mm. Soft-tissue displacement at the thigh of 1–3 cm (Peters et
-  al. 2010, Gait Posture 31:1; Camomilla et al. 2017, J Biomech 62:1) and sub-dermal tissue
-  under the ischial tuberosities compressed to about half its thickness when seated
-  (Linder-Ganz et al. 2007, J Biomech 40:1443), on 1–4 cm of gluteal and thigh fat;
-* trunk flexion (hips plus spine: seated or bent): the belly pushed forward, 1 + 38 abdominal
-  fat mm (1–3 cm in a high-BMI subject, the brief's figure: seated waist girth exceeds
-  standing girth by several centimetres in overweight adults; not taken from one study), and
-  the waist to the flanks, 1 + 24 abdominal fat mm;
+  thickening as gastrocnemius shortens, 0.5 + 5 muscle + 3 fat mm all round and 0.5 + 6
+  muscle + 4 fat mm front-to-back (``lowerleg-scale-depth-incr``);
+* seated (hip flexion): the back of the thigh flattened on the seat, −(2 + 26 gluteofemoral
+  fat) mm with the whole thigh flattened front-to-back (``upperleg-scale-depth-decr``,
+  1 + 14 gluteofemoral fat mm), and spread to the flanks, 1 + 14 plus, widening it
+  (``upperleg-scale-horiz-incr``), 1 + 16 gluteofemoral fat mm; the hips widened
+  (``hip-scale-horiz-incr``, both hips) 1 + 16 gluteofemoral fat mm; the buttocks flattened,
+  −(3 + 36 gluteofemoral fat) mm; the groin fold deepened, −(1 + 18 abdominal fat) mm.
+  Soft-tissue displacement at the thigh of 1–3 cm (Peters et al. 2010, Gait Posture 31:1;
+  Camomilla et al. 2017, J Biomech 62:1) and sub-dermal tissue under the ischial tuberosities
+  compressed to about half its thickness when seated (Linder-Ganz et al. 2007, J Biomech
+  40:1443), on 1–4 cm of gluteal and thigh fat;
+* trunk flexion (hips plus spine: seated or bent): the belly pushed forward, 1 + 26 abdominal
+  fat mm along the normals plus the MakeHuman belly (``stomach-pregnant-incr``) 1 + 14
+  abdominal fat mm, so up to ~3.5 cm in the heaviest subjects and 1–3 cm in high-BMI ones
+  (seated waist girth exceeds standing girth by several centimetres in overweight adults: a
+  design value checked against that, not one study's figure); the waist to the flanks,
+  1 + 24 abdominal fat mm; the lower back stretched flat, −(1 + 14 abdominal fat) mm;
+* bending sideways: the flank on the concave side bulging, 1 + 20 abdominal fat mm (design
+  value, as the waist); neck flexion: the submental fat pushed out, 0.5 + 14 fat mm (design);
 * raised arms: the fat of the back of the upper arm falling away from the humerus once the arm
-  is above the shoulder, 1 + 22 arm fat mm (up to about half the 10–40 mm triceps skinfolds of
-  NHANES adults, Fryar et al. 2016; a design value, no study measures the sag itself); deltoid bunching over the shoulder, 2 + 12 muscle mm (as the biceps, a
-  contracting muscle's girth); the chest stretched and flattened below the clavicle,
-  −(1 + 8 fat + 6 muscle) mm.
+  is above the shoulder, 1 + 22 arm fat mm, plus the upper arm's fat (``upperarm-fat-incr``)
+  0.5 + 10 arm fat mm (up to about half the 10–40 mm triceps skinfolds of NHANES adults,
+  Fryar et al. 2016; a design value, no study measures the sag itself); deltoid bunching over
+  the shoulder, 2 + 12 muscle mm, latissimus, 1 + 10 muscle mm per side and, both arms, the
+  MakeHuman ``torso-muscle-dorsi-incr`` 1 + 10 muscle mm (as the biceps, a contracting
+  muscle's girth); the chest stretched and flattened below the clavicle, −(1 + 8 fat + 6
+  muscle) mm.
 """
 from __future__ import annotations
 
@@ -75,10 +95,12 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
+import scipy.sparse as sp
 
+from scanfit.geometry import mesh
 from scanfit.geometry.mesh import vertex_normals
 from scanfit.io.assets import MakeHumanAssets
-from scanfit.io.population import MacroIdentity
+from scanfit.io.population import MacroIdentity, cached_target
 
 BODY_VERTICES = 13380  # HM08 `body` group: vertices 0..13379; the helpers get no soft tissue
 MM = 1e-3
@@ -124,7 +146,9 @@ class Field:
     'front', 'back', 'up', 'lateral' (both flanks, |x|: e = 2 keeps it smooth where x = 0),
     'around' (the whole girth); exponent e of g;
     angle: the driving angle's key in ``joint_angles`` (or 'trunk'); full: radians of full
-    activation; magnitude: peak in metres as a function of :class:`SoftTissue`.
+    activation; magnitude: peak in metres as a function of :class:`SoftTissue`; target: a
+    MakeHuman local target whose offsets, scaled to a peak of 1, are the spatial part instead
+    (bones, segment, bump and side then unused).
     """
 
     name: str
@@ -138,6 +162,7 @@ class Field:
     full: float
     magnitude: Callable[[SoftTissue], float]
     toward: tuple[str, str] = ("", "")
+    target: str = ""
 
 
 def _side_fields(s: str) -> list[Field]:
@@ -145,20 +170,20 @@ def _side_fields(s: str) -> list[Field]:
     j = {k: f"joint-{s}-{k}" for k in ("shoulder", "elbow", "hand", "upper-leg", "knee", "ankle", "clavicle")}
     r = np.radians
     return [
-        Field(f"biceps_{s}", (f"upperarm_{s}",), (j["shoulder"], j["elbow"]), 0.6, 0.7, "flexor", 0.5,
+        Field(f"biceps_{s}", (f"upperarm_{s}",), (j["shoulder"], j["elbow"]), 0.6, 0.7, "flexor", 1.0,
               f"elbow_{s}", r(95), lambda t: (2 + 18 * t.muscle) * MM * t.scale, (j["elbow"], j["hand"])),
-        Field(f"triceps_{s}", (f"upperarm_{s}",), (j["shoulder"], j["elbow"]), 0.55, 0.7, "extensor", 0.5,
+        Field(f"triceps_{s}", (f"upperarm_{s}",), (j["shoulder"], j["elbow"]), 0.55, 0.7, "extensor", 1.0,
               f"elbow_{s}", r(95), lambda t: -(1 + 5 * t.muscle + 6 * t.fat) * MM * t.scale,
               (j["elbow"], j["hand"])),
-        Field(f"forearm_{s}", (f"lowerarm_{s}",), (j["elbow"], j["hand"]), 0.3, 0.6, "flexor", 0.5,
+        Field(f"forearm_{s}", (f"lowerarm_{s}",), (j["elbow"], j["hand"]), 0.3, 0.6, "flexor", 1.0,
               f"elbow_{s}", r(95), lambda t: (1 + 10 * t.muscle) * MM * t.scale, (j["elbow"], j["shoulder"])),
-        Field(f"knee_back_{s}", (f"thigh_{s}", f"calf_{s}"), (j["upper-leg"], j["knee"]), 1.0, 0.45, "back", 0.5,
+        Field(f"knee_back_{s}", (f"thigh_{s}", f"calf_{s}"), (j["upper-leg"], j["knee"]), 1.0, 0.45, "back", 1.0,
               f"knee_{s}", r(120), lambda t: (1 + 10 * t.muscle + 14 * t.fat) * MM * t.scale),
-        Field(f"thigh_seat_{s}", (f"thigh_{s}",), (j["upper-leg"], j["knee"]), 0.45, 0.75, "back", 0.5,
-              f"hip_{s}", r(90), lambda t: -(2 + 36 * t.gluteofemoral_fat) * MM * t.scale),
+        Field(f"thigh_seat_{s}", (f"thigh_{s}",), (j["upper-leg"], j["knee"]), 0.45, 0.75, "back", 1.0,
+              f"hip_{s}", r(90), lambda t: -(2 + 26 * t.gluteofemoral_fat) * MM * t.scale),
         Field(f"thigh_spread_{s}", (f"thigh_{s}",), (j["upper-leg"], j["knee"]), 0.4, 0.75, "lateral", 2.0,
-              f"hip_{s}", r(90), lambda t: (1 + 24 * t.gluteofemoral_fat) * MM * t.scale),
-        Field(f"buttock_{s}", ("pelvis", f"thigh_{s}"), (j["upper-leg"], j["knee"]), -0.05, 0.5, "back", 0.5,
+              f"hip_{s}", r(90), lambda t: (1 + 14 * t.gluteofemoral_fat) * MM * t.scale),
+        Field(f"buttock_{s}", ("pelvis", f"thigh_{s}"), (j["upper-leg"], j["knee"]), -0.05, 0.5, "back", 1.0,
               f"hip_{s}", r(90), lambda t: -(3 + 36 * t.gluteofemoral_fat) * MM * t.scale),
         Field(f"upperarm_girth_{s}", (f"upperarm_{s}",), (j["shoulder"], j["elbow"]), 0.5, 0.8, "around", 0.0,
               f"elbow_{s}", r(95), lambda t: (0.5 + 6 * t.muscle) * MM * t.scale),
@@ -166,26 +191,43 @@ def _side_fields(s: str) -> list[Field]:
               f"knee_{s}", r(120), lambda t: (0.5 + 5 * t.muscle + 3 * t.fat) * MM * t.scale),
         Field(f"deltoid_{s}", (f"upperarm_{s}", f"clavicle_{s}"), (j["shoulder"], j["elbow"]), 0.1, 0.55, "up",
               0.5, f"arm_raise_{s}", r(110), lambda t: (2 + 12 * t.muscle) * MM * t.scale),
-        Field(f"triceps_sag_{s}", (f"upperarm_{s}",), (j["shoulder"], j["elbow"]), 0.5, 0.7, "extensor", 0.5,
+        Field(f"triceps_sag_{s}", (f"upperarm_{s}",), (j["shoulder"], j["elbow"]), 0.5, 0.7, "extensor", 1.0,
               f"arm_raise_{s}", r(110), lambda t: (1 + 22 * t.arm_fat) * MM * t.scale, (j["elbow"], j["hand"])),
-        Field(f"groin_{s}", ("pelvis", f"thigh_{s}"), (j["upper-leg"], j["knee"]), 0.0, 0.35, "front", 0.5,
+        Field(f"groin_{s}", ("pelvis", f"thigh_{s}"), (j["upper-leg"], j["knee"]), 0.0, 0.35, "front", 1.0,
               f"hip_{s}", r(90), lambda t: -(1 + 18 * t.abdominal_fat) * MM * t.scale),
         Field(f"flank_{s}", ("spine_01", "spine_02", "pelvis"), ("joint-pelvis", "joint-spine-1"), 0.4, 0.5,
               "side", 2.0, f"spine_bend_{s}", r(15), lambda t: (1 + 20 * t.abdominal_fat) * MM * t.scale),
         Field(f"latissimus_{s}", ("spine_03", f"clavicle_{s}", f"upperarm_{s}"), (j["shoulder"], j["elbow"]), -0.1,
-              0.45, "back", 0.5, f"arm_raise_{s}", r(110), lambda t: (1 + 10 * t.muscle) * MM * t.scale),
+              0.45, "back", 1.0, f"arm_raise_{s}", r(110), lambda t: (1 + 10 * t.muscle) * MM * t.scale),
+        # MakeHuman local targets (module doc): broad shape changes of the same tissue.
+        Field(f"thigh_widen_{s}", (), ("", ""), 0, 1, "", 0, f"hip_{s}", r(90),
+              lambda t: (1 + 16 * t.gluteofemoral_fat) * MM * t.scale, target=f"legs/{s}-upperleg-scale-horiz-incr"),
+        Field(f"thigh_flatten_{s}", (), ("", ""), 0, 1, "", 0, f"hip_{s}", r(90),
+              lambda t: (1 + 14 * t.gluteofemoral_fat) * MM * t.scale, target=f"legs/{s}-upperleg-scale-depth-decr"),
+        Field(f"upperarm_depth_{s}", (), ("", ""), 0, 1, "", 0, f"elbow_{s}", r(95),
+              lambda t: (0.5 + 8 * t.muscle) * MM * t.scale, target=f"arms/{s}-upperarm-scale-depth-incr"),
+        Field(f"upperarm_fat_{s}", (), ("", ""), 0, 1, "", 0, f"arm_raise_{s}", r(110),
+              lambda t: (0.5 + 10 * t.arm_fat) * MM * t.scale, target=f"arms/{s}-upperarm-fat-incr"),
+        Field(f"calf_depth_{s}", (), ("", ""), 0, 1, "", 0, f"knee_{s}", r(120),
+              lambda t: (0.5 + 6 * t.muscle + 4 * t.fat) * MM * t.scale, target=f"legs/{s}-lowerleg-scale-depth-incr"),
         Field(f"chest_{s}", ("spine_03", f"clavicle_{s}"), (j["clavicle"], j["shoulder"]), 0.7, 0.8, "front",
-              0.5, f"arm_raise_{s}", r(110), lambda t: -(1 + 8 * t.fat + 6 * t.muscle) * MM * t.scale),
+              1.0, f"arm_raise_{s}", r(110), lambda t: -(1 + 8 * t.fat + 6 * t.muscle) * MM * t.scale),
     ]
 
 
 FIELDS: tuple[Field, ...] = tuple(_side_fields("l") + _side_fields("r") + [
-    Field("belly", ("pelvis", "spine_01", "spine_02"), ("joint-pelvis", "joint-spine-1"), 0.3, 0.6, "front", 0.5,
-          "trunk", np.radians(95), lambda t: (1 + 38 * t.abdominal_fat) * MM * t.scale),
+    Field("belly", ("pelvis", "spine_01", "spine_02"), ("joint-pelvis", "joint-spine-1"), 0.3, 0.6, "front", 1.0,
+          "trunk", np.radians(95), lambda t: (1 + 26 * t.abdominal_fat) * MM * t.scale),
     Field("lower_back", ("pelvis", "spine_01", "spine_02"), ("joint-pelvis", "joint-spine-1"), 0.4, 0.6, "back",
-          0.5, "trunk", np.radians(95), lambda t: -(1 + 14 * t.abdominal_fat) * MM * t.scale),
-    Field("chin", ("neck_01", "head"), ("joint-neck", "joint-head"), -0.1, 0.6, "front", 0.5, "neck_flex",
+          1.0, "trunk", np.radians(95), lambda t: -(1 + 14 * t.abdominal_fat) * MM * t.scale),
+    Field("chin", ("neck_01", "head"), ("joint-neck", "joint-head"), -0.1, 0.6, "front", 1.0, "neck_flex",
           np.radians(35), lambda t: (0.5 + 14 * t.fat) * MM * t.scale),
+    Field("belly_target", (), ("", ""), 0, 1, "", 0, "trunk", np.radians(95),
+          lambda t: (1 + 14 * t.abdominal_fat) * MM * t.scale, target="stomach/stomach-pregnant-incr"),
+    Field("hips_widen", (), ("", ""), 0, 1, "", 0, "mean:hip", np.radians(90),
+          lambda t: (1 + 16 * t.gluteofemoral_fat) * MM * t.scale, target="hip/hip-scale-horiz-incr"),
+    Field("dorsi", (), ("", ""), 0, 1, "", 0, "mean:arm_raise", np.radians(110),
+          lambda t: (1 + 10 * t.muscle) * MM * t.scale, target="torso/torso-muscle-dorsi-incr"),
     Field("waist", ("pelvis", "spine_01", "spine_02"), ("joint-pelvis", "joint-spine-1"), 0.35, 0.5, "lateral", 2.0,
           "trunk", np.radians(95), lambda t: (1 + 24 * t.abdominal_fat) * MM * t.scale)])
 
@@ -229,11 +271,17 @@ class TissueFields:
 def tissue_fields(assets: MakeHumanAssets, rest_vertices: np.ndarray) -> TissueFields:
     """Spatial parts of every field on a subject's (19158, 3) rest vertices, metres (module doc)."""
     body = rest_vertices[:BODY_VERTICES]
-    normals = vertex_normals(body, _triangles(assets))
+    normals = _smoothed_normals(body, _triangles(assets))
     cubes = assets.joint_cube_centres(rest_vertices)
     skin = assets.skinning_weights("game_engine")
     bases = np.zeros((len(FIELDS), len(rest_vertices), 3))
     for k, field in enumerate(FIELDS):
+        if field.target:
+            target = cached_target(assets, field.target)
+            np.add.at(bases[k], target.indices, target.offsets)
+            bases[k, BODY_VERTICES:] = 0.0
+            bases[k] /= np.linalg.norm(bases[k], axis=1).max()
+            continue
         region = np.zeros(len(rest_vertices))
         for bone in field.bones:
             idx, w = skin[bone]
@@ -260,6 +308,19 @@ def tissue_fields(assets: MakeHumanAssets, rest_vertices: np.ndarray) -> TissueF
     return TissueFields(tuple(f.name for f in FIELDS), bases)
 
 
+def _smoothed_normals(vertices: np.ndarray, triangles: np.ndarray, iterations: int = 10) -> np.ndarray:
+    """(N, 3) unit vertex normals averaged over their neighbours ``iterations`` times: soft tissue
+    moves along the surface's broad direction, so a crease (the gluteal cleft, a skin fold)
+    is not pinched by normals that flip across it."""
+    normals = vertex_normals(vertices, triangles)
+    adjacency = mesh.adjacency(triangles, len(vertices))
+    mean = sp.diags(1.0 / np.maximum(np.asarray(adjacency.sum(axis=1)).ravel(), 1.0)) @ adjacency
+    for _ in range(iterations):
+        normals = 0.5 * normals + 0.5 * (mean @ normals)
+        normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
+    return normals
+
+
 def _triangles(assets: MakeHumanAssets) -> np.ndarray:
     """(T, 3) triangles of the HM08 body (its quads split), for the rest normals."""
     quads = assets.body_faces
@@ -283,11 +344,21 @@ def ramp(x: np.ndarray | float) -> np.ndarray:
     return 1.0 - (1.0 - x) ** 2
 
 
+def _angle(angles: dict[str, float], key: str) -> float:
+    """A field's driving angle: ``trunk`` (:func:`trunk_flexion`), ``mean:<joint>`` (the mean of
+    both sides, for a target spanning both), or a key of ``joint_angles``."""
+    if key == "trunk":
+        return trunk_flexion(angles)
+    if key.startswith("mean:"):
+        return 0.5 * (angles[f"{key[5:]}_l"] + angles[f"{key[5:]}_r"])
+    return angles[key]
+
+
 def field_weights(tissue: SoftTissue, angles: dict[str, float]) -> dict[str, float]:
     """Field name -> a_k(θ) · m_k (metres, signed) for a subject in a pose (``joint_angles``)."""
     out = {}
     for field in FIELDS:
-        theta = trunk_flexion(angles) if field.angle == "trunk" else angles[field.angle]
+        theta = _angle(angles, field.angle)
         out[field.name] = float(ramp(theta / field.full)) * float(field.magnitude(tissue))
     return out
 
