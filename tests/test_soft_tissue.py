@@ -15,7 +15,14 @@ from scanfit.io.population import morph, sample_identity
 from scanfit.world.build import Preset, build_world
 from scanfit.world.posing import pose_dependent_offsets
 from scanfit.world.scanner import ScannerConfig
-from scanfit.world.soft_tissue import BODY_VERTICES, field_weights, soft_tissue, soft_tissue_offsets, tissue_fields
+from scanfit.world.soft_tissue import (
+    BODY_VERTICES,
+    FIELDS,
+    field_weights,
+    soft_tissue,
+    soft_tissue_offsets,
+    tissue_fields,
+)
 
 SIDES = ("l", "r")
 REST = {f"{k}_{s}": 0.0 for k in ("elbow", "knee", "hip", "arm_raise", "spine_bend") for s in SIDES} | {
@@ -138,3 +145,15 @@ def test_picture_of_two_identities_is_a_png(tmp_path, assets):
     assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 10_000
     figures = identity_pose_dependent_figures(tmp_path / "w", assets)
     assert figures["identity_pose_dependent_n_poses"] == 2 and figures["identity_pose_dependent_rms_mm"] > 0.5
+
+
+def test_fat_fields_spread_further_on_more_fat(assets):
+    rest = assets.vertices
+    lean, heavy = soft_tissue(_identity(weight=0.15)), soft_tissue(_identity(weight=0.9))
+    k = [f.name for f in FIELDS].index("buttock_l")
+    support = [int((np.linalg.norm(tissue_fields(assets, rest, t).bases[k], axis=1) > 0.1).sum())
+               for t in (lean, heavy)]
+    assert support[1] > 1.15 * support[0]
+    # Muscle fields keep their shape: only their size follows the build.
+    b = [f.name for f in FIELDS].index("biceps_l")
+    assert np.array_equal(tissue_fields(assets, rest, lean).bases[b], tissue_fields(assets, rest, heavy).bases[b])

@@ -88,7 +88,7 @@ def identity_pose_dependent_figures(world_folder: str | Path, assets: MakeHumanA
         with h5py.File(path, "r") as h5:
             if np.abs(rest[:BODY_VERTICES] - h5["rest_hm08_body"][()]).max() > 1e-4:
                 raise ScanfitError(f"{path}: the subject's rest body cannot be regenerated from its identity")
-        subjects.append((identity, rest, tissue_fields(assets, rest)))
+        subjects.append((identity, rest, tissue_fields(assets, rest, soft_tissue(identity))))
     poses = scan_angles(truth)
     if len(subjects) < 2 or not poses:
         raise ScanfitError(f"{truth}: needs two subjects and a non-standing scan")

@@ -47,7 +47,14 @@ from scipy.spatial.transform import Rotation
 from scanfit.io.assets import MakeHumanAssets
 from scanfit.io.population import MacroIdentity, cached_target, morph
 from scanfit.world.rig import Rig, forward_kinematics, rotvec_matrix, skinning_transforms
-from scanfit.world.soft_tissue import TissueFields, smoothstep, soft_tissue, soft_tissue_offsets, tissue_fields
+from scanfit.world.soft_tissue import (
+    SoftTissue,
+    TissueFields,
+    smoothstep,
+    soft_tissue,
+    soft_tissue_offsets,
+    tissue_fields,
+)
 
 BULGE_GAIN = 2.2
 
@@ -134,14 +141,14 @@ def _lean(rig: Rig, frames: np.ndarray, bone: str, base: str) -> tuple[float, fl
 _FIELDS_CACHE: dict[tuple[int, str], TissueFields] = {}
 
 
-def _cached_fields(assets: MakeHumanAssets, rest_vertices: np.ndarray) -> TissueFields:
-    """:func:`tissue_fields` of a rest mesh, kept for the last few meshes: a world poses each
-    subject several times, and the fields depend on its rest mesh only."""
-    key = (id(assets), hashlib.sha1(np.ascontiguousarray(rest_vertices).tobytes()).hexdigest())
+def _cached_fields(assets: MakeHumanAssets, rest_vertices: np.ndarray, tissue: SoftTissue) -> TissueFields:
+    """:func:`tissue_fields` of a rest mesh and build, kept for the last few: a world poses each
+    subject several times, and the fields depend on its rest mesh and soft tissue only."""
+    key = (id(assets), hashlib.sha1(np.ascontiguousarray(rest_vertices).tobytes() + repr(tissue).encode()).hexdigest())
     if key not in _FIELDS_CACHE:
         if len(_FIELDS_CACHE) >= 4:
             _FIELDS_CACHE.pop(next(iter(_FIELDS_CACHE)))
-        _FIELDS_CACHE[key] = tissue_fields(assets, rest_vertices)
+        _FIELDS_CACHE[key] = tissue_fields(assets, rest_vertices, tissue)
     return _FIELDS_CACHE[key]
 
 
@@ -151,7 +158,8 @@ def pose_dependent_offsets(assets: MakeHumanAssets, identity: MacroIdentity, ang
     """Rest-space offsets (19158, 3), metres, of the pose-dependent targets (module doc, step 2).
 
     rest_vertices (19158, 3): the subject's rest mesh (default: ``morph(identity)``), where the
-    soft-tissue fields live; fields: those fields precomputed on it (``tissue_fields``).
+    soft-tissue fields live; fields: those fields precomputed on it for this identity
+    (``tissue_fields(assets, rest_vertices, soft_tissue(identity))``).
     Returns the offsets and the weight given to each target (for the truth files; the
     soft-tissue fields' as ``soft_tissue/<name>``, in signed peak metres).
     """
@@ -172,9 +180,10 @@ def pose_dependent_offsets(assets: MakeHumanAssets, identity: MacroIdentity, ang
         if weight > 0:
             target = cached_target(assets, path)
             np.add.at(offsets, target.indices, weight * target.offsets)
+    build = soft_tissue(identity)
     if fields is None:
-        fields = _cached_fields(assets, morph(assets, identity) if rest_vertices is None else rest_vertices)
-    tissue, tissue_weights = soft_tissue_offsets(fields, soft_tissue(identity), angles)
+        fields = _cached_fields(assets, morph(assets, identity) if rest_vertices is None else rest_vertices, build)
+    tissue, tissue_weights = soft_tissue_offsets(fields, build, angles)
     weights |= {f"soft_tissue/{name}": w for name, w in tissue_weights.items()}
     return offsets + tissue, weights
 

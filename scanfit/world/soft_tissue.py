@@ -148,7 +148,8 @@ class Field:
     angle: the driving angle's key in ``joint_angles`` (or 'trunk'); full: radians of full
     activation; magnitude: peak in metres as a function of :class:`SoftTissue`; target: a
     MakeHuman local target whose offsets, scaled to a peak of 1, are the spatial part instead
-    (bones, segment, bump and side then unused).
+    (bones, segment, bump and side then unused); spread: the :class:`SoftTissue` attribute
+    that widens the field's bump (:func:`spread`).
     """
 
     name: str
@@ -163,6 +164,7 @@ class Field:
     magnitude: Callable[[SoftTissue], float]
     toward: tuple[str, str] = ("", "")
     target: str = ""
+    spread: str = ""
 
 
 def _side_fields(s: str) -> list[Field]:
@@ -178,13 +180,13 @@ def _side_fields(s: str) -> list[Field]:
         Field(f"forearm_{s}", (f"lowerarm_{s}",), (j["elbow"], j["hand"]), 0.3, 0.6, "flexor", 1.0,
               f"elbow_{s}", r(95), lambda t: (1 + 10 * t.muscle) * MM * t.scale, (j["elbow"], j["shoulder"])),
         Field(f"knee_back_{s}", (f"thigh_{s}", f"calf_{s}"), (j["upper-leg"], j["knee"]), 1.0, 0.45, "back", 1.0,
-              f"knee_{s}", r(120), lambda t: (1 + 10 * t.muscle + 14 * t.fat) * MM * t.scale),
+              f"knee_{s}", r(120), lambda t: (1 + 10 * t.muscle + 14 * t.fat) * MM * t.scale, spread="fat"),
         Field(f"thigh_seat_{s}", (f"thigh_{s}",), (j["upper-leg"], j["knee"]), 0.45, 0.75, "back", 1.0,
-              f"hip_{s}", r(90), lambda t: -(2 + 26 * t.gluteofemoral_fat) * MM * t.scale),
+              f"hip_{s}", r(90), lambda t: -(2 + 26 * t.gluteofemoral_fat) * MM * t.scale, spread="gluteofemoral_fat"),
         Field(f"thigh_spread_{s}", (f"thigh_{s}",), (j["upper-leg"], j["knee"]), 0.4, 0.75, "lateral", 2.0,
-              f"hip_{s}", r(90), lambda t: (1 + 14 * t.gluteofemoral_fat) * MM * t.scale),
+              f"hip_{s}", r(90), lambda t: (1 + 14 * t.gluteofemoral_fat) * MM * t.scale, spread="gluteofemoral_fat"),
         Field(f"buttock_{s}", ("pelvis", f"thigh_{s}"), (j["upper-leg"], j["knee"]), -0.05, 0.5, "back", 1.0,
-              f"hip_{s}", r(90), lambda t: -(3 + 36 * t.gluteofemoral_fat) * MM * t.scale),
+              f"hip_{s}", r(90), lambda t: -(3 + 36 * t.gluteofemoral_fat) * MM * t.scale, spread="gluteofemoral_fat"),
         Field(f"upperarm_girth_{s}", (f"upperarm_{s}",), (j["shoulder"], j["elbow"]), 0.5, 0.8, "around", 0.0,
               f"elbow_{s}", r(95), lambda t: (0.5 + 6 * t.muscle) * MM * t.scale),
         Field(f"calf_girth_{s}", (f"calf_{s}",), (j["knee"], j["ankle"]), 0.3, 0.6, "around", 0.0,
@@ -192,11 +194,11 @@ def _side_fields(s: str) -> list[Field]:
         Field(f"deltoid_{s}", (f"upperarm_{s}", f"clavicle_{s}"), (j["shoulder"], j["elbow"]), 0.1, 0.55, "up",
               0.5, f"arm_raise_{s}", r(110), lambda t: (2 + 12 * t.muscle) * MM * t.scale),
         Field(f"triceps_sag_{s}", (f"upperarm_{s}",), (j["shoulder"], j["elbow"]), 0.5, 0.7, "extensor", 1.0,
-              f"arm_raise_{s}", r(110), lambda t: (1 + 22 * t.arm_fat) * MM * t.scale, (j["elbow"], j["hand"])),
+              f"arm_raise_{s}", r(110), lambda t: (1 + 22 * t.arm_fat) * MM * t.scale, (j["elbow"], j["hand"]), spread="arm_fat"),
         Field(f"groin_{s}", ("pelvis", f"thigh_{s}"), (j["upper-leg"], j["knee"]), 0.0, 0.35, "front", 1.0,
-              f"hip_{s}", r(90), lambda t: -(1 + 18 * t.abdominal_fat) * MM * t.scale),
+              f"hip_{s}", r(90), lambda t: -(1 + 18 * t.abdominal_fat) * MM * t.scale, spread="abdominal_fat"),
         Field(f"flank_{s}", ("spine_01", "spine_02", "pelvis"), ("joint-pelvis", "joint-spine-1"), 0.4, 0.5,
-              "side", 2.0, f"spine_bend_{s}", r(15), lambda t: (1 + 20 * t.abdominal_fat) * MM * t.scale),
+              "side", 2.0, f"spine_bend_{s}", r(15), lambda t: (1 + 20 * t.abdominal_fat) * MM * t.scale, spread="abdominal_fat"),
         Field(f"latissimus_{s}", ("spine_03", f"clavicle_{s}", f"upperarm_{s}"), (j["shoulder"], j["elbow"]), -0.1,
               0.45, "back", 1.0, f"arm_raise_{s}", r(110), lambda t: (1 + 10 * t.muscle) * MM * t.scale),
         # MakeHuman local targets (module doc): broad shape changes of the same tissue.
@@ -217,11 +219,11 @@ def _side_fields(s: str) -> list[Field]:
 
 FIELDS: tuple[Field, ...] = tuple(_side_fields("l") + _side_fields("r") + [
     Field("belly", ("pelvis", "spine_01", "spine_02"), ("joint-pelvis", "joint-spine-1"), 0.3, 0.6, "front", 1.0,
-          "trunk", np.radians(95), lambda t: (1 + 26 * t.abdominal_fat) * MM * t.scale),
+          "trunk", np.radians(95), lambda t: (1 + 26 * t.abdominal_fat) * MM * t.scale, spread="abdominal_fat"),
     Field("lower_back", ("pelvis", "spine_01", "spine_02"), ("joint-pelvis", "joint-spine-1"), 0.4, 0.6, "back",
-          1.0, "trunk", np.radians(95), lambda t: -(1 + 14 * t.abdominal_fat) * MM * t.scale),
+          1.0, "trunk", np.radians(95), lambda t: -(1 + 14 * t.abdominal_fat) * MM * t.scale, spread="abdominal_fat"),
     Field("chin", ("neck_01", "head"), ("joint-neck", "joint-head"), -0.1, 0.6, "front", 1.0, "neck_flex",
-          np.radians(35), lambda t: (0.5 + 14 * t.fat) * MM * t.scale),
+          np.radians(35), lambda t: (0.5 + 14 * t.fat) * MM * t.scale, spread="fat"),
     Field("belly_target", (), ("", ""), 0, 1, "", 0, "trunk", np.radians(95),
           lambda t: (1 + 14 * t.abdominal_fat) * MM * t.scale, target="stomach/stomach-pregnant-incr"),
     Field("hips_widen", (), ("", ""), 0, 1, "", 0, "mean:hip", np.radians(90),
@@ -229,7 +231,7 @@ FIELDS: tuple[Field, ...] = tuple(_side_fields("l") + _side_fields("r") + [
     Field("dorsi", (), ("", ""), 0, 1, "", 0, "mean:arm_raise", np.radians(110),
           lambda t: (1 + 10 * t.muscle) * MM * t.scale, target="torso/torso-muscle-dorsi-incr"),
     Field("waist", ("pelvis", "spine_01", "spine_02"), ("joint-pelvis", "joint-spine-1"), 0.35, 0.5, "lateral", 2.0,
-          "trunk", np.radians(95), lambda t: (1 + 24 * t.abdominal_fat) * MM * t.scale)])
+          "trunk", np.radians(95), lambda t: (1 + 24 * t.abdominal_fat) * MM * t.scale, spread="abdominal_fat")])
 
 
 def _bump(t: np.ndarray, centre: float, half_width: float) -> np.ndarray:
@@ -268,8 +270,10 @@ class TissueFields:
     bases: np.ndarray
 
 
-def tissue_fields(assets: MakeHumanAssets, rest_vertices: np.ndarray) -> TissueFields:
-    """Spatial parts of every field on a subject's (19158, 3) rest vertices, metres (module doc)."""
+def tissue_fields(assets: MakeHumanAssets, rest_vertices: np.ndarray, tissue: SoftTissue | None = None
+                  ) -> TissueFields:
+    """Spatial parts of every field on a subject's (19158, 3) rest vertices, metres (module doc),
+    shaped by the subject's ``tissue`` (:func:`spread`; None: an average build's shape)."""
     body = rest_vertices[:BODY_VERTICES]
     normals = _smoothed_normals(body, _triangles(assets))
     cubes = assets.joint_cube_centres(rest_vertices)
@@ -301,11 +305,23 @@ def tissue_fields(assets: MakeHumanAssets, rest_vertices: np.ndarray) -> TissueF
         # Both flanks for 'lateral'; otherwise a smooth fall-off around the limb, zero only
         # on the far side: ((1 + cos) / 2)^e.
         facing = np.abs(facing) if field.side == "lateral" else np.clip(0.5 * (1.0 + facing), 0.0, 1.0)
-        spatial = region * _bump(t, field.centre, field.half_width) * facing**field.exponent
+        centre, half_width = spread(field, tissue)
+        spatial = region * _bump(t, centre, half_width) * facing**field.exponent
         peak = spatial.max()
         if peak > 0:
             bases[k, :BODY_VERTICES] = (spatial / peak)[:, None] * normals
     return TissueFields(tuple(f.name for f in FIELDS), bases)
+
+
+def spread(field: Field, tissue: SoftTissue | None) -> tuple[float, float]:
+    """The bump's centre and half-width along the segment for this build: a field of fat spreads
+    further on more fat, half-width × (0.75 + 0.5 f) for f its ``spread`` parameter (0.5 for
+    an average build), and the belly hangs lower (centre − 0.15 (f − 0.5))."""
+    if tissue is None or not field.spread:
+        return field.centre, field.half_width
+    f = float(getattr(tissue, field.spread))
+    centre = field.centre - (0.15 * (f - 0.5) if field.name == "belly" else 0.0)
+    return centre, field.half_width * (0.75 + 0.5 * f)
 
 
 def _smoothed_normals(vertices: np.ndarray, triangles: np.ndarray, iterations: int = 10) -> np.ndarray:
