@@ -10,6 +10,7 @@ import pytest
 from scipy.spatial import cKDTree
 
 from scanfit.bench.world import arm_vertices, identity_pose_dependent_figures, soft_tissue_picture
+from scanfit.errors import ScanfitError
 from scanfit.io.assets import default_assets
 from scanfit.io.population import morph, sample_identity
 from scanfit.world.build import Preset, build_world
@@ -157,3 +158,11 @@ def test_fat_fields_spread_further_on_more_fat(assets):
     # Muscle fields keep their shape: only their size follows the build.
     b = [f.name for f in FIELDS].index("biceps_l")
     assert np.array_equal(tissue_fields(assets, rest, lean).bases[b], tissue_fields(assets, rest, heavy).bases[b])
+
+
+def test_a_world_without_the_soft_tissue_angles_is_refused(tmp_path, assets):
+    identities = [_identity(muscle=0.2), _identity(muscle=0.8)]
+    old = {k: v for k, v in SEATED.items() if not k.startswith(("spine_bend", "neck"))}
+    _write_truth(tmp_path, assets, identities, {"s00_seated": ("seated", old)})
+    with pytest.raises(ScanfitError, match="rebuild it"):
+        identity_pose_dependent_figures(tmp_path, assets)

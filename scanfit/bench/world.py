@@ -94,9 +94,13 @@ def identity_pose_dependent_figures(world_folder: str | Path, assets: MakeHumanA
         raise ScanfitError(f"{truth}: needs two subjects and a non-standing scan")
     source, arm = arm_vertices(assets)
     total = total_arm = 0.0
-    for angles in poses.values():
-        offsets = np.stack([pose_dependent_offsets(assets, identity, angles, rest, fields)[0][source]
-                            for identity, rest, fields in subjects])                  # (S, V, 3)
+    for scan_id, angles in poses.items():
+        try:
+            offsets = np.stack([pose_dependent_offsets(assets, identity, angles, rest, fields)[0][source]
+                                for identity, rest, fields in subjects])              # (S, V, 3)
+        except KeyError as exc:
+            raise ScanfitError(f"{truth}: scan {scan_id} has no joint angle {exc} (a world built before the "
+                               "soft tissue: rebuild it with scanfit sample build --force)") from None
         squared = ((offsets - offsets.mean(axis=0)) ** 2).sum(axis=-1)                # (S, V)
         total += squared.mean()
         total_arm += squared[:, arm].mean()
