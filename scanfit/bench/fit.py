@@ -36,9 +36,9 @@ from pathlib import Path
 import h5py
 import numpy as np
 
+from scanfit.bench import surfaces
 from scanfit.body import correctives as cv
 from scanfit.errors import ScanfitError
-from scanfit.geometry import mesh
 from scanfit.io.artifacts import load_character
 from scanfit.io.inputs import Subject, read_project
 from scanfit.io.skeletons import read_poses
@@ -230,8 +230,7 @@ def spread(values) -> dict:
 def surface_distances_sq(posed: np.ndarray, bodies: np.ndarray, triangles: np.ndarray) -> np.ndarray:
     """(H, V) squared distances (m^2) of posed template vertices (H, V, 3) to the true posed
     bodies' surfaces (H, B, 3 vertices on ``triangles`` (T, 3)): every vertex, holes included."""
-    return np.stack([((mesh.closest_points(b, triangles, x)[0] - x) ** 2).sum(axis=-1)
-                     for b, x in zip(bodies, posed)])
+    return np.stack([surfaces.distances_to_surface(x, b, triangles) ** 2 for b, x in zip(bodies, posed)])
 
 
 def _fold_scores(pairs: dict, held, start_poses: np.ndarray, bodies: np.ndarray, triangles: np.ndarray,
