@@ -216,10 +216,11 @@ def test_slurm_profile_runs_through_the_batch_system(tiny_world: Path, slurm_run
 
 
 # Enough fit iterations to outlast a one-minute time limit (Slurm's granularity, enforced up to
-# half a minute late) on an idle machine: about 150 s (1275 stage-2 iterations took 74 s at a
-# load of 4 on 2 cores); the resubmissions' longer limits (two, three, ... minutes) let it
-# finish on a loaded one.
-TIME_LIMITED_FIT = "5,5,2500,10"
+# half a minute late) well: about three minutes on a lightly loaded machine (2500 stage-2
+# iterations took 77 s at a load of 2 on 2 cores, too close to the limit: the job was then cut
+# only in Snakemake's wrap-up); the resubmissions' longer limits (two, three, ... minutes) let
+# it finish on a loaded one.
+TIME_LIMITED_FIT = "5,5,6000,10"
 
 
 def test_slurm_time_limit_cuts_the_fit_which_resubmits_and_resumes(tiny_world: Path, slurm_run: tuple[Path, str],
