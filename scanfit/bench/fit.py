@@ -59,6 +59,16 @@ def _rms_mm(diff: np.ndarray, seen: np.ndarray) -> float:
     return 1e3 * float(np.sqrt((diff[seen] ** 2).sum(axis=-1).mean())) if seen.any() else float("nan")
 
 
+def held_out_posed(model: fit.Model, data: fit.FitData, char: fit.Character, start_poses: np.ndarray,
+                   iterations: int) -> tuple[np.ndarray, np.ndarray]:
+    """A character on held-out scans: only their poses fitted (``iterations`` LM steps from
+    ``start_poses`` (H, Q), the standard scan not trusted), the rest of the character fixed.
+    Returns the fitted poses (H, Q) and the posed vertices (H, V, 3), metres."""
+    held = replace(char, poses=np.asarray(start_poses, float))
+    held = fit.solve_poses(model, data, held, fit.Variances(), iterations, trust_standard=False)
+    return held.poses, fit.posed(model, held)
+
+
 def heldout_figures(model: fit.Model, chars: dict[str, fit.Character], targets: np.ndarray,
                     confidence: np.ndarray, poses: np.ndarray, arm: np.ndarray,
                     scan_ids: tuple[str, ...] | None = None, iterations: int = 10) -> dict:
@@ -74,10 +84,9 @@ def heldout_figures(model: fit.Model, chars: dict[str, fit.Character], targets: 
     seen = data.data_weights(False) > 0
     out, per_scan, fitted = {}, {}, []
     for suffix, char in chars.items():
-        held = replace(char, poses=np.asarray(poses, float))
-        held = fit.solve_poses(model, data, held, fit.Variances(), iterations, trust_standard=False)
-        fitted.append(held.poses)
-        diff = fit.posed(model, held) - np.nan_to_num(targets)
+        held_poses, posed = held_out_posed(model, data, char, poses, iterations)
+        fitted.append(held_poses)
+        diff = posed - np.nan_to_num(targets)
         out[f"heldout_rms_mm{suffix}"] = _rms_mm(diff, seen)
         out[f"heldout_rms_mm{suffix}_arm"] = _rms_mm(diff, seen & arm[None])
         for h, scan_id in enumerate(scan_ids or ()):
@@ -243,9 +252,7 @@ def _fold_scores(pairs: dict, held, start_poses: np.ndarray, bodies: np.ndarray,
     seen = data.data_weights(False) > 0
     rows = {scan_id: {} for scan_id in held.scan_ids}
     for suffix, (model, char) in pairs.items():
-        solved = fit.solve_poses(model, data, replace(char, poses=np.asarray(start_poses, float)),
-                                 fit.Variances(), iterations, trust_standard=False)
-        posed = fit.posed(model, solved)
+        posed = held_out_posed(model, data, char, start_poses, iterations)[1]
         surface = surface_distances_sq(posed, bodies, triangles)
         diff = posed - np.nan_to_num(data.targets)
         for h, scan_id in enumerate(held.scan_ids):
