@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from scanfit.body import model as body_model
+from scanfit.bench.pose import Baseline
 from scanfit.body.model import BodyModel
 from scanfit.errors import ScanfitError
 from scanfit.io.artifacts import load_model, model_datasets, write_artifact
@@ -79,6 +80,36 @@ def test_float32_path_is_within_a_micrometre(syn):
     assert 0 < err < 1e-5
     single = ident.pose(syn.truth.poses[1])
     assert single.dtype == np.float32 and np.abs(single - reference[1]).max() < 1e-5
+
+
+def test_plain_numpy_baseline_poses_as_the_model(syn):
+    """The bench's plain-numpy eq. 1 + correctives (dense blend and weights) and the real-time
+    path give the same meshes, for a latent identity with offsets and carrying angles, one pose
+    and a batch crossing the blocks; the slot-by-slot local rotations keep them bit-exact to
+    the plain per-joint product of every factor."""
+    base = _model(syn)
+    rng = np.random.default_rng(4)
+    w = rng.normal(size=(len(base.mean), 2)) * 2e-3
+    model = replace(base, components=w, offset_components=2, subject_latents=np.zeros((1, 2)))
+    x = rng.normal(size=2)
+    q = np.repeat(syn.truth.poses, body_model.POSE_BLOCK // 4, axis=0)
+    reference = Baseline(model, x).pose(q)
+    extent = np.ptp(reference, axis=1).max()
+    ident = model.identity(x)
+    assert np.abs(ident.pose(q) - reference).max() < 1e-12 * extent
+    assert np.abs(ident.pose(q[3]) - reference[3]).max() < 1e-12 * extent
+    assert np.abs(ident.offsets).max() > 1e-4                  # the correctives do move the mesh
+    rot, _ = ident.local_rotations(q)
+    kin = model._kinematic_layout
+    plain = np.tile(np.eye(3), rot.shape[:2] + (1, 1))
+    factors = np.tile(np.eye(3), (len(q), kin.slots, model.skeleton.n_joints, 1, 1))
+    factors[:, kin.quat_slot, kin.quat_joint] = body_model.quaternion_rotations(q[:, kin.quat_dofs])
+    factors[:, kin.axis_slot, kin.axis_joint] = body_model.rodrigues(kin.axis_skew, kin.axis_skew2,
+                                                                     kin.axis_scale * q[:, kin.axis_dof])
+    for slot in range(kin.slots):
+        plain = plain @ factors[:, slot]
+    plain[:, kin.bone_joint] = plain[:, kin.bone_joint] @ ident.carrying
+    np.testing.assert_array_equal(rot, plain)
 
 
 def test_batches_larger_than_a_block_match_single_poses(syn):

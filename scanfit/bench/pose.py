@@ -13,7 +13,13 @@ count; the ``*_wall`` figures are wall-clock, and ``load_average`` says how busy
   calls; ``_best`` the fastest); ``meshes_per_s_batch_float64`` the same in float64;
 - ``identity_ms``: precomputing one identity (character(x) and its posing structure);
 - ``peak_rss_mb``: the process's peak resident memory after the batches (with ``--only pose``
-  that is this section alone).
+  that is this section alone);
+- ``baseline_ms_per_mesh``: the same eq. 1 + correctives in plain numpy (:class:`Baseline`:
+  dense key blend and dense skinning weights, one BLAS product each, float64), one pose per
+  call as ``ms_per_mesh_float64``, in the same run; ``baseline_max_rel_error`` its largest
+  difference from the model's float64 meshes over the batch's first :data:`CHECKED` poses,
+  relative to the meshes' extent (a check that both compute the same function), and
+  ``speedup_vs_baseline_float64`` the baseline's time over ``ms_per_mesh_float64``.
 
 The model is ``model.h5`` under ``<world>/work/bench`` when the ppca section made it, else a
 K = 0 model from the fit section's character, else one from the template, the initial weights
@@ -30,6 +36,8 @@ from pathlib import Path
 import numpy as np
 
 from scanfit.body.model import BodyModel
+from scanfit.body.skeleton import forward_kinematics, local_rotations
+from scanfit.body.skinning import rigid_inverse
 from scanfit.io.artifacts import load_character, load_model, load_template, load_weights
 from scanfit.io.skeletons import read_poses
 from scanfit.learning import fit
@@ -66,6 +74,44 @@ def bench_model(folder: Path) -> tuple[BodyModel, str, np.ndarray]:
                              np.zeros((fit_model.correctives.n_offsets, 3)))
     return (fit.body_model_of(fit_model, char, t.faces, bundle.influence_names, bundle.hash),
             source, poses)
+
+
+class Baseline:
+    """Eq. 2 then eq. 1 for one identity of ``model`` in plain numpy, the reference the
+    real-time path is timed against: RBF values from the joints' relative rotations, the key
+    blend as one dense (P, C) x (C, 3V) product, the skinning transforms blended by the dense
+    (V, J) weights, all float64. What depends on x alone is precomputed, as the model does."""
+
+    def __init__(self, model: BodyModel, x: np.ndarray):
+        self.model = model
+        self.dress, self.bones, offsets = model.character(np.asarray(x, dtype=np.float64))
+        corr = model.correctives
+        dense = np.zeros((corr.n_keys, model.n_vertices, 3))
+        np.add.at(dense, (corr.offset_key, corr.offset_vertex), offsets)
+        self.offsets = dense.reshape(corr.n_keys, -1)                              # (C, 3V)
+        self.weights = model.weights.toarray()                                     # (V, J)
+        self.inverse_dress = rigid_inverse(
+            forward_kinematics(model.skeleton, model.skeleton.zero_pose()[None], self.bones)[0])
+
+    def rbf_weights(self, q: np.ndarray) -> np.ndarray:
+        """omega (P, C) of eq. 2 for poses q (P, Q): Gaussians of the chordal distance to each
+        key, the interpolation matrix, plus the linear part on [1, vec(R_j - I)]."""
+        corr = self.model.correctives
+        rot = local_rotations(self.model.skeleton, q)[:, corr.joint_index]           # (P, D, 3, 3)
+        distance2 = ((rot[:, corr.key_joint] - corr.key_rotations) ** 2).sum(axis=(2, 3))
+        omega = np.exp(-distance2 / (2.0 * corr.width[corr.key_joint] ** 2)) @ corr.interpolation
+        if corr.linear is not None:
+            features = (rot - np.eye(3)).reshape(len(q), -1)
+            omega += np.concatenate([np.ones((len(q), 1)), features], axis=1) @ corr.linear
+        return omega
+
+    def pose(self, q: np.ndarray) -> np.ndarray:
+        """Posed vertices (P, V, 3) metres for poses q (P, Q)."""
+        q = np.atleast_2d(np.asarray(q, dtype=np.float64))
+        corrected = self.dress + (self.rbf_weights(q) @ self.offsets).reshape(len(q), -1, 3)
+        transforms = forward_kinematics(self.model.skeleton, q, self.bones) @ self.inverse_dress
+        blended = (self.weights @ transforms[:, :, :3].reshape(len(q), -1, 12)).reshape(len(q), -1, 3, 4)
+        return np.einsum("pvab,pvb->pva", blended[..., :3], corrected) + blended[..., 3]
 
 
 def blended_poses(poses: np.ndarray, n: int, seed: int = 0) -> np.ndarray:
@@ -125,7 +171,14 @@ def pose_section(world) -> dict:
         if not suffix:
             sample = out[:CHECKED].astype(np.float64)
         del out
-    error_um = 1e6 * float(np.abs(sample - exact.pose(batch[:CHECKED])).max())
+    reference = exact.pose(batch[:CHECKED])
+    error_um = 1e6 * float(np.abs(sample - reference).max())
+    baseline = Baseline(model, x)
+    figures["baseline_ms_per_mesh"], figures["baseline_ms_per_mesh_wall"], figures["baseline_ms_per_mesh_least"] = (
+        _per_mesh_ms(baseline, poses))
+    figures["speedup_vs_baseline_float64"] = figures["baseline_ms_per_mesh"] / figures["ms_per_mesh_float64"]
+    figures["baseline_max_rel_error"] = float(np.abs(baseline.pose(batch[:CHECKED]) - reference).max()
+                                              / np.ptp(reference, axis=1).max())
     figures |= {"float32_max_error_um": error_um, "identity_ms": identity_ms,
                 "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
                 "load_average": load, "n_vertices": model.n_vertices, "n_keys": model.correctives.n_keys,

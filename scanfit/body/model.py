@@ -150,6 +150,33 @@ class BodyModel:
     def _rbf_keys(self) -> RbfKeys:
         return RbfKeys.of(self.correctives)
 
+    @functools.cached_property
+    def _slot_joints(self) -> "_SlotJoints":
+        return _SlotJoints.of(self._kinematic_layout, self.skeleton.n_joints)
+
+
+@dataclass(frozen=True)
+class _SlotJoints:
+    """The pose rotation factors (:class:`KinematicLayout`) laid out slot by slot, each slot
+    holding only the joints with a factor in it: joint (S,) the joint of each entry, slot 0's
+    entries first, then slot 1's, ...; starts (slots + 1,) each slot's range in that list;
+    quat (nq,) and axis (na,) the entry of each quaternion and axis factor."""
+
+    joint: np.ndarray
+    starts: np.ndarray
+    quat: np.ndarray
+    axis: np.ndarray
+
+    @classmethod
+    def of(cls, kin: KinematicLayout, n_joints: int) -> "_SlotJoints":
+        slot = np.concatenate([kin.quat_slot, kin.axis_slot])
+        key = slot * n_joints + np.concatenate([kin.quat_joint, kin.axis_joint])
+        order = np.argsort(key, kind="stable")
+        entry = np.empty(len(key), dtype=np.int64)
+        entry[order] = np.arange(len(key))
+        starts = np.searchsorted(slot[order], np.arange(kin.slots + 1))
+        return cls(key[order] % n_joints, starts, entry[:len(kin.quat_slot)], entry[len(kin.quat_slot):])
+
 
 @dataclass(frozen=True)
 class _SkinChunk:
@@ -219,14 +246,21 @@ class Identity:
         """Each joint's rotation relative to its parent for poses q (P, Q): with the carrying
         angles (P, J, 3, 3) for the kinematics, and without them (P, J, 3, 3) for the RBFs (as
         :func:`scanfit.body.skeleton.local_rotations`)."""
-        kin = self.model._kinematic_layout
+        kin, slots = self.model._kinematic_layout, self.model._slot_joints
         n_p, n_j = len(q), self.model.skeleton.n_joints
-        factors = np.empty((n_p, kin.slots, n_j, 3, 3))
+        factors = np.empty((n_p, len(slots.joint), 3, 3))
         factors[:] = np.eye(3)
-        factors[:, kin.quat_slot, kin.quat_joint] = quaternion_rotations(q[:, kin.quat_dofs])
-        factors[:, kin.axis_slot, kin.axis_joint] = rodrigues(kin.axis_skew, kin.axis_skew2,
-                                                               kin.axis_scale * q[:, kin.axis_dof])
-        pose_only = functools.reduce(np.matmul, np.moveaxis(factors, 1, 0))
+        factors[:, slots.quat] = quaternion_rotations(q[:, kin.quat_dofs])
+        factors[:, slots.axis] = rodrigues(kin.axis_skew, kin.axis_skew2, kin.axis_scale * q[:, kin.axis_dof])
+        # Slot by slot, only the joints with a factor there: a joint's later slots are mostly
+        # empty, and a product with the identity is exact, so this is the full product.
+        pose_only = np.empty((n_p, n_j, 3, 3))
+        pose_only[:] = np.eye(3)
+        first = slots.starts[1]
+        pose_only[:, slots.joint[:first]] = factors[:, :first]
+        for lo, hi in zip(slots.starts[1:-1], slots.starts[2:]):
+            joints = slots.joint[lo:hi]
+            pose_only[:, joints] = pose_only[:, joints] @ factors[:, lo:hi]
         full = pose_only.copy()
         full[:, kin.bone_joint] = pose_only[:, kin.bone_joint] @ self.carrying
         return full, pose_only
