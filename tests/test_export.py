@@ -51,8 +51,7 @@ def test_the_file_holds_the_joints_every_weight_and_the_keys(setup, tmp_path):
     for j, parent in enumerate(skel.parents):
         if parent >= 0:
             assert j in doc.nodes[parent].children
-    counts = np.diff(model.weights.tocsr().indptr) - np.bincount(
-        model.weights.tocoo().row[model.weights.tocoo().data == 0], minlength=model.n_vertices)
+    counts = np.asarray((model.weights != 0).sum(axis=1)).ravel()
     prim = doc.meshes[0].primitives[0]
     sets = -(-counts.max() // 4)
     assert counts.max() > 4 and getattr(prim.attributes, f"JOINTS_{sets - 1}") is not None
