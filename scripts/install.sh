@@ -22,6 +22,30 @@ if ! ldconfig -p 2>/dev/null | grep -q 'libGL.so.1'; then
     fi
 fi
 
+# The export tests drive three.js in Debian's Chromium and import into Blender (whose glTF
+# importer needs the system numpy); node and npm install three.js and the Khronos validator.
+if [ "$mode" = --dev ] && command -v apt-get >/dev/null && [ "$(id -u)" = 0 ]; then
+    missing=""
+    for pkg in chromium blender python3-numpy nodejs npm; do
+        dpkg -s "$pkg" >/dev/null 2>&1 || missing="$missing $pkg"
+    done
+    if [ -n "$missing" ]; then
+        apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq $missing >/dev/null
+    fi
+fi
+
+# The report's viewer: three.js from npm, bundled into one script shipped as package data.
+if command -v npm >/dev/null; then
+    (cd js && npm ci --no-audit --no-fund --loglevel=error >/dev/null \
+        && ./node_modules/.bin/esbuild viewer_entry.js --bundle --format=iife --minify --log-level=warning \
+            --outfile=../scanfit/pipeline/viewer/three.bundle.js)
+elif [ "$mode" = --dev ]; then
+    echo "scanfit install: npm is missing (needed for the viewer and the export tests); install node and npm" >&2
+    exit 1
+else
+    echo "scanfit install: npm not found; the report will have no interactive viewer" >&2
+fi
+
 python3 -m venv .venv
 .venv/bin/python -m pip install --quiet --upgrade pip
 if [ "$mode" = --dev ]; then
