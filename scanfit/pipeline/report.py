@@ -31,7 +31,8 @@ class Figure:
 @dataclass
 class Section:
     """A report section: figures, tables (title, rows of (key, value)) and headline numbers,
-    or ``missing``: why it is not available."""
+    or ``missing``: why it is not available; ``html``: a block of the page's own markup (the
+    model viewer), placed after the text."""
 
     title: str
     figures: list[Figure] = field(default_factory=list)
@@ -39,6 +40,7 @@ class Section:
     headline: dict[str, float] = field(default_factory=dict)
     text: str = ""
     missing: str | None = None
+    html: str = ""
 
 
 def surface_distance_mm(vertices: np.ndarray, scan_vertices: np.ndarray, scan_faces: np.ndarray) -> np.ndarray:
@@ -258,6 +260,8 @@ def to_html(title: str, sections: list[Section], notes: list[str]) -> str:
             continue
         if s.text:
             parts.append(f"<p>{s.text}</p>")
+        if s.html:
+            parts.append(s.html)
         if s.headline:
             parts.append("<table>" + "".join(f"<tr><th>{html.escape(k)}</th><td class='v'>{v:.3f}</td></tr>"
                                              for k, v in s.headline.items()) + "</table>")

@@ -20,7 +20,7 @@ from scanfit.io.artifacts import atomic_output, load_character, load_model, load
 from scanfit.io.inputs import read_project, read_scan
 from scanfit.io.skeletons import read_poses
 from scanfit.learning import fit
-from scanfit.pipeline import report
+from scanfit.pipeline import model_viewer, report
 
 
 def _matched(bundle, project, matched_dir: Path) -> tuple[report.Section, dict]:
@@ -95,7 +95,8 @@ def _model(bundle, path: Path, project, matched: dict, skeletons: Path) -> list[
         sections.append(report.novel_pose_comparison_section(
             fit_model, body_model, few[0], novel, np.stack([poses[i].q for i in novel]) if novel else np.zeros((0, 0)),
             bundle.template.vertices))
-    return sections + [report.weight_series_section(body_model)]
+    pose_array = np.stack([p.q for p in poses.values()]) if poses else np.zeros((0, body_model.skeleton.n_pose_dofs))
+    return sections + [report.weight_series_section(body_model), model_viewer.viewer_section(body_model, pose_array)]
 
 
 def run(project_path: str | Path, work: str | Path, out: str | Path, bench: str | Path | None = None,
