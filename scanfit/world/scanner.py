@@ -12,19 +12,22 @@ at a few heights. A surface point is *observed* when some view sees it:
   pixel's first hit plus a tolerance for the surface's own slope across the pixel.
 
 The scan mesh is an isotropic remeshing of the true placed surface (so it shares no vertices
-with the template), cut down to the observed part, with a few random holes (dropouts),
+with the template; at millimetre edges, :data:`SCAN_DENSITIES`, from the surface subdivided
+first), cut down to the observed part, with a few random holes (dropouts),
 islands removed, per-vertex confidence from the best viewing angle and Gaussian noise along
 the normal. Markers are true surface points with isotropic noise, a few dropped at random.
 """
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 
 import numpy as np
 import scipy.sparse as sp
 from scipy.ndimage import minimum_filter
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial.transform import Rotation
+
+from scanfit.errors import ScanfitError
 
 
 @dataclass(frozen=True)
@@ -49,6 +52,25 @@ class ScannerConfig:
 
     def as_dict(self) -> dict:
         return asdict(self)
+
+
+# Named scan densities: the scan mesh's target edge (m). "cm" is the presets' own (about 18 500
+# vertices on an adult scan); "scanner" about 300 000, the density of a CAESAR-era whole-body
+# laser scan (Cyberware WB4) and of today's structured-light rigs; "million" about 1 000 000,
+# a photogrammetry rig's. Vertex counts scale with the body's area and the observed fraction.
+SCAN_DENSITIES: dict[str, float] = {"cm": 0.010, "scanner": 0.0023, "million": 0.00125}
+# Finer scans than this are remeshed from a subdivided surface (see :func:`remesh`).
+SUBDIVIDE_BELOW_M = 0.005
+
+
+def scanner_at_density(config: ScannerConfig, density: str) -> ScannerConfig:
+    """``config`` with the scan mesh's edge of the named density (:data:`SCAN_DENSITIES`), and
+    the smallest kept island scaled to keep its area; a ScanfitError names the known ones."""
+    if density not in SCAN_DENSITIES:
+        raise ScanfitError(f"unknown scan density {density!r}; choose one of {', '.join(SCAN_DENSITIES)}")
+    edge = SCAN_DENSITIES[density]
+    island = max(1, round(config.min_island_faces * (config.edge_m / edge) ** 2))
+    return replace(config, edge_m=edge, min_island_faces=island)
 
 
 @dataclass(frozen=True)
@@ -82,11 +104,17 @@ def stand_on_floor(vertices: np.ndarray) -> np.ndarray:
 
 
 def remesh(vertices: np.ndarray, faces: np.ndarray, edge_m: float) -> tuple[np.ndarray, np.ndarray]:
-    """Isotropic remeshing onto the same surface (new vertices), pymeshlab, ~``edge_m`` edges."""
+    """Isotropic remeshing onto the same surface (new vertices), pymeshlab, ~``edge_m`` edges;
+    below :data:`SUBDIVIDE_BELOW_M` the input is first subdivided to twice the target edge."""
     import pymeshlab
 
     ms = pymeshlab.MeshSet()
     ms.add_mesh(pymeshlab.Mesh(vertices, faces))
+    if edge_m < SUBDIVIDE_BELOW_M:
+        # Two remeshing iterations split an edge about twice: from the body's 6 mm median (up
+        # to 2.4 cm) edges they stop far short of a millimetre-scale target. Midpoint
+        # subdivision of flat triangles leaves the surface exactly as it is.
+        ms.meshing_surface_subdivision_midpoint(iterations=8, threshold=pymeshlab.PureValue(2.0 * edge_m))
     # featuredeg=180: no crease is "feature", so every vertex is moved off the input's vertices;
     # checksurfdist off: reprojection already keeps vertices on the surface, and the check
     # costs most of the time.
