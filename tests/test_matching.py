@@ -149,3 +149,20 @@ def test_marker_warp_meets_the_markers_smoothly_and_moves_rigidly_with_them():
     far = np.linalg.norm(v - on_template[0], axis=1) > 0.5
     # A thin plate fades rather than stops: far away (> 0.5 m) a little of the pull is left.
     assert np.median(offsets[far]) < 0.002 and offsets[far].max() < 0.006
+
+
+def test_scan_rim_is_the_edges_one_face_uses():
+    """ScanSurface's rim (per face edge and per vertex) is exactly mesh.boundary_edges, on a
+    sphere with holes cut out of it."""
+    sphere = trimesh.creation.icosphere(subdivisions=4, radius=0.1)
+    v, f = np.asarray(sphere.vertices), np.asarray(sphere.faces)
+    centres = v[f].mean(axis=1)
+    f = f[(np.linalg.norm(centres - v[0], axis=1) > 0.03) & (np.linalg.norm(centres - v[-1], axis=1) > 0.02)]
+    surface = mt.ScanSurface(v, f, np.ones(len(v)))
+    rim = mesh.boundary_edges(f)
+    assert len(rim) > 20
+    corners = np.stack([f, np.roll(f, -1, axis=1)], axis=2)[surface.rim_edge]
+    assert {tuple(sorted(e)) for e in corners} == {tuple(e) for e in rim}
+    expected = np.zeros(len(v), dtype=bool)
+    expected[rim.ravel()] = True
+    np.testing.assert_array_equal(surface.rim_vertex, expected)

@@ -112,7 +112,7 @@ def check_section(world: World) -> dict:
     return {"n_scans_valid": len(summary["scans"]), "seconds": time.perf_counter() - start}
 
 
-SECTIONS: tuple[str, ...] = ("world", "check", "skin_init", "ik", "match", "fit", "ppca", "pose", "export", "trend", "oracle")
+SECTIONS: tuple[str, ...] = ("world", "check", "skin_init", "ik", "match", "fit", "ppca", "pose", "export", "trend", "oracle", "perf")
 
 
 def section_function(name: str) -> Callable[[World], dict] | None:

@@ -1,0 +1,168 @@
+"""Bench section ``perf``: what a stage's job costs at scanner resolution, with its peak memory.
+
+``perf.match`` times one ``scanfit match`` job (skinned initialisation, the stage's defaults)
+on a scan of the world at three densities of :data:`scanfit.world.scanner.SCAN_DENSITIES`:
+the world's own scan (``cm``, about 18 500 vertices) and the same scan re-simulated from its
+truth (the same placed body, scanner and markers) at ``scanner`` (about 300 000) and
+``million`` (about 1 000 000). Each job runs alone in a fresh child process with one BLAS
+thread, from reading the scan to the matched template: reading the mesh, preparing its
+surface (KD-tree, faces around each vertex, rim), the initial template, the marker warp and
+the whole schedule.
+
+- ``seconds_per_scan``, ``seconds_per_scan_300k``, ``seconds_per_scan_1m``: the job's CPU
+  seconds (processor time of the child, so other work on a shared machine does not count);
+  ``ratio_300k`` the second over the first;
+- ``peak_rss_gb``, ``peak_rss_gb_300k``, ``peak_rss_gb_1m``: the child's peak resident memory
+  (GiB), the interpreter and its imports included;
+- ``density.<name>``: per density the above, wall seconds, the scan's vertex count, the seconds
+  the re-simulation took (cached under ``<world>/work/bench/perf/``) and the match's figures
+  against the truth as the ``match`` section defines them (``surface_rms_mm``, ``corr_rms_mm``,
+  ``normal_rms_mm``, ``corr_rms_mm_tangential``, ``surface_rms_mm_truth``,
+  ``coverage_rms_mm_truth``, ``heldout_landmark_rms_mm``).
+
+Markers and IK poses are the ``match`` section's (the project without the held-out landmarks).
+Figures of the paper-size corpus end to end belong here too, as ``perf.paper.*`` beside
+``perf.match`` when the world is the ``paper`` preset's.
+"""
+from __future__ import annotations
+
+import json
+import multiprocessing
+import os
+import resource
+import time
+import zlib
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import replace
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+from scanfit.bench.heldout import heldout_project
+from scanfit.bench.match import TruthScans, _figures
+from scanfit.io.artifacts import atomic_output, file_hash, load_template, load_weights
+from scanfit.io.inputs import ScanEntry, read_project
+from scanfit.io.skeletons import read_poses
+from scanfit.pipeline import match as match_stage
+from scanfit.pipeline.ik import run as run_ik
+from scanfit.pipeline.skin_init import run as run_skin_init
+from scanfit.pipeline.template import run as run_template
+from scanfit.world.build import _write_ply
+from scanfit.world.novel import body_triangles
+from scanfit.world.scanner import ScannerConfig, scan_surface, scanner_at_density
+
+# Density name -> the suffix of its keys.
+DENSITIES: dict[str, str] = {"cm": "", "scanner": "_300k", "million": "_1m"}
+FIGURES = ("surface_rms_mm", "corr_rms_mm", "normal_rms_mm", "corr_rms_mm_tangential", "surface_rms_mm_truth",
+           "coverage_rms_mm_truth", "heldout_landmark_rms_mm")
+
+
+def world_scanner(world_dir: Path) -> ScannerConfig:
+    """The scanner the world was built with (``truth/world.h5``)."""
+    with h5py.File(world_dir / "truth" / "world.h5", "r") as h5:
+        stored = json.loads(h5.attrs["scanner"])
+    return ScannerConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in stored.items()})
+
+
+def rescanned(world_dir: Path, scan_id: str, density: str, folder: Path) -> tuple[Path, dict]:
+    """The world's scan ``scan_id`` re-simulated from its truth at ``density``: the PLY path
+    under ``folder/density`` and {n_scan_vertices, simulate_seconds}, cached by the truth's
+    contents and the scanner."""
+    truth = world_dir / "truth" / "scans" / f"{scan_id}.h5"
+    config = scanner_at_density(world_scanner(world_dir), density)
+    key = file_hash(truth)[:16] + json.dumps(config.as_dict(), sort_keys=True)
+    path, info_path = folder / density / f"{scan_id}.ply", folder / density / f"{scan_id}.json"
+    if path.is_file() and info_path.is_file():
+        info = json.loads(info_path.read_text())
+        if info.pop("key") == key:
+            return path, info
+    with h5py.File(truth, "r") as h5:
+        body = h5["hm08_body"][()].astype(np.float64)
+    start = time.perf_counter()
+    rng = np.random.default_rng([zlib.crc32(scan_id.encode()), list(DENSITIES).index(density)])
+    scan = scan_surface(body, body_triangles(), config, rng)
+    info = {"n_scan_vertices": len(scan.vertices), "simulate_seconds": time.perf_counter() - start}
+    path.parent.mkdir(parents=True, exist_ok=True)
+    _write_ply(path, scan.vertices, scan.faces, scan.confidence)
+    with atomic_output(info_path) as tmp:
+        tmp.write_text(json.dumps(info | {"key": key}))
+    return path, info
+
+
+def match_job(entry: ScanEntry, known: tuple[str, ...], template_path: Path, weights_path: Path,
+              skeletons_path: Path) -> dict:
+    """One match job (run in the child): the matched vertices (V, 3) and confidence (V,), its
+    CPU and wall seconds from reading the scan on, and the process's peak RSS in GiB."""
+    bundle = load_template(template_path)
+    weights = load_weights(weights_path, bundle)
+    pose = read_poses(skeletons_path, bundle)[entry.id]
+    cpu, wall = time.process_time(), time.perf_counter()
+    result, _ = match_stage.match_scan(entry, known, bundle, "skinned", weights, pose)
+    return {"vertices": result.vertices, "confidence": result.confidence,
+            "cpu_seconds": time.process_time() - cpu, "wall_seconds": time.perf_counter() - wall,
+            "peak_rss_gb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2 ** 20}
+
+
+def in_child(function, *args) -> dict:
+    """``function(*args)`` in a fresh (spawned) child process with one BLAS thread."""
+    saved = {k: os.environ.get(k) for k in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")}
+    os.environ.update({k: "1" for k in saved})
+    try:
+        with ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("spawn")) as pool:
+            return pool.submit(function, *args).result()
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+
+
+def _bench_inputs(world) -> tuple[Path, Path, Path, Path]:
+    """The held-out project, template, weights and IK poses the match section uses, made when missing."""
+    folder = world.bench
+    project = heldout_project(world.project, folder / "heldout-project")
+    template_path, weights_path, skeletons_path = (folder / n for n in ("template.h5", "weights.h5", "skeletons.h5"))
+    if not template_path.is_file():
+        run_template(template_path)
+    if not weights_path.is_file():
+        run_skin_init(template_path, weights_path)
+    if not skeletons_path.is_file():
+        run_ik(project, template_path, skeletons_path, progress=False)
+    return project, template_path, weights_path, skeletons_path
+
+
+def match_figures(world, densities: tuple[str, ...] = tuple(DENSITIES)) -> dict:
+    """The ``perf.match`` figures (see the module) on the world's first scan at ``densities``."""
+    project, template_path, weights_path, skeletons_path = _bench_inputs(world)
+    config = read_project(project)
+    _, entry = config.scans[0]
+    bundle = load_template(template_path)
+    truths = TruthScans(world.folder, body_triangles(), bundle.template.source_vertex)
+    out: dict = {"scan": entry.id, "density": {}}
+    for density in densities:
+        info = {"n_scan_vertices": None, "simulate_seconds": 0.0}
+        job_entry = entry
+        if density != "cm":
+            mesh, info = rescanned(world.folder, entry.id, density, world.bench / "perf")
+            job_entry = replace(entry, mesh=mesh, confidence=None)
+        job = in_child(match_job, job_entry, config.marker_names, template_path, weights_path, skeletons_path)
+        figures = _figures({entry.id: (job["vertices"], job["confidence"], job["wall_seconds"], job["cpu_seconds"])},
+                           truths, bundle.template)
+        if info["n_scan_vertices"] is None:
+            with h5py.File(world.truth / "scans" / f"{entry.id}.h5", "r") as h5:
+                info["n_scan_vertices"] = int(h5.attrs["n_scan_vertices"])
+        out["density"][density] = info | {"seconds_per_scan": job["cpu_seconds"], "wall_seconds": job["wall_seconds"],
+                                          "peak_rss_gb": job["peak_rss_gb"]} | {k: figures[k] for k in FIGURES}
+        suffix = DENSITIES[density]
+        out[f"seconds_per_scan{suffix}"] = job["cpu_seconds"]
+        out[f"peak_rss_gb{suffix}"] = job["peak_rss_gb"]
+    if "cm" in out["density"] and "scanner" in out["density"]:
+        out["ratio_300k"] = out["seconds_per_scan_300k"] / out["seconds_per_scan"]
+    return out
+
+
+def perf_section(world) -> dict:
+    """Bench section: ``perf.match`` (see the module)."""
+    return {"match": match_figures(world)}
