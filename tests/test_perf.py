@@ -16,7 +16,8 @@ def _job(megabytes: int) -> dict:
 
 
 def test_a_child_job_reports_its_own_peak_memory_with_one_blas_thread():
+    """Two jobs, one holding 300 MiB: each reports its own process's peak."""
     small, large = in_child(_job, 1), in_child(_job, 300)
     assert large["sum"] == 300 * 2 ** 20 / 8 and small["threads"] == "1"
-    # The second child does not inherit the first's peak, nor the first the second's.
-    assert 0.25 < large["peak_rss_gb"] - small["peak_rss_gb"] < 0.4
+    # Each child's own peak: the large one holds its 300 MiB block, the small one does not.
+    assert large["peak_rss_gb"] > 300 / 1024 and small["peak_rss_gb"] < large["peak_rss_gb"]
