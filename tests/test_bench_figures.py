@@ -46,7 +46,7 @@ def _figures(tmp_path: Path, sphere, result: np.ndarray, true_markers: np.ndarra
     body = np.asarray(sphere.vertices)
     world = _truth_world(tmp_path, body, true_markers)
     truths = bench_match.TruthScans(world, np.asarray(sphere.faces), np.arange(len(body)))
-    return bench_match._figures({"a": (result, np.ones(len(result)), 1.0, 1.0)}, truths, template)
+    return bench_match.method_figures({"a": (result, np.ones(len(result)), 1.0, 1.0)}, truths, template)
 
 
 def _template(sphere) -> SimpleNamespace:

@@ -159,7 +159,7 @@ COMPARED = ("surface_rms_mm", "corr_rms_mm", "corr_rms_mm_posed", "normal_rms_mm
             "n_scans")
 
 
-def _figures(results: dict[str, tuple[np.ndarray, np.ndarray, float, float]], truths: TruthScans,
+def method_figures(results: dict[str, tuple[np.ndarray, np.ndarray, float, float]], truths: TruthScans,
              template, heldout: tuple[str, ...] = HELDOUT_LANDMARKS) -> dict[str, float]:
     """Figures of one method from scan id -> (vertices (V, 3), confidence (V,), wall seconds,
     processor seconds) of ``template`` (its faces and markers), the landmarks ``heldout`` scored."""
@@ -258,7 +258,7 @@ def bench_figures(template_path: str | Path, weights_path: str | Path, skeletons
     truths = TruthScans(world_dir, body_triangles(), bundle.template.source_vertex)
 
     def figures(results: dict) -> dict:
-        return _figures(results, truths, bundle.template, heldout)
+        return method_figures(results, truths, bundle.template, heldout)
 
     def ours_on(subset: tuple[str, ...]) -> dict:
         same = figures({k: v for k, v in ours.items() if k in subset})

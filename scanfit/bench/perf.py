@@ -40,7 +40,7 @@ import h5py
 import numpy as np
 
 from scanfit.bench.heldout import heldout_project
-from scanfit.bench.match import TruthScans, _figures
+from scanfit.bench.match import TruthScans, method_figures
 from scanfit.io.artifacts import atomic_output, file_hash, load_template, load_weights
 from scanfit.io.inputs import ScanEntry, read_project
 from scanfit.io.skeletons import read_poses
@@ -148,7 +148,7 @@ def match_figures(world, densities: tuple[str, ...] = tuple(DENSITIES)) -> dict:
             mesh, info = rescanned(world.folder, entry.id, density, world.bench / "perf")
             job_entry = replace(entry, mesh=mesh, confidence=None)
         job = in_child(match_job, job_entry, config.marker_names, template_path, weights_path, skeletons_path)
-        figures = _figures({entry.id: (job["vertices"], job["confidence"], job["wall_seconds"], job["cpu_seconds"])},
+        figures = method_figures({entry.id: (job["vertices"], job["confidence"], job["wall_seconds"], job["cpu_seconds"])},
                            truths, bundle.template)
         if info["n_scan_vertices"] is None:
             with h5py.File(world.truth / "scans" / f"{entry.id}.h5", "r") as h5:
