@@ -208,3 +208,48 @@ def test_smoothness_operator_is_eq_11(setup):
     keep = np.isin(corr.offset_key, np.unique(corr.offset_key)[:5])
     got = ((op @ np.where(keep[:, None], offsets, 0.0)) ** 2).sum()
     np.testing.assert_allclose(got, expected, rtol=1e-12)
+
+
+
+
+def test_the_zero_keys_sit_at_the_standard_pose_where_offsets_vanish(setup):
+    from scipy.spatial.transform import Rotation
+
+    bundle, poses, _ = setup
+    skel = bundle.skeleton
+    rng = np.random.default_rng(4)
+    standing = rng.normal(scale=0.15, size=(3, skel.n_pose_dofs))
+    standing[:, :3] = 0.0
+    corr = cv.build_correctives(skel, poses, bundle.deformation, bundle.deformation_names,
+                                bundle.template.mirror, dress_poses=standing)
+    rel = local_rotations(skel, standing)
+    nudges = Rotation.from_rotvec(rng.normal(scale=0.02, size=(20, 3))).as_matrix()
+    for d, j in enumerate(corr.joint_index):
+        zero = corr.dress_rotations[d]
+        np.testing.assert_allclose(zero, corr.key_rotations[corr.key_joint == d][0])
+        np.testing.assert_allclose(zero.T @ zero, np.eye(3), atol=1e-12)
+        # The chordal mean of the joint's standing rotations: no nearby rotation is nearer their average.
+        average = rel[:, j].mean(axis=0)
+        assert np.linalg.norm(zero - average) <= np.linalg.norm(zero @ nudges - average, axis=(1, 2)).min()
+    # The non-zero keys stay mirror images of each other (the offsets' mirror layout).
+    flip = np.diag([-1.0, 1.0, 1.0])
+    for d, j in enumerate(corr.joint_index):
+        partner = list(corr.joint_index).index(skel.joint_mirror[j])
+        mine, theirs = (corr.key_rotations[corr.key_joint == e][1:] for e in (d, partner))
+        if len(mine):
+            assert cv.chordal_angles((flip @ mine @ flip)[:, None], theirs[None]).min(axis=1).max() < 1e-9
+    # One standard scan: in its pose every joint sits at its zero key, the weights are the
+    # zero keys' alone and no offsets move the dress shape, however asymmetric the pose.
+    own = cv.build_correctives(skel, poses, bundle.deformation, bundle.deformation_names,
+                               bundle.template.mirror, dress_poses=standing[:1])
+    omega, _ = cv.rbf_weights(own, skel, standing[:1], derivatives=False)
+    zero_keys = np.concatenate([[0], np.cumsum(own.keys_per_joint())[:-1]])
+    np.testing.assert_allclose(omega[0, zero_keys], 1.0, atol=1e-9)
+    dress = bundle.template.vertices
+    offsets = rng.normal(scale=0.01, size=(own.n_offsets, 3))
+    assert np.abs(cv.corrected_dress(own, dress, offsets, omega)[0] - dress).max() < 1e-9
+    # Keys at the rest pose instead move it.
+    rest = cv.build_correctives(skel, poses, bundle.deformation, bundle.deformation_names, bundle.template.mirror)
+    omega, _ = cv.rbf_weights(rest, skel, standing[:1], derivatives=False)
+    offsets = rng.normal(scale=0.01, size=(rest.n_offsets, 3))
+    assert np.abs(cv.corrected_dress(rest, dress, offsets, omega)[0] - dress).max() > 1e-3

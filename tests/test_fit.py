@@ -174,3 +174,32 @@ def test_keys_are_chosen_again_from_the_fitted_poses():
         else:
             assert len(calls) == 1 and fitter.model is start_model
     assert ends[True] < ends[False], ends
+
+
+def test_the_standard_scan_stays_at_the_zero_keys_with_no_correction():
+    """Keys re-chosen with their zero keys at the standard scan's fitted pose (as ``scanfit
+    fit`` does): the stages with offsets hold that pose, so the standard scan is the dress
+    shape skinned with no correction while the other scans are corrected."""
+    bundle = fs.template_bundle()
+    syn = fs.make(bundle, n_scans=3, pose_error=0.15)
+    std = syn.data.standard
+    calls = []
+
+    def rekey(poses):
+        calls.append(poses.copy())
+        return fit.keyed_model(bundle, poses, fit.standard_poses(poses, std))
+
+    start_model = fit.keyed_model(bundle, syn.start.poses, fit.standard_poses(syn.start.poses, std))
+    start = replace(syn.start, offsets=np.zeros((start_model.correctives.n_offsets, 3)))
+    settings = fit.FitSettings(iterations=(5, 10, 25, 10), segment=15)
+    fitter = fit.Fitter(start_model, syn.data, fit.FitState(0, 0, start, fit.Variances()), settings, rekey)
+    while not fitter.state.done:
+        fitter.step()
+    char = fitter.state.char
+    assert len(calls) == 1
+    np.testing.assert_allclose(char.poses[std], calls[0][std], rtol=0, atol=1e-12)
+    move = np.abs(fit.posed(fitter.model, char) - fit.posed(fitter.model, char, use_offsets=False))
+    assert move[std].max() < 1e-9
+    assert move[[p for p in range(len(char.poses)) if p != std]].max() > 1e-3
+    energies = [row[2] for row in fitter.state.log if row[0] < len(fit.SCHEDULE) - 1]
+    assert np.all(np.diff(energies) <= 1e-9 * abs(energies[0]))

@@ -96,11 +96,15 @@ def test_character_sections_embed_pictures(synthetic):
     s = synthetic
     t = s.bundle.template
     sections = report.character_section("syn", s.model, s.truth, ["a", "b", "c"], s.data.targets,
-                                        s.data.confidence, t.vertices, t.faces, ["d", "e"], s.truth.poses[:2])
-    assert [len(x.figures) for x in sections] == [1, 2] and not any(x.missing for x in sections)
+                                        s.data.confidence, t.vertices, t.faces, ["d", "e"], s.truth.poses[:2],
+                                        standard=0)
+    assert [len(x.figures) for x in sections] == [1, 3] and not any(x.missing for x in sections)
+    moved = 1e3 * np.linalg.norm(fit.posed(s.model, s.truth)[0] - fit.posed(s.model, s.truth, use_offsets=False)[0],
+                                 axis=1)
+    assert np.isclose(sections[1].headline["corrective move in the standard pose, mm RMS"], report.rms(moved))
     page = report.to_html("test", sections, [])
     images = re.findall(r"src='data:image/png;base64,([A-Za-z0-9+/=]+)'", page)
-    assert len(images) == 3 and png_pixels(base64.b64decode(images[0])).shape[0] > 50
+    assert len(images) == 4 and png_pixels(base64.b64decode(images[0])).shape[0] > 50
     assert "http" not in page
 
 

@@ -13,7 +13,7 @@ import stage_runner as runner
 from scanfit.errors import ScanfitError
 from scanfit.io.artifacts import read_artifact
 from scanfit.learning import fit
-from scanfit.pipeline.fit import make_job, run_job, write_character
+from scanfit.pipeline.fit import make_job, rekeyed_model, run_job, write_character
 
 SCRIPT = """
 import sys
@@ -111,7 +111,7 @@ def test_a_checkpoint_after_the_keys_were_chosen_again_resumes_on_its_own_keys(t
     assert run_job(job, whole, echo=said.append) == 0
     assert any("keys chosen again" in m for m in said)
     fitter = fit.Fitter(job.model, job.data, fit.FitState(0, 0, job.start, fit.Variances()), settings,
-                        rekey=lambda poses: fit.keyed_model(job.bundle, poses))
+                        rekey=lambda poses: rekeyed_model(job, poses))
     while (fitter.state.stage, fitter.state.spent) < (2, 1):  # one segment into stage 2, the first with k
         fitter.step()
     assert fitter.model is not job.model

@@ -21,6 +21,9 @@
   their own fits on the same training scans; ``surface_rms_mm`` / ``surface_rms_mm_ssd`` (and
   ``*_arm``) are the held-out scans' distances to their true posed surfaces, as
   ``{"mean", "std", "n"}`` over the held-out scans;
+- ``standard_pose_corrective_rms_mm`` (``_max_mm``): how far the correctives move the
+  character in its standard scan's fitted pose (posed with and without k, all vertices): the
+  shape the offsets carry where the dress shape alone should be the person (§4.1.3-4.1.4);
 - ``settings``: the fit schedule the section ran, the stage's default (``settings_equal_run``).
 """
 from __future__ import annotations
@@ -99,6 +102,19 @@ def heldout_figures(model: fit.Model, chars: dict[str, fit.Character], targets: 
             per_scan[scan_id] |= {"farthest_joint": corr.joints[d], "farthest_key_deg": float(angles[h, d])}
         out["heldout_per_scan"] = per_scan
     return out
+
+
+def standard_pose_corrective_mm(model: fit.Model, chars: list[fit.Character], standards: list[int]
+                                ) -> dict[str, float]:
+    """RMS and max (mm) over all vertices of the correctives' move (posed with minus without the
+    offsets) in each character's standard scan pose (``standards``: its row in char.poses)."""
+    moves = []
+    for char, std in zip(chars, standards, strict=True):
+        one = replace(char, poses=char.poses[std:std + 1])
+        moves.append(np.linalg.norm(fit.posed(model, one)[0] - fit.posed(model, one, use_offsets=False)[0], axis=1))
+    moves = 1e3 * np.concatenate(moves)
+    return {"standard_pose_corrective_rms_mm": float(np.sqrt((moves ** 2).mean())),
+            "standard_pose_corrective_max_mm": float(moves.max())}
 
 
 def train_figures(model: fit.Model, data: fit.FitData, char: fit.Character,
@@ -202,6 +218,7 @@ def fit_section(world, iterations: tuple[int, ...] = FIT_ITERATIONS, subject: st
     figures |= heldout_figures(model, candidates, held.data.targets, held.data.confidence,
                                np.stack([poses[i].q for i in held.scan_ids]), arm_mask(job.bundle), held.scan_ids)
     figures["train_rms_mm_ssd"] = train_figures(models["_ssd"], job.data, chars["_ssd"].char)["train_rms_mm"]
+    figures |= standard_pose_corrective_mm(model, [state.char], [job.data.standard])
     v = state.var
     figures |= {"seconds": seconds[""][0], "seconds_ssd": seconds["_ssd"][0],
                 "cpu_seconds": seconds[""][1], "cpu_seconds_ssd": seconds["_ssd"][1],

@@ -41,6 +41,8 @@ variables") when one is there: the workflow's ``characters/<id>.h5``, else the f
   ``identity`` (``identity_arm``) part: how far those targets' effect is from the many-pose
   subject's own in the same poses, the most a model of their identity dependence can gain
   over single_person.
+- ``standard_pose_corrective_rms_mm`` (``_max_mm``): how far each training subject's k(x) moves
+  it in its standard scan's fitted pose, all vertices (:func:`scanfit.bench.fit.standard_pose_corrective_mm`).
 Reads ``truth/`` — for benchmarking only.
 """
 from __future__ import annotations
@@ -52,7 +54,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from scanfit.bench.fit import arm_mask
+from scanfit.bench.fit import arm_mask, standard_pose_corrective_mm
 from scanfit.body.landmarks import CAESAR_LANDMARKS
 from scanfit.body.skeleton import forward_kinematics
 from scanfit.geometry import mesh
@@ -245,6 +247,7 @@ def model_figures(world, model_path, character_path=None, folder: Path | None = 
     structure = fit_structure(body, bundle)
     with h5py.File(model_path, "r") as h5:
         train_rms, status = float(h5.attrs["rms_mm"]), str(h5.attrs["status"])
+        scan_ids, fitted = [i.decode() for i in h5["ppca/scan_ids"][()]], h5["ppca/poses"][()]
     held = [s for s in proj.subjects if s.id not in body.subject_ids]
 
     def truth_of(scan_id, *names):
@@ -272,6 +275,11 @@ def model_figures(world, model_path, character_path=None, folder: Path | None = 
              for s in trained]
     figures = {"train_rms_mm": train_rms, "novel_subject_rms_mm": _rms_mm(sq_match),
                "novel_subject_truth_rms_mm": _rms_mm(sq_truth)}
+    standard_of, weights, standing = {s.id: s.standard_scan for s in proj.subjects}, pattern_weights(structure, body.weights), []
+    for sid in body.subject_ids:
+        dress, bones, offsets = body.character(body.subject(sid))
+        standing.append(fit.Character(dress, bones, fitted[[scan_ids.index(standard_of[sid])]], weights, offsets))
+    figures |= standard_pose_corrective_mm(structure, standing, [0] * len(standing))
     character_offsets = None
     if character_path is not None:
         character_offsets = load_character(character_path, bundle)[1].char.offsets

@@ -34,11 +34,22 @@ Choices beyond the paper:
   fits the training scans better but the held-out scans worse (docs/benchmarks.md);
 - the offsets of the zero key are fixed at zero: at the dress pose the corrected shape is v̄'
   itself, otherwise v̄' and k_{j,0} could trade off freely;
-- key sets are mirror-symmetric: a joint's pool of rotations includes its mirror joint's
-  rotations seen through the sagittal mirror (S R S, S = diag(-1, 1, 1)), a left joint's
-  keys are the mirror images of its right partner's, and the key set of a joint on the
-  mid-plane (neck, back, waist) is closed under the mirror, so that every offset has a mirror
-  image (key S R S, mirror vertex) and offsets can be mirrored (§4.1.5).
+- the dress pose of the correctives (each joint's zero key) is the standard scans' pose, not
+  the skeleton's rest pose q = 0 (MakeHuman's, arms 45° down and elbows bent, in which no scan
+  is taken): the paper initialises and trusts the dress shape in the standard scan (§4.1.3-
+  4.1.4), and with the zero key there the standard scan is v̄' skinned with almost no
+  correction, so that v̄' is the person and the offsets describe only what pose adds. Keys at
+  the rest pose left v̄' and the offsets to trade off in every scan, held apart only by the
+  offsets' prior (the correctives moved the standard scan by 7 mm RMS, docs/benchmarks.md);
+  the fit holds the standard scan's pose once the offsets enter (:mod:`scanfit.learning.fit`),
+  so that it stays at the zero keys;
+- key sets are mirror-symmetric but for the zero keys: a joint's pool of rotations includes
+  its mirror joint's rotations seen through the sagittal mirror (S R S, S = diag(-1, 1, 1)), a
+  left joint's non-zero keys are the mirror images of its right partner's, and those of a
+  joint on the mid-plane (neck, back, waist) are closed under the mirror, so that every offset
+  has a mirror image (key S R S, mirror vertex) and offsets can be mirrored (§4.1.5). Zero
+  keys carry no offsets and sit at each joint's own standing rotation, which a person holds
+  asymmetrically (the clavicles and arm twists by 7-13°, docs/benchmarks.md).
 
 Shapes: P poses, Q pose DOFs, V vertices, D corrective joints, C keys over all joints,
 N offset rows (one per (joint, non-zero key, vertex in the region)). Metres and radians.
@@ -50,6 +61,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import scipy.sparse as sp
+from scipy.spatial.transform import Rotation
 
 from scanfit.body.skeleton import Skeleton, local_rotation_jacobian, local_rotations
 from scanfit.geometry import mesh
@@ -98,6 +110,13 @@ class Correctives:
     def n_offsets(self) -> int:
         return len(self.offset_vertex)
 
+    @property
+    def dress_rotations(self) -> np.ndarray:
+        """(D, 3, 3) each corrective joint's rotation relative to its parent in the dress pose:
+        its zero key, where its offsets vanish."""
+        first = np.concatenate([[0], np.cumsum(self.keys_per_joint())[:-1]])
+        return self.key_rotations[first]
+
     def keys_per_joint(self) -> np.ndarray:
         """(D,) number of keys of each corrective joint, zero key included."""
         return np.bincount(self.key_joint, minlength=len(self.joints))
@@ -141,19 +160,29 @@ def chordal_angles(ra: np.ndarray, rb: np.ndarray) -> np.ndarray:
     return 2.0 * np.arcsin(np.clip(chord, 0.0, 1.0))
 
 
-def choose_keys(pool: np.ndarray, radius: float, mirror_closed: bool = False) -> np.ndarray:
-    """Greedy farthest-point key rotations: the identity first, then the pooled rotation
-    farthest from every key so far, until all are within ``radius``.
+def _about_x(rotation: np.ndarray) -> np.ndarray:
+    """(3, 3): the rotation about x nearest ``rotation`` (3, 3); rotations about x are the
+    self-mirror ones (S R S = R)."""
+    return Rotation.from_rotvec([Rotation.from_matrix(rotation).as_rotvec()[0], 0.0, 0.0]).as_matrix()
 
-    pool: (P, 3, 3) observed rotations. mirror_closed: every key comes with its mirror image
-    S R S (for a joint on the mid-plane; ``pool`` should then be mirror-closed too); a key
+
+def choose_keys(pool: np.ndarray, radius: float, mirror_closed: bool = False,
+                zero_key: np.ndarray | None = None, zero_image: np.ndarray | None = None) -> np.ndarray:
+    """Greedy farthest-point key rotations: the zero key first (default the identity), then
+    the pooled rotation farthest from every key so far, until all are within ``radius``.
+
+    pool: (P, 3, 3) observed rotations. mirror_closed: every non-zero key comes with its mirror
+    image S R S (for a joint on the mid-plane; ``pool`` should then be mirror-closed too); a key
     within ``radius`` of its own image is replaced by the nearby self-mirror rotation (about
-    x), so that no two keys are closer than about half the radius. Returns (K, 3, 3), K >= 1.
+    x), so that no two keys are closer than about half the radius. zero_image: (3, 3) the
+    mirror image of the partner joint's zero key (of its own for a mid-plane joint), counted
+    as covering the pool but not returned: the non-zero keys are mirrored onto the partner, so
+    none may fall on its zero key. Returns (K, 3, 3), K >= 1.
     """
-    from scipy.spatial.transform import Rotation
-
-    keys = [np.eye(3)]
+    keys = [np.eye(3) if zero_key is None else np.asarray(zero_key, dtype=np.float64)]
     nearest = chordal_angles(pool, keys[0])
+    if zero_image is not None:
+        nearest = np.minimum(nearest, chordal_angles(pool, zero_image))
     while len(pool) and nearest.max() > radius:
         new = [pool[int(np.argmax(nearest))]]
         if mirror_closed:
@@ -161,8 +190,7 @@ def choose_keys(pool: np.ndarray, radius: float, mirror_closed: bool = False) ->
             if chordal_angles(new[0], image) > radius:
                 new.append(image)
             else:
-                # Self-mirror rotations (S R S = R) near the identity are those about x.
-                new = [Rotation.from_rotvec([Rotation.from_matrix(new[0]).as_rotvec()[0], 0.0, 0.0]).as_matrix()]
+                new = [_about_x(new[0])]
         for key in new:
             keys.append(key)
             nearest = np.minimum(nearest, chordal_angles(pool, key))
@@ -170,13 +198,16 @@ def choose_keys(pool: np.ndarray, radius: float, mirror_closed: bool = False) ->
 
 
 def _mirror_key_index(keys: np.ndarray) -> np.ndarray:
-    """(K,) index of each key's mirror image S R S in a mirror-closed key set (K, 3, 3)."""
-    images = _MIRROR @ keys @ _MIRROR
-    distance = chordal_angles(images[:, None], keys[None])
+    """(K,) index of each key's mirror image S R S in a key set (K, 3, 3) whose non-zero keys
+    are mirror-closed; the zero key (first, no offsets) is its own."""
+    if len(keys) == 1:
+        return np.zeros(1, dtype=np.int64)
+    images = _MIRROR @ keys[1:] @ _MIRROR
+    distance = chordal_angles(images[:, None], keys[None, 1:])
     index = distance.argmin(axis=1)
-    if distance[np.arange(len(keys)), index].max() > 1e-9:
+    if distance[np.arange(len(index)), index].max() > 1e-9:
         raise ValueError("build_correctives: a mid-plane joint's keys are not mirror-closed")
-    return index
+    return np.concatenate([[0], 1 + index])
 
 
 def _axial_map() -> np.ndarray:
@@ -207,19 +238,32 @@ def _kernel(rotations: np.ndarray, keys: np.ndarray, width: float) -> np.ndarray
     return np.exp(-sq / (2.0 * width ** 2))
 
 
+def mean_rotation(rotations: np.ndarray) -> np.ndarray:
+    """(3, 3): the chordal mean of rotations (M, 3, 3), the rotation nearest their average."""
+    u, _, vt = np.linalg.svd(rotations.sum(axis=0))
+    return u @ np.diag([1.0, 1.0, np.linalg.det(u @ vt)]) @ vt
+
+
 def build_correctives(skeleton: Skeleton, poses: np.ndarray, deformation: np.ndarray,
                       deformation_names: tuple[str, ...], mirror: np.ndarray,
-                      width_factor: float = WIDTH_FACTOR, linear: bool = True) -> Correctives:
+                      width_factor: float = WIDTH_FACTOR, linear: bool = True,
+                      dress_poses: np.ndarray | None = None) -> Correctives:
     """Keys from observed poses and the offset layout over the deformation regions.
 
     poses: (P, Q) observed poses; deformation: (V, D) bool regions (the template's) named
     ``deformation_names`` (skeleton joints); mirror: (V,) mirror vertex of each vertex.
     width_factor: RBF width as a multiple of the joint's key radius; linear: with the linear
-    part of the cardinal weights (module docstring), else Gaussians alone.
+    part of the cardinal weights (module docstring), else Gaussians alone. dress_poses: (M, Q)
+    the standard (standing) scans' poses: each joint's zero key, where its offsets vanish, is
+    the chordal mean of its rotations there (the dress pose of the correctives; for one
+    standard scan its own rotation, so that the scan is the dress shape skinned with no
+    correction at all); None: the rest pose q = 0. Only the non-zero keys are mirror images of
+    each other.
     """
     names = tuple(deformation_names)
     joint_index = np.array([skeleton.index(n) for n in names], dtype=np.int64)
     rel = local_rotations(skeleton, np.asarray(poses, dtype=np.float64))      # (P, J, 3, 3)
+    rel_dress = None if dress_poses is None else local_rotations(skeleton, np.atleast_2d(dress_poses))
     radius = np.array([SHOULDER_RADIUS if "shoulder" in n else RADIUS for n in names])
     partner = [names.index(skeleton.joint_names[skeleton.joint_mirror[j]]) for j in joint_index]
     keys: list[np.ndarray | None] = [None] * len(names)
@@ -228,9 +272,14 @@ def build_correctives(skeleton: Skeleton, poses: np.ndarray, deformation: np.nda
             continue
         jm = joint_index[partner[d]]
         pool = np.concatenate([rel[:, j], _MIRROR @ rel[:, jm] @ _MIRROR])
-        keys[d] = choose_keys(pool, radius[d], mirror_closed=partner[d] == d)
+        zero = None if rel_dress is None else (mean_rotation(rel_dress[:, j]), mean_rotation(rel_dress[:, jm]))
+        keys[d] = choose_keys(pool, radius[d], mirror_closed=partner[d] == d, zero_key=None if zero is None else zero[0],
+                              zero_image=None if zero is None else _MIRROR @ zero[1] @ _MIRROR)
         if partner[d] != d:
+            # The partner's keys are the mirror images of these but its zero key, its own
+            # standing rotation: a zero key carries no offsets, so it needs no mirror image.
             keys[partner[d]] = _MIRROR @ keys[d] @ _MIRROR
+            keys[partner[d]][0] = np.eye(3) if zero is None else zero[1]
     width = radius * width_factor
     key_joint = np.concatenate([np.full(len(k), d) for d, k in enumerate(keys)])
     first_key = np.concatenate([[0], np.cumsum([len(k) for k in keys])])

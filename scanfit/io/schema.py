@@ -27,7 +27,9 @@ _CORRECTIVE_LAYOUT = {
     "correctives/joints": "(D,) str: corrective joints (the template's deformation_names)",
     "correctives/width": "(D,) float64, rad: RBF widths",
     "correctives/key_joint": "(C,) int64: corrective joint of each key, zero key first",
-    "correctives/key_rotations": "(C, 3, 3) float64: key rotations relative to the parent",
+    "correctives/key_rotations": ("(C, 3, 3) float64: key rotations relative to the parent; each joint's zero "
+                                  "key is its rotation in the dress pose of the correctives (the standard "
+                                  "scans'), where its offsets vanish"),
     "correctives/interpolation": ("(C, C) float64: the Gaussians' interpolation K^-1 (I - F L) per joint "
                                   "(block diagonal); beside it the optional correctives/linear, (1 + 9D, C) "
                                   "float64: the RBFs' linear part L on [1, vec(R_j - I)] (absent: Gaussians alone)"),
@@ -120,7 +122,7 @@ SCHEMAS: dict[str, Schema] = {
         ),
         Schema(
             "character",
-            1,
+            2,  # 2: the corrective zero keys sit at the standard scan's pose, not at the rest pose
             {
                 "dress": "(V, 3) float64, metres: dress shape v̄ (without correctives)",
                 "bones": "(B,) float64, metres / radians: bone DOFs b",
@@ -142,7 +144,7 @@ SCHEMAS: dict[str, Schema] = {
         ),
         Schema(
             "model",
-            1,
+            2,  # 2: the corrective zero keys sit at the standard scans' pose, not at the rest pose
             {
                 "skeleton/joint_centre_names": "(C,) str: MakeHuman joint-cube names",
                 "skeleton/joint_centres": "(C, 3) float64, metres: the template's dress-pose joint centres",

@@ -69,15 +69,16 @@ def scan_system(model: Model, data: FitData, char: Character, var: Variances, p:
 
 
 def solve_poses(model: Model, data: FitData, char: Character, var: Variances, iterations: int = 4,
-                trust_standard: bool = True, tolerance: float = 0.0) -> Character:
+                trust_standard: bool = True, tolerance: float = 0.0, held: tuple[int, ...] = ()) -> Character:
     """Levenberg-Marquardt on each scan's pose alone (the data term and, for the standard scan,
     eq. 9 only involve that pose), the rest of ``char`` fixed. Exact Jacobians; a step is
     kept only if it lowers the scan's energy, so the total energy never rises. Trial steps
     evaluate the residual alone; the Jacobian is formed only where the next step needs it. A
-    scan stops early once a step lowers its energy by less than ``tolerance`` (relative)."""
+    scan stops early once a step lowers its energy by less than ``tolerance`` (relative).
+    held: scans whose poses stay as they are."""
     weights = data.data_weights(trust_standard)
     poses = char.poses.copy()
-    for p in range(len(poses)):
+    for p in (p for p in range(len(poses)) if p not in held):
         lam = 1e-3
         r, jac = scan_system(model, data, replace(char, poses=poses), var, p, weights)
         for it in range(iterations):

@@ -101,11 +101,18 @@ def template_model(bundle, correctives: cv.Correctives, skeleton: Skeleton | Non
     return build_model(skeleton or bundle.skeleton, t.faces, t.mirror, bundle.influence, t.umbrella, correctives)
 
 
-def keyed_model(bundle, poses: np.ndarray) -> Model:
+def keyed_model(bundle, poses: np.ndarray, dress_poses: np.ndarray | None = None) -> Model:
     """:func:`template_model` whose corrective keys are chosen from poses (S, Q), radians, over
-    the bundle's deformation regions."""
+    the bundle's deformation regions, their zero keys at the standard scans' poses
+    ``dress_poses`` (M, Q) (None: at the rest pose; :func:`scanfit.body.correctives.build_correctives`)."""
     return template_model(bundle, cv.build_correctives(bundle.skeleton, poses, bundle.deformation,
-                                                       bundle.deformation_names, bundle.template.mirror))
+                                                       bundle.deformation_names, bundle.template.mirror,
+                                                       dress_poses=dress_poses))
+
+
+def standard_poses(poses: np.ndarray, standard: int | None) -> np.ndarray | None:
+    """(1, Q) the standard scan's pose among poses (S, Q), None without a standard scan."""
+    return None if standard is None else poses[standard:standard + 1]
 
 
 @dataclass(frozen=True, eq=False)

@@ -13,7 +13,10 @@ in the stages that fit them) exactly (:mod:`scanfit.learning.block_solvers`,
 :mod:`scanfit.learning.offsets`), then runs L-BFGS-B (weights bounded to [0, 1]) on the stage's
 other blocks for a fixed number of iterations from a fresh memory
 (:mod:`scanfit.learning.lbfgs`), so that a run stopped between rounds and resumed gives the
-same iterates as an uninterrupted one (:class:`Fitter`). The schedule of §4.2.3: q and v̄,
+same iterates as an uninterrupted one (:class:`Fitter`). The corrective keys' zero keys sit at
+the standard scan's pose (:func:`scanfit.body.correctives.build_correctives`), which the
+stages with offsets hold fixed, so that the standard scan is v̄ skinned with no correction and
+v̄ is the person (§4.1.3-4.1.4). The schedule of §4.2.3: q and v̄,
 then s and b too, then k too; then the variances are re-estimated in closed form (eq. 12,
 :mod:`scanfit.learning.variances`) and everything is optimised further. Where the caller gives
 the :class:`Fitter` a way to rebuild the model, the corrective keys are re-chosen from the
@@ -41,6 +44,7 @@ from scanfit.learning.character import (
     keyed_model,
     posed,
     residuals,
+    standard_poses,
     symmetrised,
     template_model,
     weight_matrix,
@@ -54,7 +58,7 @@ from scanfit.learning.variances import estimate
 __all__ = ["BLOCKS", "SCHEDULE", "SUM_SIGMA", "Character", "FitData", "FitSettings", "FitState", "Fitter",
            "Interrupted", "MirrorMap", "Model", "Residuals", "Variances", "body_model_of", "build_model",
            "energy", "initial_dress", "keyed_model", "minimise", "normalised_quaternions", "objective",
-           "posed", "residuals", "scan_system", "solve_dress", "solve_offsets", "solve_poses",
+           "posed", "residuals", "scan_system", "solve_dress", "solve_offsets", "solve_poses", "standard_poses",
            "symmetrised", "template_model", "weight_matrix"]
 
 BLOCKS = ("poses", "dress", "bones", "weights", "offsets")
@@ -89,7 +93,8 @@ class FitSettings:
     gradient iterations of the exact offset solve per round at most (:func:`solve_offsets`);
     tolerance: a round that lowers the energy by less than this fraction ends the stage;
     trust_standard: weight 1 on the standard scan; block_solvers False: L-BFGS-B alone on every block of the stage (the
-    paper's optimiser, kept for comparison); correctives False: no stage fits the offsets, which
+    paper's optimiser, kept for comparison; it also moves the standard scan's pose off the
+    zero keys); correctives False: no stage fits the offsets, which
     stay at the start's (zero): the SSD-alone character of the same schedule, the baseline the
     correctives are measured against."""
 
@@ -171,8 +176,10 @@ class Fitter:
         rest = blocks
         if cfg.block_solvers:
             if "poses" in blocks:
+                # With the offsets, the standard scan's pose stays at the correctives' zero keys.
+                held = (self.data.standard,) if "offsets" in blocks and self.data.standard is not None else ()
                 char = solve_poses(self.model, self.data, char, var, cfg.pose_iterations, cfg.trust_standard,
-                                   cfg.pose_tolerance)
+                                   cfg.pose_tolerance, held)
             if "offsets" in blocks:
                 char = solve_offsets(self.model, self.data, char, var, cfg.trust_standard,
                                      iterations=cfg.offset_iterations, with_dress="dress" in blocks)

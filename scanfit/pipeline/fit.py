@@ -54,13 +54,14 @@ def make_job(bundle: TemplateBundle, targets: np.ndarray, confidence: np.ndarray
              prior_joints: np.ndarray | None = None, prior_centres: np.ndarray | None = None,
              inputs: dict | None = None) -> FitJob:
     """The fit of one character: keys from its (IK) poses (chosen again from the fitted ones
-    as the offsets enter, see :class:`scanfit.learning.fit.Fitter`), dress from its standard scan.
+    as the offsets enter, see :class:`scanfit.learning.fit.Fitter`), their zero keys and the
+    dress from its standard scan.
 
     targets (S, V, 3) and confidence (S, V) of the matched scans; poses (S, Q), bones (B,);
     weights (V, J) sparse initial weights (zero outside the influence regions).
     """
     t = bundle.template
-    model = fit.keyed_model(bundle, poses)
+    model = fit.keyed_model(bundle, poses, fit.standard_poses(poses, standard))
     corr = model.correctives
     rows = np.repeat(np.arange(t.n_vertices), np.diff(model.pattern.indptr))
     w = np.asarray(weights[rows, model.pattern.indices]).ravel()
@@ -73,6 +74,11 @@ def make_job(bundle: TemplateBundle, targets: np.ndarray, confidence: np.ndarray
                                                                                 start.poses, w)))
     parameters = {"settings": asdict(settings), "scans": list(scan_ids), "standard": standard}
     return FitJob(bundle, model, data, start, tuple(scan_ids), settings, dict(inputs or {}), parameters)
+
+
+def rekeyed_model(job: FitJob, poses: np.ndarray) -> fit.Model:
+    """The job's model with keys chosen from poses (S, Q), zero keys at its standard scan's."""
+    return fit.keyed_model(job.bundle, poses, fit.standard_poses(poses, job.data.standard))
 
 
 def write_character(job: FitJob, out: Path, state: fit.FitState, status: str,
@@ -121,7 +127,7 @@ def run_job(job: FitJob, out: str | Path, checkpoint_every: float = 60.0, restar
         return 0
     model, state = (fit.template_model(job.bundle, resumed[0]), resumed[1]) if resumed else (
         job.model, fit.FitState(0, 0, job.start, fit.Variances()))
-    fitter = fit.Fitter(model, job.data, state, job.settings, rekey=lambda poses: fit.keyed_model(job.bundle, poses))
+    fitter = fit.Fitter(model, job.data, state, job.settings, rekey=lambda poses: rekeyed_model(job, poses))
 
     def save(status: str) -> None:
         write_character(job, out, fitter.state, status, fitter.model.correctives)

@@ -61,8 +61,9 @@ def load_ppca_job(project: str | Path, template_path: str | Path, weights_path: 
                   skeletons_path: str | Path, matched_dir: str | Path, estimator: ppca.PPCA,
                   character: str | Path | None = None, holdout_subjects: tuple[str, ...] = ()) -> PpcaJob:
     """The EM job over every subject of ``project`` but ``holdout_subjects``; each subject's
-    data and eq. 9 prior as ``scanfit fit`` reads them. Keys come from every training pose,
-    or from ``character`` with its weights and offsets."""
+    data and eq. 9 prior as ``scanfit fit`` reads them. Keys come from every training pose (their
+    zero keys at the subjects' standard poses), or from ``character`` with its weights and
+    offsets."""
     proj = read_project(project)
     chosen = [s for s in proj.subjects if s.id not in holdout_subjects]
     if not chosen:
@@ -81,8 +82,10 @@ def load_ppca_job(project: str | Path, template_path: str | Path, weights_path: 
         # §4.2.3: the rest of c̄ starts as the single-person variables, its variances too.
         offsets, weights, variances = state.char.offsets, state.char.weights, state.var
         inputs[str(character)] = file_hash(character)
+    standing = [s.poses[s.data.standard] for s in subjects if s.data.standard is not None]
     model = (fit.template_model(bundle, corr) if character is not None
-             else fit.keyed_model(bundle, np.concatenate([s.poses for s in subjects])))
+             else fit.keyed_model(bundle, np.concatenate([s.poses for s in subjects]),
+                                  np.stack(standing) if standing else None))
     meta = {s.id: s for s in chosen}
     height = np.array([np.nan if meta[s.id].height_m is None else meta[s.id].height_m for s in subjects])
     mass = np.array([np.nan if meta[s.id].weight_kg is None else meta[s.id].weight_kg for s in subjects])

@@ -304,13 +304,25 @@ def matched_section(scan_ids: list[str], meshes: list[np.ndarray], distances: li
     return section
 
 
+def _ssd_and_corrected(ssd: np.ndarray, corrected: np.ndarray, shift: np.ndarray, reference: np.ndarray,
+                       faces: np.ndarray, top: float) -> bytes:
+    """PNG: the SSD-alone (V, 3) and corrected (V, 3) meshes side by side, the corrected one
+    coloured by the corrective displacement ``shift`` (V,) mm on the scale 0..``top``."""
+    meshes = [render.aligned(m, reference) for m in (ssd, corrected)]
+    return render.heat_map_row(meshes, faces, [None, shift], ["SSD alone (k = 0)", "with correctives"], top,
+                               "corrective displacement (mm)", views=("front", "side"))
+
+
 def character_section(subject: str, model: fit.Model, char: fit.Character, scan_ids: list[str],
                       targets: np.ndarray, confidence: np.ndarray, reference: np.ndarray, faces: np.ndarray,
-                      novel_ids: list[str], novel_poses: np.ndarray, per_row: int = 6) -> list[Section]:
+                      novel_ids: list[str], novel_poses: np.ndarray, per_row: int = 6,
+                      standard: int | None = None) -> list[Section]:
     """Two sections for one fitted character: the fit's per-vertex error against its matched
     scans (targets (S, V, 3), confidence (S, V)), and SSD-only versus corrected meshes in
     poses it was not fitted to (novel_poses (P, Q) from other scans, as in the paper's Figs. 3
-    and 5). reference (V, 3): the template's vertices, the frame the pictures are drawn in."""
+    and 5), after the same in its standard scan's pose (row ``standard`` of char.poses, if
+    given), where the dress shape alone should be the person. reference (V, 3): the
+    template's vertices, the frame the pictures are drawn in."""
     posed, error = fitted_errors_mm(model, char, targets, confidence)
     fitted = Section(f"Character {subject}: fitted model against its matched scans")
     per_scan = [rms(e) for e in error]
@@ -326,21 +338,28 @@ def character_section(subject: str, model: fit.Model, char: fit.Character, scan_
                                      f"Character {subject} posed as in scans {', '.join(scan_ids[rows])}."))
     fitted.text = ("The fitted character f(c, s, q) of eq. 2 in each training pose, coloured by its "
                    "distance to the matched scan (blue-grey: unobserved vertices).")
-    novel = Section(f"Character {subject}: SSD alone versus corrected, in novel poses")
-    if len(novel_ids) == 0:
-        novel.missing = "no poses of other scans in the skeletons artifact"
-        return [fitted, novel]
-    order, ssd, corrected, shift = novel_pose_meshes(model, char, novel_poses)
+    novel = Section(f"Character {subject}: SSD alone versus corrected, in its standard pose and in novel poses")
+    order, ssd, corrected, shift = novel_pose_meshes(model, char, novel_poses) if len(novel_ids) else ((),) * 4
+    top = max([float(s.max()) for s in shift] + [1e-3])
+    if standard is not None:
+        # On the novel poses' colour scale, so that a small move in the standard pose looks small.
+        _, std_ssd, std_corrected, std_shift = novel_pose_meshes(model, char, char.poses[standard:standard + 1], 1)
+        top = max(top, float(std_shift.max()))
+        novel.figures.append(Figure(
+            _ssd_and_corrected(std_ssd[0], std_corrected[0], std_shift[0], reference, faces, top),
+            f"{subject} in its standard scan {scan_ids[standard]}'s pose: the correctives move it by "
+            f"{rms(std_shift[0]):.2f} mm RMS ({std_shift[0].max():.1f} mm at most); near zero, the dress shape "
+            "alone is the person."))
+        novel.headline["corrective move in the standard pose, mm RMS"] = rms(std_shift[0])
     for k, index in enumerate(order):
-        meshes = [render.aligned(m, reference) for m in (ssd[k], corrected[k])]
-        png = render.heat_map_row(meshes, faces, [None, shift[k]],
-                                  ["SSD alone (k = 0)", "with correctives"], max(float(shift[k].max()), 1e-3),
-                                  "corrective displacement (mm)", views=("front", "side"))
-        novel.figures.append(Figure(png, f"{subject} in the pose of {novel_ids[index]}: left SSD alone, right "
-                                         f"with the pose-dependent correctives (largest move "
-                                         f"{shift[k].max():.1f} mm)."))
-    novel.text = ("The character in poses of other scans it was not fitted to (their IK poses), "
-                  "without and with its corrective offsets k (paper Figs. 3 and 5); the poses shown "
-                  "are those where the correctives move the surface most.")
-    novel.headline = {"largest corrective displacement shown, mm": float(shift.max())}
+        novel.figures.append(Figure(_ssd_and_corrected(ssd[k], corrected[k], shift[k], reference, faces, top),
+                                    f"{subject} in the pose of {novel_ids[index]}: left SSD alone, right "
+                                    f"with the pose-dependent correctives (largest move {shift[k].max():.1f} mm)."))
+    novel.text = ("The character without and with its corrective offsets k (paper Figs. 3 and 5): in its "
+                  "standard scan's pose, then in poses of other scans it was not fitted to (their IK poses), "
+                  "those where the correctives move the surface most.")
+    if len(order):
+        novel.headline["largest corrective displacement in novel poses, mm"] = float(shift.max())
+    elif standard is None:
+        novel.missing = "no poses of other scans in the skeletons artifact"
     return [fitted, novel]

@@ -60,8 +60,10 @@ def _characters(bundle, paths: list[Path], matched: dict, skeletons: Path) -> li
         confidence = np.stack([matched[i][1] for i in scan_ids])
         novel_ids = [i for i in poses if i not in scan_ids]
         novel = np.stack([poses[i].q for i in novel_ids]) if novel_ids else np.zeros((0, 0))
+        standard = read_artifact(path, "character", template_hash=bundle.hash).parameters.get("standard")
         sections += report.character_section(subject, model, state.char, list(scan_ids), targets, confidence,
-                                             bundle.template.vertices, bundle.template.faces, novel_ids, novel)
+                                             bundle.template.vertices, bundle.template.faces, novel_ids, novel,
+                                             standard=standard)
     return sections
 
 
