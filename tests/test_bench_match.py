@@ -188,3 +188,67 @@ def test_oracle_matches_hold_the_true_correspondences_with_the_real_holes(bench,
     # Without the real chain's artifacts the section says what is missing instead of running.
     empty = World(tmp_path / "empty", {})
     assert "missing inputs" in bench_oracle.oracle_section(empty)["skipped"]
+
+
+@pytest.fixture(scope="module")
+def second(bench) -> dict:
+    """The second pass from a character made by the fit stage's job builder out of the template
+    (dress at the rest bones, the initial weights, zero offsets), scored by bench_figures."""
+    from scanfit.learning import fit
+    from scanfit.pipeline import fit as fit_stage
+
+    paths = bench["paths"]
+    bundle = load_template(paths["template"])
+    skeleton, t = bundle.skeleton, bundle.template
+    poses = read_poses(paths["skeletons"], bundle)
+    ids = sorted(poses)
+    job = fit_stage.make_job(bundle, np.repeat(t.vertices[None], len(ids), axis=0), np.ones((len(ids), t.n_vertices)),
+                             tuple(ids), 0, np.stack([poses[i].q for i in ids]), skeleton.rest_bones(),
+                             load_weights(paths["weights"], bundle), fit.FitSettings())
+    char = replace(job.start, dress=t.vertices.copy(), bones=skeleton.rest_bones())
+    path = bench["work"] / "character_s00.h5"
+    fit_stage.write_character(job, path, fit.FitState(len(fit.SCHEDULE), 0, char, fit.Variances()), "complete")
+    figures = bench_match.bench_figures(paths["template"], paths["weights"], paths["skeletons"], bench["world"],
+                                        bench["work"], nricp_scans=0, standard_scans=0, settings=SHORT,
+                                        project=bench["project"], character_path=path)
+    return {"figures": figures["second_pass"], "character": path, "char": char, "poses": poses}
+
+
+def test_the_second_pass_starts_from_the_character_and_is_scored_on_the_withheld_landmarks(bench, second):
+    figures, world, work = second["figures"], bench["world"], bench["work"]
+    bundle = load_template(bench["paths"]["template"])
+    t = bundle.template
+    assert figures["n_scans"] == 2 and figures["n_failed"] == 0 and figures["character"] == "character_s00.h5"
+    # The character is picked for the subject with the most scans, once it is complete.
+    assert bench_match.second_pass_character(world / "project.yaml", work) == second["character"]
+    landmark, corr = [], []
+    for scan_id, pose in second["poses"].items():
+        art = read_artifact(work / "matched-second" / f"{scan_id}.h5", "matched", template_hash=bundle.hash)
+        assert art.attributes["init"] == "character"
+        # The character (the template at its rest bones, zero offsets) posed at the IK pose by LBS.
+        weights = load_weights(bench["paths"]["weights"], bundle)
+        posed = match_init.skinned_initialisation(t.vertices, weights, bundle.skeleton, pose.q,
+                                                  bundle.skeleton.rest_bones())
+        np.testing.assert_allclose(art["initial_vertices"], posed, atol=1e-8)
+        # The stage read the held-out project's markers: the withheld rows are not in them.
+        markers = [p for p in art.inputs if p.endswith(".markers.csv")]
+        assert markers and all(Path(p).parent == bench["project"].parent for p in markers)
+        assert not any(name in Path(markers[0]).read_text() for name in HELDOUT_LANDMARKS)
+        with h5py.File(world / "truth" / "scans" / f"{scan_id}.h5", "r") as h5:
+            names = [n.decode() for n in h5["markers/names"][()]]
+            truth = dict(zip(names, h5["markers/true"][()]))
+        v = art["vertices"]
+        for k, name in enumerate(t.markers.names):
+            if name in HELDOUT_LANDMARKS and name in truth:
+                placed = (t.markers.bary[k][:, None] * v[t.faces[t.markers.face[k]]]).sum(axis=0)
+                landmark.append(np.linalg.norm(placed - truth[name]))
+        body, _ = _body(world, scan_id)
+        corr.append(np.linalg.norm(v - body[t.source_vertex], axis=1))
+    assert len(landmark) >= 2 * 9
+    assert figures["heldout_landmark_rms_mm"] == pytest.approx(1000 * np.sqrt(np.mean(np.square(landmark))), rel=1e-6)
+    assert figures["corr_rms_mm"] == pytest.approx(1000 * np.sqrt(np.mean(np.concatenate(corr) ** 2)), rel=1e-9)
+    assert figures["surface_rms_mm_truth"] < 5.0
+
+
+def test_without_a_complete_character_there_is_no_second_pass(bench, tmp_path):
+    assert bench_match.second_pass_character(bench["world"] / "project.yaml", tmp_path) is None

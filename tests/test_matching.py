@@ -166,3 +166,15 @@ def test_scan_rim_is_the_edges_one_face_uses():
     expected = np.zeros(len(v), dtype=bool)
     expected[rim.ravel()] = True
     np.testing.assert_array_equal(surface.rim_vertex, expected)
+
+
+def test_bending_energy_is_the_thin_plate_integral_of_a_spherical_harmonic():
+    # On a sphere of radius r, Delta z = -2 z / r^2, so the integral of (Delta z)^2 is
+    # 4 / r^4 * (4 pi r^4 / 3) = 16 pi / 3 for every r: metric, so the same on a fine and a coarse mesh.
+    for subdivisions, radius in ((3, 1.0), (4, 0.3)):
+        sphere = trimesh.creation.icosphere(subdivisions=subdivisions, radius=radius)
+        z = sphere.vertices[:, 2]
+        energy = match_init.bending_energy(sphere.vertices, sphere.faces)
+        assert z @ energy @ z == pytest.approx(16 * np.pi / 3, rel=0.03)
+        # Constant offsets cost nothing.
+        assert np.abs(energy @ np.ones(len(z))).max() < 1e-6 * np.abs(energy).max()

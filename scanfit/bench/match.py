@@ -26,6 +26,14 @@ with the same markers):
 ``seconds_per_scan``   mean matching time per scan on one core (processor time, single-threaded
                        numerical libraries), and ``wall_seconds_per_scan`` its wall-clock time.
 
+``second_pass`` is the paper's second matching pass (2006 §4.2.3, ``scanfit match --character``):
+the same figures on the same scans, the same held-out landmarks withheld, each scan matched
+from the fitted character of the subject with the most scans (the fit section's
+``character_<subject>.h5``, the one ``scanfit run`` gives ppca) posed at its IK pose instead of
+the template skinned with the initial weights (cached in ``matched-second/``);
+``second_pass.character`` names the file, and ``second_pass.skipped`` says why when there is
+none yet (the fit section runs after this one: ``scanfit bench --only match`` after it).
+
 ``marker_floor`` is what markers and smoothness can tell at best (:func:`marker_floor`): the
 skinned initialisation carried by the thin-plate warp onto the *true*, noise-free positions of
 every marker and then projected onto the true body surface. It meets every marker and the
@@ -56,6 +64,7 @@ import trimesh
 
 from scanfit.bench import surfaces
 from scanfit.bench.heldout import HELDOUT_LANDMARKS, heldout_project
+from scanfit.errors import ScanfitError
 from scanfit.geometry import mesh
 from scanfit.geometry.similarity import fit_similarity
 from scanfit.io.artifacts import atomic_output, file_hash, load_template, load_weights, read_artifact
@@ -243,12 +252,15 @@ def bench_figures(template_path: str | Path, weights_path: str | Path, skeletons
                   world_dir: str | Path, work: str | Path, scan_ids: tuple[str, ...] = (),
                   nricp_scans: int | None = NRICP_SCANS, standard_scans: int | None = STANDARD_SCANS,
                   progress: bool = False, settings: matching.MatchSettings = matching.MatchSettings(),
-                  project: str | Path | None = None, heldout: tuple[str, ...] = HELDOUT_LANDMARKS) -> dict:
+                  project: str | Path | None = None, heldout: tuple[str, ...] = HELDOUT_LANDMARKS,
+                  character_path: str | Path | None = None) -> dict:
     """Run ``scanfit match`` (skinned) on the scans of ``project`` (default: the world's; the
     bench gives the copy without the ``heldout`` markers, :func:`scanfit.bench.heldout.heldout_project`),
     or the named ones, standard initialisation on ``standard_scans`` and nricp on
     ``nricp_scans`` of them (0: none, None: all) into ``work`` and return the nested ``match``
-    figures (see the module), the landmarks ``heldout`` scored against the world's truth."""
+    figures (see the module), the landmarks ``heldout`` scored against the world's truth. With
+    ``character_path`` (a fitted character), also the second pass (``scanfit match --character``)
+    on the same scans into ``work/matched-second``: ``second_pass``."""
     world_dir, work = Path(world_dir), Path(work)
     project = world_dir / "project.yaml" if project is None else Path(project)
     bundle = load_template(template_path)
@@ -264,9 +276,10 @@ def bench_figures(template_path: str | Path, weights_path: str | Path, skeletons
         same = figures({k: v for k, v in ours.items() if k in subset})
         return {"scans": " ".join(subset), "ours": {k: same[k] for k in COMPARED}}
 
-    def matched(init: str, folder: Path, subset: tuple[str, ...]) -> tuple[dict, int]:
+    def matched(init: str, folder: Path, subset: tuple[str, ...], character: str | Path | None = None
+                ) -> tuple[dict, int]:
         summary = match_stage.run(project, template_path, folder, init, weights_path, skeletons_path,
-                            subset, settings=settings, progress=progress)
+                                  subset, settings=settings, progress=progress, character_path=character)
         results = {}
         for scan_id in subset:
             if scan_id in summary["failed"]:
@@ -280,6 +293,9 @@ def bench_figures(template_path: str | Path, weights_path: str | Path, skeletons
     out: dict = figures(ours) | {"n_failed": failed, "heldout_landmarks": list(heldout)}
     out["marker_floor"] = marker_floor(bundle, load_weights(weights_path, bundle),
                                        read_poses(skeletons_path, bundle), truths, tuple(ours))
+    if character_path is not None:
+        results, failed = matched("skinned", work / "matched-second", ids, character_path)
+        out["second_pass"] = figures(results) | {"n_failed": failed, "character": Path(character_path).name}
     subset = spread(ids, standard_scans)
     if subset:
         results, failed = matched("standard", work / "matched-standard", subset)
@@ -311,4 +327,24 @@ def match_section(world) -> dict:
         run_skin_init(template_path, weights_path)
     if not skeletons_path.is_file():
         run_ik(project, template_path, skeletons_path, progress=False)
-    return bench_figures(template_path, weights_path, skeletons_path, world.folder, folder, project=project)
+    character = second_pass_character(world.project, folder)
+    out = bench_figures(template_path, weights_path, skeletons_path, world.folder, folder, project=project,
+                        character_path=character)
+    if character is None:
+        out["second_pass"] = {"skipped": "no complete character under work/bench (the fit section makes "
+                                         "character_<subject>.h5); rerun with --only match after fit"}
+    return out
+
+
+def second_pass_character(project: Path, folder: Path) -> Path | None:
+    """The character the fit section leaves in ``folder`` for the project's subject with the most
+    scans (``character_<subject>.h5``, the one ``scanfit run`` gives ppca), if it is complete."""
+    subjects = read_project(project).subjects
+    path = folder / f"character_{max(subjects, key=lambda s: len(s.scans)).id}.h5"
+    if not path.is_file():
+        return None
+    try:
+        match_stage.read_character(path, load_template(folder / "template.h5"))
+    except ScanfitError:
+        return None
+    return path

@@ -114,3 +114,34 @@ def character_initialisation(fit_model: Model, char: Character, q: np.ndarray) -
     :class:`scanfit.learning.character.Character` (its own poses are ignored).
     """
     return posed(fit_model, replace(char, poses=np.asarray(q, dtype=np.float64)[None]))[0]
+
+
+def bending_energy(vertices: np.ndarray, faces: np.ndarray) -> sp.csr_matrix:
+    """(V, V) CSR matrix E with D^T E D the thin-plate bending energy, integral of |Delta D|^2 dA
+    (unitless for displacements D (V, 3) in metres), of a field on the mesh with vertices (V, 3)
+    metres and faces (F, 3): the cotangent Laplacian L with E = L^T A^-1 L, A the lumped
+    (barycentric) vertex areas.
+
+    Metric, unlike the umbrella Laplacian: a decimated template's vertices are dense at the face
+    and hands and sparse on the trunk, and a graph operator would bend the trunk's long edges as
+    cheaply as the hands' short ones, so a marker's offset would spread by edge count, not by
+    distance. Vertex areas are floored at a tenth of the median, so a sliver costs no more than that.
+    """
+    v, f = np.asarray(vertices, dtype=np.float64), np.asarray(faces, dtype=np.int64)
+    n = len(v)
+    rows, cols, vals = [], [], []
+    for k in range(3):
+        i, j, o = f[:, (k + 1) % 3], f[:, (k + 2) % 3], f[:, k]
+        a, b = v[i] - v[o], v[j] - v[o]
+        # Half the cotangent of the angle at corner o weighs edge (i, j).
+        cot = np.einsum("ij,ij->i", a, b) / np.maximum(np.linalg.norm(np.cross(a, b), axis=1), 1e-300)
+        rows += [i, j]
+        cols += [j, i]
+        vals += [0.5 * cot, 0.5 * cot]
+    weights = sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(n, n))
+    laplacian = sp.diags(np.asarray(weights.sum(axis=1)).ravel()) - weights
+    area = np.zeros(n)
+    np.add.at(area, f.ravel(), np.repeat(0.5 * np.linalg.norm(np.cross(v[f[:, 1]] - v[f[:, 0]],
+                                                                      v[f[:, 2]] - v[f[:, 0]]), axis=1) / 3, 3))
+    area = np.maximum(area, 0.1 * np.median(area[area > 0]))
+    return (laplacian.T @ sp.diags(1.0 / area) @ laplacian).tocsr()

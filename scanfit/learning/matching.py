@@ -22,7 +22,7 @@ data-dominated with a loose smoothness (Allen 2003 §4.2).
 
 The initial template (skinned, standard or a fitted character: Allen et al. 2006 §3) comes
 from :mod:`scanfit.learning.match_init`. Before the affine fit, it is carried onto the markers
-by the smoothest displacement field that does so (least-squares bi-Laplacian, a discrete thin
+by the smoothest displacement field that does so (least-squares cotangent bi-Laplacian, a discrete thin
 plate: :func:`marker_warp`), coarse before fine. The affine smoothness alone spreads a marker's pull
 like a membrane, in a cone that is sharp at the marker and too weak between markers, and the
 data term, which only pulls across the surface, then freezes whatever tangential offset is
@@ -43,6 +43,7 @@ from scipy.spatial import cKDTree
 
 from scanfit.errors import ScanfitError
 from scanfit.geometry import mesh
+from scanfit.learning.match_init import bending_energy
 
 # --- the schedule -----------------------------------------------------------------------------
 
@@ -75,9 +76,10 @@ DEFAULT_SCHEDULE: tuple[Stage, ...] = (
 )
 
 
-# Markers against the umbrella bi-Laplacian of the warp's displacements (metres both): large
-# enough that the warp meets the markers to about their noise, small enough to stay smooth.
-WARP_MARKER_WEIGHT = 30.0
+# Markers (m^2) against the thin-plate bending of the warp's displacements (unitless): a marker
+# missed by 1 cm costs as much as one unit of bending. Tuned on the seed-0 small world: the held-out
+# landmarks' error of the warp projected onto the true surface is flat from 3e3 to 3e4 (8.6 mm).
+WARP_MARKER_WEIGHT = 1e4
 
 
 @dataclass(frozen=True)
@@ -89,7 +91,7 @@ class MatchSettings:
     with fewer present markers are refused. max_marker_gap_m: scans whose markers lie (median)
     further than this from the scan surface are refused (markers and scan do not overlap).
     tolerance_m: a stage stops early once no vertex moves more than this in an iteration.
-    warp_marker_weight: weight of the markers against the bi-Laplacian in :func:`marker_warp`
+    warp_marker_weight: weight of the markers against the thin-plate bending in :func:`marker_warp`
     (0: no warp, the affine fit starts from the initial template itself).
     """
 
@@ -306,9 +308,13 @@ class AffineSystem:
 def marker_warp(vertices: np.ndarray, faces: np.ndarray, marker_face: np.ndarray, marker_bary: np.ndarray,
                 scan_markers: np.ndarray, marker_weight: float = WARP_MARKER_WEIGHT) -> np.ndarray:
     """The template (V, 3) moved by the smoothest displacement field D (V, 3) that carries its
-    markers onto the scan's: D minimises |U D|^2 + marker_weight sum_k |beta_k D_{f_k} - r_k|^2
-    with U the umbrella Laplacian (a discrete thin plate: constant offsets cost nothing) and
-    r_k the offset from template marker k to scan marker k (M, 3), NaN where absent (left out).
+    markers onto the scan's: D minimises D^T E D + marker_weight sum_k |beta_k D_{f_k} - r_k|^2
+    with E the thin-plate bending energy on the template
+    (:func:`scanfit.learning.match_init.bending_energy`: constant offsets cost nothing) and r_k
+    the offset from template marker k to scan marker k (M, 3), NaN where absent (left out).
+
+    The metric bending beats the umbrella bi-Laplacian it replaced: on the seed-0 small world
+    the held-out landmarks' error of the warp projected onto the true surface is 8.6 mm against 9.2.
     """
     v = np.asarray(vertices, dtype=np.float64)
     n = len(v)
@@ -317,9 +323,8 @@ def marker_warp(vertices: np.ndarray, faces: np.ndarray, marker_face: np.ndarray
     k = sp.csr_matrix((np.asarray(marker_bary)[present].ravel(),
                        (np.repeat(np.arange(len(corners)), 3), corners.ravel())), shape=(len(corners), n))
     offsets = scan_markers[present] - k @ v
-    u = mesh.umbrella(faces, n)
     # The tiny ridge keeps parts without markers (none on the template) definite.
-    normal = (u.T @ u + marker_weight * (k.T @ k) + 1e-12 * sp.identity(n)).tocsc()
+    normal = (bending_energy(v, faces) + marker_weight * (k.T @ k) + 1e-12 * sp.identity(n)).tocsc()
     return v + spla.splu(normal).solve(marker_weight * (k.T @ offsets))
 
 
