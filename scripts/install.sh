@@ -26,9 +26,12 @@ fi
 # importer needs the system numpy); node and npm install three.js and the Khronos validator.
 if [ "$mode" = --dev ] && command -v apt-get >/dev/null && [ "$(id -u)" = 0 ]; then
     missing=""
-    for pkg in chromium blender python3-numpy nodejs npm; do
+    for pkg in chromium blender python3-numpy; do
         dpkg -s "$pkg" >/dev/null 2>&1 || missing="$missing $pkg"
     done
+    # A node from elsewhere (NodeSource's bundles npm and conflicts with Debian's npm) will do.
+    command -v node >/dev/null || missing="$missing nodejs"
+    command -v npm >/dev/null || missing="$missing npm"
     if [ -n "$missing" ]; then
         apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq $missing >/dev/null
     fi
