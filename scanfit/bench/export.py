@@ -12,7 +12,9 @@ with zero offsets); the motion is :data:`FRAMES` poses blending pairs of the wor
   page JS with three.js's bone matrices and morphs) and :meth:`Identity.pose`;
 - ``threejs_four_max_error_mm``: the same for three.js's own four-influence blend of the file,
   and ``influences4_max_error_mm`` the export limited to four influences (``--influences 4``)
-  against the full model: what a player that blends four shows.
+  against the full model: what a player that blends four shows;
+- ``threejs_skipped`` instead of the two three.js figures when no headless browser can run
+  (Playwright or Chromium missing: ``scripts/install.sh --dev`` installs them).
 """
 from __future__ import annotations
 
@@ -57,20 +59,23 @@ def export_section(world) -> dict:
         seconds = _write(model, x, q, full)
         _write(model, x, q, four, influences=4)
         body, _ = export.build(model, x)
+        glb_mb = full.stat().st_size / 1e6
         try:
             every, _ = three_vertices(full, times, all_sets=True)
             own, _ = three_vertices(full, times)
         except ScanfitError as exc:
-            return {"skipped": str(exc)}
-        glb_mb = full.stat().st_size / 1e6
+            every = own = None
+            skipped = str(exc)
     reference = model.identity(x).pose(q[checked])
     limited = replace(model, weights=gltf.limit_influences(model.weights, 4)).identity(x).pose(q[checked])
 
     def worst_mm(a: np.ndarray, b: np.ndarray) -> float:
         return 1e3 * float(np.linalg.norm(a - b, axis=2).max())
 
-    return {"model": source, "vertices": model.n_vertices, "frames": FRAMES, "seconds_1000_frames": seconds,
-            "glb_mb": glb_mb, "morph_targets": len(body.targets),
-            "influence_sets": len(gltf.influence_sets(model.weights)[0]),
-            "max_error_mm": worst_mm(every, reference), "threejs_four_max_error_mm": worst_mm(own, reference),
-            "influences4_max_error_mm": worst_mm(limited, reference)}
+    out = {"model": source, "vertices": model.n_vertices, "frames": FRAMES, "seconds_1000_frames": seconds,
+           "glb_mb": glb_mb, "morph_targets": len(body.targets),
+           "influence_sets": len(gltf.influence_sets(model.weights)[0]),
+           "influences4_max_error_mm": worst_mm(limited, reference)}
+    if every is None:
+        return out | {"threejs_skipped": skipped}
+    return out | {"max_error_mm": worst_mm(every, reference), "threejs_four_max_error_mm": worst_mm(own, reference)}

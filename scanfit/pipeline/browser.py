@@ -51,8 +51,13 @@ def chromium_executable() -> str:
 def offline_page(files: dict[str, str | os.PathLike | bytes], width: int = 800,
                  height: int = 600) -> Iterator[tuple[object, list[str]]]:
     """A Playwright page whose only reachable URLs are ``ORIGIN/<name>`` for the names of
-    ``files`` (a path or the bytes to serve); yields (page, blocked URLs). Page errors raise."""
-    from playwright.sync_api import sync_playwright
+    ``files`` (a path or the bytes to serve); yields (page, blocked URLs). Page errors raise;
+    without Playwright (a test dependency) a ScanfitError says so."""
+    try:
+        from playwright.sync_api import sync_playwright
+    except ImportError:
+        raise ScanfitError("the headless-browser check needs Playwright for Python "
+                           "(pip install playwright, or scripts/install.sh --dev)") from None
 
     blocked: list[str] = []
     errors: list[str] = []
