@@ -19,8 +19,10 @@ from scanfit.world.build import PRESETS
 @click.option("--only", multiple=True, help="run only this section (repeatable); later sections reuse the "
               "outputs earlier ones left in <world>/work/bench")
 def command(preset: str, seed: int, out: str, world: str | None, only: tuple[str, ...]) -> None:
-    """Score the pipeline on a simulated world with ground truth; print a table, write JSON."""
-    report = run_bench(preset, seed, Path(world) if world else None, only=only)
-    write_report(report, out)
+    """Score the pipeline on a simulated world with ground truth; print a table, write JSON
+    (after every section, with "complete": false until the last)."""
+    report = run_bench(preset, seed, Path(world) if world else None, only=only,
+                       on_section=lambda so_far: write_report(so_far | {"complete": False}, out))
+    write_report(report | {"complete": True}, out)
     click.echo(format_table(report))
     click.echo(f"report written to {out}")

@@ -57,3 +57,25 @@ def test_bench_unknown_section(tmp_path):
     result = _run("bench", "--only", "nosuch", "--out", str(tmp_path / "r.json"))
     assert result.exit_code == 2 and "unknown bench section(s) nosuch" in result.output
     assert not (tmp_path / "r.json").exists()
+
+
+def test_bench_keeps_the_sections_done_before_one_crashes(tmp_path, monkeypatch):
+    import json
+
+    from scanfit.bench import suite
+
+    def broken(world):
+        raise RuntimeError("section bug")
+
+    monkeypatch.setattr(suite, "obtain_world", lambda *a, **k: suite.World(tmp_path / "w", {}))
+    monkeypatch.setattr(suite, "section_function",
+                        lambda name: {"world": lambda w: {"n": 1}, "check": broken}.get(name))
+    out = tmp_path / "r.json"
+    result = _run("bench", "--out", str(out))
+    assert result.exit_code != 0 and isinstance(result.exception, RuntimeError)
+    saved = json.loads(out.read_text())
+    assert saved["world"] == {"n": 1} and saved["complete"] is False and "check" not in saved
+    monkeypatch.setattr(suite, "section_function", lambda name: {"world": lambda w: {"n": 2}}.get(name))
+    assert _run("bench", "--out", str(out)).exit_code == 0
+    saved = json.loads(out.read_text())
+    assert saved["world"] == {"n": 2} and saved["complete"] is True

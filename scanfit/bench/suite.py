@@ -129,11 +129,13 @@ def section_function(name: str) -> Callable[[World], dict] | None:
 
 
 def run_bench(preset: str = "small", seed: int = 0, world_folder: Path | None = None,
-              progress: bool = True, only: tuple[str, ...] = ()) -> dict:
+              progress: bool = True, only: tuple[str, ...] = (),
+              on_section: Callable[[dict], None] | None = None) -> dict:
     """Build or reuse a world, run every section (or those in ``only``), return the nested report.
 
     Sections read what earlier ones left under ``<world>/work/bench``, so ``only`` reruns a
-    later section on the earlier sections' outputs."""
+    later section on the earlier sections' outputs. ``on_section`` gets the report so far
+    after each section (to save it: a failing section then loses only itself)."""
     unknown = sorted(set(only) - set(SECTIONS))
     if unknown:
         raise ScanfitError(f"unknown bench section(s) {', '.join(unknown)}; known: {', '.join(SECTIONS)}")
@@ -147,6 +149,8 @@ def run_bench(preset: str = "small", seed: int = 0, world_folder: Path | None = 
             report[name] = section(world)
         except ScanfitError as exc:
             report[name] = {"error": str(exc)}
+        if on_section is not None:
+            on_section(report)
     return report
 
 
