@@ -28,11 +28,8 @@
 """
 from __future__ import annotations
 
-import multiprocessing
-import os
 import resource
 import time
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import replace
 from pathlib import Path
 
@@ -40,6 +37,7 @@ import h5py
 import numpy as np
 
 from scanfit.bench import surfaces
+from scanfit.bench.processes import single_thread_pool
 from scanfit.body import correctives as cv
 from scanfit.errors import ScanfitError
 from scanfit.io.artifacts import load_character
@@ -167,7 +165,6 @@ FIT_ITERATIONS = fit.FitSettings().iterations
 # varied pose out once.
 CV_FOLDS = 3
 CV_WORKERS = 2
-BLAS_THREADS = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
 SSD_BASELINE = ("own fit without correctives (FitSettings.correctives False, k = 0 throughout) on the same "
                 "training scans, IK poses and schedule; scored on the same held-out scans and vertices, "
                 "its poses fitted from the same IK start")
@@ -324,19 +321,9 @@ def heldout_cv(world, needed: list[Path], folder: Path, n_folds: int, iterations
     tasks = [(world, sid, k, fold, needed, folder, iterations) for sid, fs in folds.items() for k, fold in enumerate(fs)]
     start = time.perf_counter()
     if workers > 1 and len(tasks) > 1:
-        # The folds are independent fits: on a 2-core machine two at a time halve the CV's wall
-        # time. Spawned workers read the BLAS thread count at start, so set it before the pool.
-        saved = {v: os.environ.get(v) for v in BLAS_THREADS}
-        os.environ.update({v: "1" for v in BLAS_THREADS})
-        try:
-            with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
-                results = list(pool.map(_cv_fold, *zip(*tasks)))
-        finally:
-            for v, value in saved.items():
-                if value is None:
-                    os.environ.pop(v, None)
-                else:
-                    os.environ[v] = value
+        # The folds are independent fits: on a 2-core machine two at a time halve the CV's wall time.
+        with single_thread_pool(workers) as pool:
+            results = list(pool.map(_cv_fold, *zip(*tasks)))
     else:
         results = [_cv_fold(*t) for t in tasks]
     per_scan = {i: r for rows, _, _ in results for i, r in rows.items()}

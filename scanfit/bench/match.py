@@ -312,21 +312,27 @@ def bench_figures(template_path: str | Path, weights_path: str | Path, skeletons
     return out
 
 
-def match_section(world) -> dict:
-    """Bench section: the template, weights and IK poses under ``world.folder/work/bench`` (made
-    by the earlier sections, or here when missing), then :func:`bench_figures` on every scan
-    (nricp on its default subset), IK and matching on the project without the held-out
-    landmarks (:func:`scanfit.bench.heldout.heldout_project`, as the ik section)."""
+def match_inputs(world) -> tuple[Path, Path, Path, Path]:
+    """The project without the held-out landmarks (:func:`scanfit.bench.heldout.heldout_project`,
+    as the ik section's) and the template, weights and IK poses under ``world.folder/work/bench``
+    (made by the earlier sections, or here when missing)."""
     folder = world.bench
     project = heldout_project(world.project, folder / "heldout-project")
-    template_path, weights_path = folder / "template.h5", folder / "weights.h5"
-    skeletons_path = folder / "skeletons.h5"
+    template_path, weights_path, skeletons_path = (folder / n for n in ("template.h5", "weights.h5", "skeletons.h5"))
     if not template_path.is_file():
         run_template(template_path)
     if not weights_path.is_file():
         run_skin_init(template_path, weights_path)
     if not skeletons_path.is_file():
         run_ik(project, template_path, skeletons_path, progress=False)
+    return project, template_path, weights_path, skeletons_path
+
+
+def match_section(world) -> dict:
+    """Bench section: :func:`match_inputs`, then :func:`bench_figures` on every scan (nricp on
+    its default subset), IK and matching on the project without the held-out landmarks."""
+    folder = world.bench
+    project, template_path, weights_path, skeletons_path = match_inputs(world)
     character = second_pass_character(world.project, folder)
     out = bench_figures(template_path, weights_path, skeletons_path, world.folder, folder, project=project,
                         character_path=character)

@@ -27,27 +27,21 @@ Figures of the paper-size corpus end to end belong here too, as ``perf.paper.*``
 from __future__ import annotations
 
 import json
-import multiprocessing
-import os
 import resource
 import time
 import zlib
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import replace
 from pathlib import Path
 
 import h5py
 import numpy as np
 
-from scanfit.bench.heldout import heldout_project
-from scanfit.bench.match import TruthScans, method_figures
+from scanfit.bench.match import TruthScans, match_inputs, method_figures
+from scanfit.bench.processes import single_thread_pool
 from scanfit.io.artifacts import atomic_output, file_hash, load_template, load_weights
 from scanfit.io.inputs import ScanEntry, read_project
 from scanfit.io.skeletons import read_poses
 from scanfit.pipeline import match as match_stage
-from scanfit.pipeline.ik import run as run_ik
-from scanfit.pipeline.skin_init import run as run_skin_init
-from scanfit.pipeline.template import run as run_template
 from scanfit.world.build import _write_ply
 from scanfit.world.novel import body_triangles
 from scanfit.world.scanner import ScannerConfig, scan_surface, scanner_at_density
@@ -106,36 +100,13 @@ def match_job(entry: ScanEntry, known: tuple[str, ...], template_path: Path, wei
 
 def in_child(function, *args) -> dict:
     """``function(*args)`` in a fresh (spawned) child process with one BLAS thread."""
-    saved = {k: os.environ.get(k) for k in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")}
-    os.environ.update({k: "1" for k in saved})
-    try:
-        with ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("spawn")) as pool:
-            return pool.submit(function, *args).result()
-    finally:
-        for k, v in saved.items():
-            if v is None:
-                os.environ.pop(k, None)
-            else:
-                os.environ[k] = v
-
-
-def _bench_inputs(world) -> tuple[Path, Path, Path, Path]:
-    """The held-out project, template, weights and IK poses the match section uses, made when missing."""
-    folder = world.bench
-    project = heldout_project(world.project, folder / "heldout-project")
-    template_path, weights_path, skeletons_path = (folder / n for n in ("template.h5", "weights.h5", "skeletons.h5"))
-    if not template_path.is_file():
-        run_template(template_path)
-    if not weights_path.is_file():
-        run_skin_init(template_path, weights_path)
-    if not skeletons_path.is_file():
-        run_ik(project, template_path, skeletons_path, progress=False)
-    return project, template_path, weights_path, skeletons_path
+    with single_thread_pool(1) as pool:
+        return pool.submit(function, *args).result()
 
 
 def match_figures(world, densities: tuple[str, ...] = tuple(DENSITIES)) -> dict:
     """The ``perf.match`` figures (see the module) on the world's first scan at ``densities``."""
-    project, template_path, weights_path, skeletons_path = _bench_inputs(world)
+    project, template_path, weights_path, skeletons_path = match_inputs(world)
     config = read_project(project)
     _, entry = config.scans[0]
     bundle = load_template(template_path)
