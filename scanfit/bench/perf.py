@@ -27,7 +27,6 @@ Figures of the paper-size corpus end to end belong here too, as ``perf.paper.*``
 from __future__ import annotations
 
 import json
-import resource
 import time
 import zlib
 from dataclasses import replace
@@ -37,7 +36,7 @@ import h5py
 import numpy as np
 
 from scanfit.bench.match import TruthScans, match_inputs, method_figures
-from scanfit.bench.processes import single_thread_pool
+from scanfit.bench.processes import own_peak_rss_gb, single_thread_pool
 from scanfit.io.artifacts import atomic_output, file_hash, load_template, load_weights
 from scanfit.io.inputs import ScanEntry, read_project
 from scanfit.io.skeletons import read_poses
@@ -95,7 +94,7 @@ def match_job(entry: ScanEntry, known: tuple[str, ...], template_path: Path, wei
     result, _ = match_stage.match_scan(entry, known, bundle, "skinned", weights, pose)
     return {"vertices": result.vertices, "confidence": result.confidence,
             "cpu_seconds": time.process_time() - cpu, "wall_seconds": time.perf_counter() - wall,
-            "peak_rss_gb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2 ** 20}
+            "peak_rss_gb": own_peak_rss_gb()}
 
 
 def in_child(function, *args) -> dict:
