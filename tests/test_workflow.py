@@ -14,8 +14,10 @@ import h5py
 import numpy as np
 import pytest
 
+from scanfit.errors import ScanfitError
 from scanfit.io.artifacts import load_template, read_artifact
 from scanfit.io.inputs import read_project
+from scanfit.pipeline.workflow import job_benchmarks
 from scanfit.world.build import build_world, get_preset
 
 REPO = Path(__file__).resolve().parents[1]
@@ -92,6 +94,24 @@ def check_outputs(world: Path, out: Path) -> None:
     assert model.attributes["status"] == "complete" and model["components"].shape[1] == 1
     page = (out / "report.html").read_text()
     assert "data:image/png;base64," in page and "<img src='http" not in page
+    jobs = job_benchmarks(out)
+    assert sorted({job.rule for job in jobs}) == ["fit", "ik", "match", "ppca", "report", "skin_init", "template"]
+    assert sorted(job.name for job in jobs if job.rule == "match") == sorted(scan.id for _, scan in project.scans)
+    assert all(job.seconds > 0 for job in jobs)
+    assert max(job.peak_rss_gb for job in jobs) > 0.05   # a Python process with numpy and scipy imported
+
+
+def test_job_benchmarks_reads_snakemakes_records(tmp_path: Path):
+    header = "s\th:m:s\tmax_rss\tmax_vms\tmax_uss\tmax_pss\tio_in\tio_out\tmean_load\tcpu_time\n"
+    (tmp_path / "benchmarks" / "match").mkdir(parents=True)
+    (tmp_path / "benchmarks" / "ik.tsv").write_text(header + "12.5\t0:00:12\t512.0\t900\t500\t505\t1\t2\t95\t11.0\n")
+    (tmp_path / "benchmarks" / "match" / "s00_a.tsv").write_text(header + "0.3\t0:00:00\tNA\tNA\tNA\tNA\tNA\tNA\tNA\tNA\n")
+    ik, match = job_benchmarks(tmp_path)
+    assert (ik.rule, ik.name, ik.seconds, ik.cpu_seconds, ik.peak_rss_gb) == ("ik", "ik", 12.5, 11.0, 0.5)
+    assert (match.rule, match.name, match.seconds, match.cpu_seconds, match.peak_rss_gb) == ("match", "s00_a", 0.3, 0, 0)
+    (tmp_path / "benchmarks" / "ppca.tsv").write_text(header)
+    with pytest.raises(ScanfitError, match="ppca.tsv: not a Snakemake benchmark record"):
+        job_benchmarks(tmp_path)
 
 
 def character_arrays(path: Path) -> dict[str, np.ndarray]:
@@ -279,7 +299,19 @@ def test_scanfit_run_is_the_snakemake_command(tiny_world: Path, tmp_path: Path):
     assert str(REPO / "workflows" / "profiles" / "local") in first and f"out={out}" in first
     assert "template_vertices=1500" in first and first[-1] == "--dry-run"
     assert "rule fit:" in dry.stdout + dry.stderr and "rule ppca:" in dry.stdout + dry.stderr
+    assert "--holdout-subject" not in dry.stdout + dry.stderr
     assert not out.exists() or not any(out.iterdir())
+    subjects = [s.id for s in read_project(tiny_world / "project.yaml").subjects]
+    held = subprocess.run([scanfit, "run", str(tiny_world), "--out", str(out), "--config",
+                           f"ppca_holdout_subjects={subjects[-1]}", "--", "--dry-run"],
+                          capture_output=True, text=True, timeout=300)
+    assert held.returncode == 0, held.stderr[-3000:]
+    assert f"--holdout-subject {subjects[-1]}" in held.stdout + held.stderr
+    unknown = subprocess.run([scanfit, "run", str(tiny_world), "--out", str(out), "--config",
+                              "ppca_holdout_subjects=nobody", "--", "--dry-run"], capture_output=True, text=True,
+                             timeout=300)
+    assert unknown.returncode != 0
+    assert "ppca_holdout_subjects names unknown subjects nobody" in unknown.stdout + unknown.stderr
     bad = subprocess.run([scanfit, "run", str(tiny_world), "--profile", str(tmp_path / "nowhere")],
                          capture_output=True, text=True, timeout=300)
     assert bad.returncode == 2 and str(tmp_path / "nowhere") in bad.stderr

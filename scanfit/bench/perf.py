@@ -28,11 +28,31 @@ its ``truth/world.h5`` summary: ``world_build_paper_minutes`` (wall), ``_cpu_min
 build process and its workers), ``_seconds_per_scan``, ``_jobs``, ``_load_average`` (the
 machine's 1, 5 and 15-minute load when it ended) and ``_reused`` (built by an earlier run, not
 this one). ``perf.match`` stays a small-world figure (its IK would run on all 237 scans here).
-Figures of the paper-size corpus end to end belong here too, as ``perf.paper.*``.
+
+``perf.paper`` is the paper-size corpus end to end there: ``scanfit run`` (the local profile,
+every default) from an empty work folder (``<world>/work/bench/paper_run``) to ``model.h5`` and
+``report.html``, with the :func:`scanfit.bench.ppca.heldout_subjects` left out of the model
+(``--config ppca_holdout_subjects=...``) so that it can be scored on new people:
+
+- ``run_minutes``: the run's wall minutes; ``cpu_minutes`` the sum of its jobs' CPU minutes;
+  ``load_average`` the machine's 1, 5 and 15-minute load when it ended;
+- ``peak_rss_gb``: the largest peak resident memory of any one job (GiB, Snakemake's benchmark
+  of the job's process tree, :func:`scanfit.pipeline.workflow.job_benchmarks`);
+- ``stage_minutes.<rule>``, ``stage_cpu_minutes.<rule>``, ``stage_peak_rss_gb.<rule>``,
+  ``stage_jobs.<rule>``: per workflow rule the sum of its jobs' wall minutes (jobs run side by
+  side, so these add up to more than ``run_minutes``), their CPU minutes, the largest job's peak
+  memory and the number of jobs;
+- ``model``: the learned model's ``train_rms_mm``, ``novel_subject_rms_mm`` and
+  ``novel_subject_truth_rms_mm`` as the ``ppca`` section defines them
+  (:func:`scanfit.bench.ppca.novel_subject_figures`), so that speed is not bought with accuracy.
 """
 from __future__ import annotations
 
 import json
+import os
+import shutil
+import subprocess
+import sys
 import time
 import zlib
 from dataclasses import replace
@@ -42,11 +62,14 @@ import h5py
 import numpy as np
 
 from scanfit.bench.match import TruthScans, match_inputs, method_figures
+from scanfit.bench.ppca import heldout_subjects, novel_subject_figures
 from scanfit.bench.processes import own_peak_rss_gb, single_thread_pool
+from scanfit.errors import ScanfitError
 from scanfit.io.artifacts import atomic_output, file_hash, load_template, load_weights
 from scanfit.io.inputs import ScanEntry, read_project
 from scanfit.io.skeletons import read_poses
 from scanfit.pipeline import match as match_stage
+from scanfit.pipeline.workflow import job_benchmarks
 from scanfit.world.build import _write_ply
 from scanfit.world.novel import body_triangles
 from scanfit.world.scanner import ScannerConfig, scan_surface, scanner_at_density
@@ -150,9 +173,36 @@ def world_build_figures(summary: dict) -> dict:
     return {f"world_build_paper_{key}": value for key, value in figures.items()}
 
 
+def paper_run_figures(world) -> dict:
+    """The ``perf.paper`` figures (see the module): ``scanfit run`` on the world from an empty
+    work folder; its Snakemake log goes to ``<world>/work/bench/paper_run.log``."""
+    out = world.bench / "paper_run"
+    shutil.rmtree(out, ignore_errors=True)
+    held = [s.id for s in heldout_subjects(read_project(world.project))]
+    command = [str(Path(sys.executable).with_name("scanfit")), "run", str(world.project), "--out", str(out),
+               "--config", f"ppca_holdout_subjects={','.join(held)}"]
+    log = world.bench / "paper_run.log"
+    start = time.perf_counter()
+    with log.open("w") as stream:
+        status = subprocess.run(command, check=False, stdout=stream, stderr=subprocess.STDOUT).returncode
+    minutes = (time.perf_counter() - start) / 60.0
+    if status != 0:
+        raise ScanfitError(f"{log}: scanfit run on the paper world stopped (exit {status})")
+    jobs = job_benchmarks(out)
+    rules = sorted({job.rule for job in jobs})
+    per_rule = {rule: [job for job in jobs if job.rule == rule] for rule in rules}
+    return {"run_minutes": minutes, "cpu_minutes": sum(job.cpu_seconds for job in jobs) / 60.0,
+            "load_average": list(os.getloadavg()), "peak_rss_gb": max(job.peak_rss_gb for job in jobs),
+            "stage_minutes": {r: sum(job.seconds for job in js) / 60.0 for r, js in per_rule.items()},
+            "stage_cpu_minutes": {r: sum(job.cpu_seconds for job in js) / 60.0 for r, js in per_rule.items()},
+            "stage_peak_rss_gb": {r: max(job.peak_rss_gb for job in js) for r, js in per_rule.items()},
+            "stage_jobs": {r: len(js) for r, js in per_rule.items()}, "heldout_subjects": held,
+            "model": novel_subject_figures(world, out / "model.h5", out)}
+
+
 def perf_section(world) -> dict:
-    """Bench section: ``perf.match`` on a small world, the world build's figures on the paper
-    preset's (see the module)."""
+    """Bench section: ``perf.match`` on a small world; on the paper preset's the world build's
+    figures and ``perf.paper``, the corpus end to end (see the module)."""
     if world.summary["preset"] == "paper":
-        return world_build_figures(world.summary)
+        return world_build_figures(world.summary) | {"paper": paper_run_figures(world)}
     return {"match": match_figures(world)}

@@ -76,6 +76,12 @@ NOVEL_SUBJECTS = 3   # two-pose training subjects posed in novel poses
 OWN_KINDS = ("standing", "seated")
 
 
+def heldout_subjects(proj) -> list:
+    """The :data:`HOLDOUT` last two-pose subjects of a project (:class:`scanfit.io.inputs.Project`),
+    left out of the model to score it on new people."""
+    return [s for s in proj.subjects if len(s.scans) <= 2][-HOLDOUT:]
+
+
 def novel_pose_scans(many) -> tuple[str, ...]:
     """The many-pose subject's (an :class:`scanfit.io.inputs.Subject`) scans whose true poses are
     the novel poses: all but its standard scan and those named for the two-pose subjects' own
@@ -219,7 +225,7 @@ def ppca_section(world, iterations: int = PPCA_ITERATIONS, folder: Path | None =
     missing = [str(p) for p in needed if not p.is_file()]
     if missing:
         return {"skipped": f"missing inputs: {', '.join(missing[:3])}{' ...' if len(missing) > 3 else ''}"}
-    held = [s for s in proj.subjects if len(s.scans) <= 2][-HOLDOUT:]
+    held = heldout_subjects(proj)
     many = max(proj.subjects, key=lambda s: len(s.scans)).id
     character = next((p for p in (folder / "characters" / f"{many}.h5", folder / f"character_{many}.h5")
                       if p.is_file()), None)
@@ -237,6 +243,34 @@ def ppca_section(world, iterations: int = PPCA_ITERATIONS, folder: Path | None =
                                    "settings_equal_run": iterations == PPCA_ITERATIONS}}
 
 
+def _truth_of(world, scan_id: str, *names: str) -> list[np.ndarray]:
+    """The datasets ``names`` of the world's ``truth/scans/<scan_id>.h5``, float64."""
+    with h5py.File(Path(world.truth) / "scans" / f"{scan_id}.h5", "r") as h5:
+        return [h5[n][()].astype(np.float64) for n in names]
+
+
+def novel_subject_figures(world, model_path: Path, folder: Path) -> dict:
+    """``train_rms_mm`` (the model's own figure), ``novel_subject_rms_mm`` and
+    ``novel_subject_truth_rms_mm`` (module docstring) of the model in ``model_path``: every
+    world subject it was not trained on fitted through ``scanfit fit-subject`` (the template
+    in ``folder``)."""
+    body = load_model(model_path, load_template(folder / "template.h5").hash)
+    with h5py.File(model_path, "r") as h5:
+        train_rms = float(h5.attrs["rms_mm"])
+    sq_match, sq_truth = [], []
+    for s in [s for s in read_project(world.project).subjects if s.id not in body.subject_ids]:
+        entries = list(s.scans)
+        standard = [e.id for e in entries].index(s.standard_scan)
+        result, _, matched = fit_new_subject(model_path, tuple(e.mesh for e in entries), folder / "template.h5",
+                                             standard, progress=False)
+        seen = matched["confidence"] > 0
+        sq_match.append(((result.posed - matched["targets"]) ** 2).sum(axis=-1)[seen])
+        truth = np.stack([_truth_of(world, e.id, "correspondence")[0] for e in entries])
+        sq_truth.append(((result.posed - truth) ** 2).sum(axis=-1))
+    return {"train_rms_mm": train_rms, "novel_subject_rms_mm": _rms_mm(sq_match),
+            "novel_subject_truth_rms_mm": _rms_mm(sq_truth)}
+
+
 def model_figures(world, model_path, character_path=None, folder: Path | None = None) -> dict:
     """Every figure but the training time of the model in ``model_path`` (trained on the world's
     subjects but the :data:`HOLDOUT` last two-pose ones); ``character_path``: the many-pose
@@ -249,35 +283,18 @@ def model_figures(world, model_path, character_path=None, folder: Path | None = 
     body = load_model(model_path, bundle.hash)
     structure = fit_structure(body, bundle)
     with h5py.File(model_path, "r") as h5:
-        train_rms, status = float(h5.attrs["rms_mm"]), str(h5.attrs["status"])
+        status = str(h5.attrs["status"])
         scan_ids, fitted = [i.decode() for i in h5["ppca/scan_ids"][()]], h5["ppca/poses"][()]
     held = [s for s in proj.subjects if s.id not in body.subject_ids]
-
-    def truth_of(scan_id, *names):
-        with h5py.File(Path(world.truth) / "scans" / f"{scan_id}.h5", "r") as h5:
-            return [h5[n][()].astype(np.float64) for n in names]
-
-    sq_match, sq_truth = [], []
-    for s in held:
-        entries = list(s.scans)
-        standard = [e.id for e in entries].index(s.standard_scan)
-        result, ids, matched = fit_new_subject(model_path, tuple(e.mesh for e in entries), folder / "template.h5",
-                                               standard, progress=False)
-        seen = matched["confidence"] > 0
-        sq_match.append(((result.posed - matched["targets"]) ** 2).sum(axis=-1)[seen])
-        truth = np.stack([truth_of(e.id, "correspondence")[0] for e in entries])
-        sq_truth.append(((result.posed - truth) ** 2).sum(axis=-1))
-
+    figures = novel_subject_figures(world, model_path, folder)
     trained = [s for s in proj.subjects if len(s.scans) <= 2 and s.id in body.subject_ids][:NOVEL_SUBJECTS]
     many = max(proj.subjects, key=lambda s: len(s.scans))
     index = {s.id: k for k, s in enumerate(proj.subjects)}
     pose_scans = novel_pose_scans(many)
     posed = [PosedSubject(s.id, scan_markers(s.scan(s.standard_scan), tuple(CAESAR_LANDMARKS), bundle.template.markers.names),
-                          *truth_of(s.standard_scan, "correspondence", "hm08_body"),
+                          *_truth_of(world, s.standard_scan, "correspondence", "hm08_body"),
                           transferred_poses(world.folder, index[s.id], bundle.template, pose_scans))
              for s in trained]
-    figures = {"train_rms_mm": train_rms, "novel_subject_rms_mm": _rms_mm(sq_match),
-               "novel_subject_truth_rms_mm": _rms_mm(sq_truth)}
     standard_of, weights, standing = {s.id: s.standard_scan for s in proj.subjects}, pattern_weights(structure, body.weights), []
     for sid in body.subject_ids:
         dress, bones, offsets = body.character(body.subject(sid))
