@@ -178,6 +178,7 @@ def paper_run_figures(world) -> dict:
     work folder; its Snakemake log goes to ``<world>/work/bench/paper_run.log``."""
     out = world.bench / "paper_run"
     shutil.rmtree(out, ignore_errors=True)
+    out.mkdir(parents=True)
     held = [s.id for s in heldout_subjects(read_project(world.project))]
     command = [str(Path(sys.executable).with_name("scanfit")), "run", str(world.project), "--out", str(out),
                "--config", f"ppca_holdout_subjects={','.join(held)}"]
