@@ -17,9 +17,15 @@ from scanfit.io.assets import default_assets
 from scanfit.io.population import morph, sample_identity
 from scanfit.world.build import Preset, build_world, subject_body
 from scanfit.world.novel import body_triangles
-from scanfit.world.poses import random_pose
-from scanfit.world.posing import pose_body, pose_dependent_offsets, weight_matrix
-from scanfit.world.rig import build_rig
+from scanfit.world.poses import anatomical_pose, random_pose
+from scanfit.world.posing import (
+    dual_quaternion_skinning,
+    joint_angles,
+    pose_body,
+    pose_dependent_offsets,
+    weight_matrix,
+)
+from scanfit.world.rig import build_rig, skinning_transforms
 from scanfit.world.scanner import ScannerConfig
 from scanfit.world.soft_tissue import (
     BODY_VERTICES,
@@ -31,8 +37,9 @@ from scanfit.world.soft_tissue import (
 )
 
 SIDES = ("l", "r")
-REST = {f"{k}_{s}": 0.0 for k in ("elbow", "knee", "hip", "arm_raise", "spine_bend") for s in SIDES} | {
-    "spine_flex": 0.0, "neck_flex": 0.0}
+REST = {f"{k}_{s}": 0.0 for k in ("elbow", "knee", "hip", "arm_raise", "spine_bend", "neck_twist", "spine_twist",
+                                   "arm_forward") for s in SIDES} | {
+    "spine_flex": 0.0, "neck_flex": 0.0, "neck_extend": 0.0, "spine_extend": 0.0}
 SEATED = REST | {"hip_l": np.radians(88), "hip_r": np.radians(88), "knee_l": np.radians(88),
                  "knee_r": np.radians(88), "elbow_l": np.radians(35), "elbow_r": np.radians(35),
                  "spine_flex": np.radians(8)}
@@ -243,6 +250,31 @@ def test_identity_pose_dependent_figure_recomputed(tmp_path, assets):
     # No field acts on the head, hands or feet in these poses (no neck flexion): they only dilute.
     assert max(regions[r]["share"] for r in ("head_neck", "hands", "feet")) < 0.01
     assert regions["head_neck"]["vertex_fraction"] > 0.1
+
+
+def test_identity_pose_dependent_figure_holds_in_posed_space(tmp_path, assets):
+    # The figure compares offsets in rest space; posed, each vertex's offset turns with its
+    # blended bone rotation, which differs between the subjects' rigs only: the identity part
+    # of the posed deformation, DQS(rest + offsets) - DQS(rest), is nearly the same size.
+    identities = [_identity(muscle=0.2, weight=0.25, gender=0.0, cupsize=0.8),
+                  _identity(muscle=0.9, weight=0.85, gender=1.0)]
+    rests = [morph(assets, i) for i in identities]
+    rigs = [build_rig(assets, r, "default") for r in rests]
+    pose = anatomical_pose(rigs[0], "pose02-any", {"elbow_flex_l": 80.0, "shoulder_raise_r": 100.0,
+                                                    "shoulder_flex_l": 50.0, "spine_twist": 20.0,
+                                                    "neck_twist": -30.0, "spine_flex": 15.0})
+    angles = joint_angles(rigs[0], pose.local_matrices(rigs[0]))
+    _write_truth(tmp_path, assets, identities, {"s00_pose02-any": ("pose02-any", angles)})
+    figure = identity_pose_dependent_figures(tmp_path, assets)["identity_pose_dependent_rms_mm"]
+    source, _ = arm_vertices(assets)
+    posed = []
+    for identity, rest, rig in zip(identities, rests, rigs):
+        offsets = pose_dependent_offsets(assets, identity, angles, rest)[0]
+        weights, transforms = weight_matrix(assets, rig), skinning_transforms(rig, pose.local_matrices(rig))
+        posed.append((dual_quaternion_skinning(rest + offsets, weights, transforms)
+                      - dual_quaternion_skinning(rest, weights, transforms))[source])
+    in_posed_space = 1e3 * np.sqrt(np.mean(np.sum(((posed[0] - posed[1]) / 2) ** 2, axis=1)))
+    assert figure > 2.0 and in_posed_space == pytest.approx(figure, rel=0.1)
 
 
 def test_picture_of_two_identities_is_a_png(tmp_path, assets):

@@ -51,7 +51,7 @@ BODY_VERTICES = 13380  # HM08 `body` group: vertices 0..13379
 DENSITY_KG_M3 = 1010.0
 # Raised whenever what the truth holds changes (3: the breast, shoulder-blade and elbow-flank soft
 # tissue), so that the bench rebuilds an older world instead of scoring new code on old scans.
-TRUTH_FORMAT = 3
+TRUTH_FORMAT = 4
 
 TRUTH_SCAN_DATASETS = {
     "correspondence": "(V, 3) float64 m: true position of every template vertex on this scan's body, world, no noise",

@@ -25,8 +25,11 @@ that fitting the model to the simulated scans is not an inverse crime):
      and extensor flattening with elbow flexion, tissue pressed behind the bent knee, the seated
      thigh flattened and spread, buttocks flattened, belly, waist, groin and lower back with
      trunk flexion, the flanks with sideways bending, the chin with neck flexion, the elbow's
-     flanks with deep elbow flexion, deltoid, latissimus, chest, shoulder blade, breasts and the
-     back of the upper arm with raised arms), each an ease-out ramp
+     flanks with deep elbow flexion, deltoid, latissimus, chest, shoulder blade, breasts, the
+     back of the upper arm and the trapezius with raised arms, the sternocleidomastoid with the
+     head turned, the pectorals and the breasts pressed together with the arms forward, the
+     waist folding with the trunk turned, the breasts falling forward with it leaning), each an
+     ease-out ramp
      of its angle times a peak displacement; recorded in the truth as ``soft_tissue/<field>``
      target weights (signed peak metres).
 3. Skinning: dual-quaternion skinning (Kavan et al. 2007) of v with the MakeHuman weights of
@@ -48,14 +51,8 @@ from scipy.spatial.transform import Rotation
 from scanfit.io.assets import MakeHumanAssets
 from scanfit.io.population import MacroIdentity, cached_target, morph
 from scanfit.world.rig import Rig, forward_kinematics, rotvec_matrix, skinning_transforms
-from scanfit.world.soft_tissue import (
-    SoftTissue,
-    TissueFields,
-    smoothstep,
-    soft_tissue,
-    soft_tissue_offsets,
-    tissue_fields,
-)
+from scanfit.world.soft_tissue import SoftTissue, TissueFields, soft_tissue, soft_tissue_offsets, tissue_fields
+from scanfit.world.tissue_shape import smoothstep
 
 BULGE_GAIN = 2.2
 
@@ -96,9 +93,15 @@ def joint_angles(rig: Rig, local: np.ndarray) -> dict[str, float]:
 
     Flexion of a hinge is the angle between the parent bone's and the child bone's posed
     directions minus that angle at rest, so it does not depend on which local axis the pose
-    rotated about. Upper-arm elevation is measured against the posed spine_03 "up" direction;
-    ``spine_flex`` and ``spine_bend_{l,r}`` are spine_03's forward and sideways lean in the
-    pelvis's rest axes beyond their rest values, ``neck_flex`` neck_01's forward lean on spine_03.
+    rotated about. Upper-arm elevation ``arm_raise`` is measured against the posed spine_03
+    "up" direction. The trunk is measured at the chest, the bone the neck and the clavicles hang
+    from (game_engine's spine_03, the default rig's spine01), so that either rig's whole spine
+    counts: ``arm_forward_{l,r}`` is the upper arm's forward elevation in its axes beyond rest
+    (:func:`_forward_swing`); ``spine_flex`` / ``spine_extend`` and ``spine_bend_{l,r}`` the
+    chest's forward / backward and sideways lean in the pelvis's rest axes beyond their rest
+    values, ``neck_flex`` / ``neck_extend`` the head's on the chest (the whole neck's bend, which
+    the default rig spreads over three bones), ``neck_twist_{l,r}`` and ``spine_twist_{l,r}``
+    the head's turn on the chest and the chest's on the pelvis towards that side (:func:`_turn`).
     """
     posed = forward_kinematics(rig, local)
     rest = rig.rest
@@ -111,29 +114,58 @@ def joint_angles(rig: Rig, local: np.ndarray) -> dict[str, float]:
         then = _angle_between(direction(rest, parent), direction(rest, child))
         return max(0.0, now - then)
 
+    chest = rig.names[rig.parent[rig.index("neck_01")]]
     out = {}
     for s in ("l", "r"):
         out[f"elbow_{s}"] = bend(f"upperarm_{s}", f"lowerarm_{s}")
         out[f"knee_{s}"] = bend(f"thigh_{s}", f"calf_{s}")
         # Hip flexion: the thigh's forward swing in the sagittal plane of the pelvis.
         out[f"hip_{s}"] = max(0.0, _sagittal(rig, posed, f"thigh_{s}") - _sagittal(rig, rest, f"thigh_{s}"))
-        up = posed[rig.index("spine_03"), :3, 1]
-        up_rest = rest[rig.index("spine_03"), :3, 1]
+        up, up_rest = direction(posed, "spine_03"), direction(rest, "spine_03")
         arm = direction(posed, f"upperarm_{s}")
         arm_rest = direction(rest, f"upperarm_{s}")
         out[f"arm_raise_{s}"] = max(0.0, _angle_between(arm_rest, up_rest) - _angle_between(arm, up))
-    lean, lean_rest = _lean(rig, posed, "spine_03", "pelvis"), _lean(rig, rest, "spine_03", "pelvis")
-    out["spine_flex"] = max(0.0, lean[0] - lean_rest[0])
-    out["spine_bend_l"] = max(0.0, lean[1] - lean_rest[1])
-    out["spine_bend_r"] = max(0.0, lean_rest[1] - lean[1])
-    neck, neck_rest = _lean(rig, posed, "neck_01", "spine_03"), _lean(rig, rest, "neck_01", "spine_03")
-    out["neck_flex"] = max(0.0, neck[0] - neck_rest[0])
+        forward = _forward_swing(rig, posed, f"upperarm_{s}", chest) - _forward_swing(rig, rest, f"upperarm_{s}", chest)
+        out[f"arm_forward_{s}"] = max(0.0, forward)
+    return out | _trunk_angles(rig, posed, chest)
+
+
+def _trunk_angles(rig: Rig, posed: np.ndarray, chest: str) -> dict[str, float]:
+    """The trunk's and the neck's driving angles (:func:`joint_angles`) of posed frames (B, 4, 4)."""
+    rest = rig.rest
+    lean, lean_rest = _lean(rig, posed, chest, "pelvis"), _lean(rig, rest, chest, "pelvis")
+    neck, neck_rest = _lean(rig, posed, "head", chest), _lean(rig, rest, "head", chest)
+    out = {"spine_flex": max(0.0, lean[0] - lean_rest[0]), "spine_extend": max(0.0, lean_rest[0] - lean[0]),
+           "spine_bend_l": max(0.0, lean[1] - lean_rest[1]), "spine_bend_r": max(0.0, lean_rest[1] - lean[1]),
+           "neck_flex": max(0.0, neck[0] - neck_rest[0]), "neck_extend": max(0.0, neck_rest[0] - neck[0])}
+    for bone, base, key in (("head", chest, "neck_twist"), (chest, "pelvis", "spine_twist")):
+        turn = _turn(rig, posed, bone, base)
+        out[f"{key}_l"], out[f"{key}_r"] = max(0.0, turn), max(0.0, -turn)
     return out
+
+
+def _turn(rig: Rig, frames: np.ndarray, bone: str, base: str) -> float:
+    """Radians ``bone``'s forward direction (the body's +z at rest) has turned towards the body's
+    left about the vertical, seen in the rest-aligned axes of ``base``: 0 at rest, the head's
+    rotation on the chest or the chest's on the pelvis."""
+    b, i = rig.index(base), rig.index(bone)
+    forward = frames[i, :3, :3] @ rig.frames[i].T @ np.array([0.0, 0.0, 1.0])
+    d = rig.frames[b] @ frames[b, :3, :3].T @ forward
+    return float(np.arctan2(d[0], d[2]))
+
+
+def _forward_swing(rig: Rig, frames: np.ndarray, bone: str, base: str) -> float:
+    """Elevation (radians) of ``bone``'s direction towards the front, asin of its forward
+    component in the rest-aligned axes of ``base`` (the chest): the arm's flexion at the
+    shoulder, whatever its abduction."""
+    b = rig.index(base)
+    d = rig.frames[b] @ frames[b, :3, :3].T @ frames[rig.index(bone), :3, 1]
+    return float(np.arcsin(np.clip(d[2], -1.0, 1.0)))
 
 
 def _lean(rig: Rig, frames: np.ndarray, bone: str, base: str) -> tuple[float, float]:
     """Forward and leftward lean (radians; 0, 0 = straight up) of an upward bone, seen in the
-    rest-aligned axes of ``base`` (the pelvis for the trunk, spine_03 for the neck)."""
+    rest-aligned axes of ``base`` (the pelvis for the trunk, the chest for the neck)."""
     b = rig.index(base)
     d = rig.frames[b] @ frames[b, :3, :3].T @ frames[rig.index(bone), :3, 1]
     return float(np.arctan2(d[2], d[1])), float(np.arctan2(d[0], d[1]))

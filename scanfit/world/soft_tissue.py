@@ -101,6 +101,27 @@ the sources bound:
   arm and forearm meeting at the crease (flexion's soft-tissue end-feel) squeezed out to the
   elbow's flanks, 0.5 + 6 muscle + 14 arm fat mm (design value: up to the 10–20 mm fat layer
   of a 20–40 mm triceps skinfold, Fryar et al. 2016).
+* the head turned to one side (``neck_twist``): the sternocleidomastoid of the other side
+  contracting (it turns the head obliquely to the opposite side; StatPearls, *Anatomy, Head and
+  Neck, Sternocleidomastoid Muscle*, NBK532881) and standing out on the side of the neck,
+  0.5 + 6 muscle mm (design value: a contracting muscle's girth, as the biceps, on a muscle
+  of about a centimetre's thickness; men's is larger, which ``muscle`` carries);
+* raised arms: the upper trapezius bunching on the slope from the neck to the shoulder as it
+  rotates the scapula upwards (its activity rises with elevation above the shoulder; Ekstrom,
+  Donatelli & Soderberg 2003, J Orthop Sports Phys Ther 33:247), 1 + 8 muscle mm (design
+  value, as the latissimus);
+* the arm brought forward (``arm_forward``, flexion at the shoulder): the pectoralis major's
+  clavicular head contracting on the front of the chest, 1 + 10 muscle mm (design value, as the
+  latissimus), and both breasts pressed towards the midline as the pectorals and the upper
+  arms close on them (``breast-dist-decr``, both arms), 1 + 20 breast mm (design value, two
+  thirds of the lift);
+* the trunk turned on the pelvis (``spine_twist``): the skin and fat of the waist folding on
+  the side it turns towards, 1 + 16 abdominal fat mm (design value, below the flank's for a
+  sideways bend);
+* the trunk leaning forward (``spine_flex``): the breasts falling away from the chest wall as
+  gravity's pull turns from along the chest to across it (``breast-point-incr``), 1 + 30
+  breast mm at a horizontal trunk, the ramp's first part close to the sine of the lean (design
+  value: posture-induced changes of breast shape grow with BMI and cup size, PMC4380553).
 """
 from __future__ import annotations
 
@@ -108,12 +129,10 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
-import scipy.sparse as sp
 
-from scanfit.geometry import mesh
-from scanfit.geometry.mesh import vertex_normals
 from scanfit.io.assets import MakeHumanAssets
 from scanfit.io.population import MacroIdentity, cached_target
+from scanfit.world.tissue_shape import bump, quad_triangles, ramp, smoothed_normals, smoothstep
 
 BODY_VERTICES = 13380  # HM08 `body` group: vertices 0..13379; the helpers get no soft tissue
 MM = 1e-3
@@ -186,6 +205,7 @@ class Field:
 def _side_fields(s: str) -> list[Field]:
     """The fields of body side s ('l' or 'r'); joint cubes and bones of that side."""
     j = {k: f"joint-{s}-{k}" for k in ("shoulder", "elbow", "hand", "upper-leg", "knee", "ankle", "clavicle")}
+    o = "r" if s == "l" else "l"
     r = np.radians
     return [
         Field(f"biceps_{s}", (f"upperarm_{s}",), (j["shoulder"], j["elbow"]), 0.6, 0.7, "flexor", 1.0,
@@ -235,6 +255,15 @@ def _side_fields(s: str) -> list[Field]:
               lambda t: (0.5 + 6 * t.muscle + 4 * t.fat) * MM * t.scale, target=f"legs/{s}-lowerleg-scale-depth-incr"),
         Field(f"chest_{s}", ("spine_03", f"clavicle_{s}"), (j["clavicle"], j["shoulder"]), 0.7, 0.8, "front",
               1.0, f"arm_raise_{s}", r(110), lambda t: -(1 + 8 * t.fat + 6 * t.muscle) * MM * t.scale),
+        Field(f"sternocleidomastoid_{s}", ("neck_01",), ("joint-neck", "joint-head"), 0.3, 0.8, "side", 2.0,
+              f"neck_twist_{o}", r(70), lambda t: (0.5 + 6 * t.muscle) * MM * t.scale),
+        Field(f"trapezius_{s}", ("neck_01", "spine_03", f"clavicle_{s}"), ("joint-neck", j["shoulder"]), 0.45, 0.6,
+              "up", 1.0, f"arm_raise_{s}", r(110), lambda t: (1 + 8 * t.muscle) * MM * t.scale),
+        Field(f"oblique_{s}", ("spine_01", "spine_02", "pelvis"), ("joint-pelvis", "joint-spine-1"), 0.5, 0.5,
+              "side", 2.0, f"spine_twist_{s}", r(30), lambda t: (1 + 16 * t.abdominal_fat) * MM * t.scale,
+              spread="abdominal_fat"),
+        Field(f"pectoral_{s}", ("spine_03", f"clavicle_{s}"), (j["clavicle"], j["shoulder"]), 0.4, 0.55, "front",
+              2.0, f"arm_forward_{s}", r(90), lambda t: (1 + 10 * t.muscle) * MM * t.scale),
     ]
 
 
@@ -251,16 +280,14 @@ FIELDS: tuple[Field, ...] = tuple(_side_fields("l") + _side_fields("r") + [
           lambda t: (1 + 16 * t.gluteofemoral_fat) * MM * t.scale, target="hip/hip-scale-horiz-incr"),
     Field("breast_lift", (), ("", ""), 0, 1, "", 0, "mean:arm_raise", np.radians(110),
           lambda t: (1 + 30 * t.breast) * MM * t.scale, target="breast/breast-trans-up"),
+    Field("breast_press", (), ("", ""), 0, 1, "", 0, "mean:arm_forward", np.radians(90),
+          lambda t: (1 + 20 * t.breast) * MM * t.scale, target="breast/breast-dist-decr"),
+    Field("breast_fall", (), ("", ""), 0, 1, "", 0, "spine_flex", np.radians(90),
+          lambda t: (1 + 30 * t.breast) * MM * t.scale, target="breast/breast-point-incr"),
     Field("dorsi", (), ("", ""), 0, 1, "", 0, "mean:arm_raise", np.radians(110),
           lambda t: (1 + 10 * t.muscle) * MM * t.scale, target="torso/torso-muscle-dorsi-incr"),
     Field("waist", ("pelvis", "spine_01", "spine_02"), ("joint-pelvis", "joint-spine-1"), 0.35, 0.5, "lateral", 2.0,
           "trunk", np.radians(95), lambda t: (1 + 24 * t.abdominal_fat) * MM * t.scale, spread="abdominal_fat")])
-
-
-def _bump(t: np.ndarray, centre: float, half_width: float) -> np.ndarray:
-    """Flat-topped bump: 1 within ``half_width`` / 2 of ``centre``, 0 beyond ``half_width``, a
-    smoothstep between (C¹): soft tissue moves over a whole stretch of a segment, not at a point."""
-    return smoothstep(2.0 * (half_width - np.abs(t - centre)) / half_width)
 
 
 _CENTRAL = {"pelvis", "spine_01", "spine_02", "spine_03", "neck_01", "head"}
@@ -298,7 +325,7 @@ def tissue_fields(assets: MakeHumanAssets, rest_vertices: np.ndarray, tissue: So
     """Spatial parts of every field on a subject's (19158, 3) rest vertices, metres (module doc),
     shaped by the subject's ``tissue`` (:func:`spread`; None: an average build's shape)."""
     body = rest_vertices[:BODY_VERTICES]
-    normals = _smoothed_normals(body, _triangles(assets))
+    normals = smoothed_normals(body, quad_triangles(assets))
     cubes = assets.joint_cube_centres(rest_vertices)
     skin = assets.skinning_weights("game_engine")
     bases = np.zeros((len(FIELDS), len(rest_vertices), 3))
@@ -329,7 +356,7 @@ def tissue_fields(assets: MakeHumanAssets, rest_vertices: np.ndarray, tissue: So
         # on the far side: ((1 + cos) / 2)^e.
         facing = np.abs(facing) if field.side == "lateral" else np.clip(0.5 * (1.0 + facing), 0.0, 1.0)
         centre, half_width = spread(field, tissue)
-        spatial = region * _bump(t, centre, half_width) * facing**field.exponent
+        spatial = region * bump(t, centre, half_width) * facing**field.exponent
         peak = spatial.max()
         if peak > 0:
             bases[k, :BODY_VERTICES] = (spatial / peak)[:, None] * normals
@@ -347,40 +374,9 @@ def spread(field: Field, tissue: SoftTissue | None) -> tuple[float, float]:
     return centre, field.half_width * (0.75 + 0.5 * f)
 
 
-def _smoothed_normals(vertices: np.ndarray, triangles: np.ndarray, iterations: int = 10) -> np.ndarray:
-    """(N, 3) unit vertex normals averaged over their neighbours ``iterations`` times: soft tissue
-    moves along the surface's broad direction, so a crease (the gluteal cleft, a skin fold)
-    is not pinched by normals that flip across it."""
-    normals = vertex_normals(vertices, triangles)
-    adjacency = mesh.adjacency(triangles, len(vertices))
-    mean = sp.diags(1.0 / np.maximum(np.asarray(adjacency.sum(axis=1)).ravel(), 1.0)) @ adjacency
-    for _ in range(iterations):
-        normals = 0.5 * normals + 0.5 * (mean @ normals)
-        normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
-    return normals
-
-
-def _triangles(assets: MakeHumanAssets) -> np.ndarray:
-    """(T, 3) triangles of the HM08 body (its quads split), for the rest normals."""
-    quads = assets.body_faces
-    return np.concatenate([quads[:, [0, 1, 2]], quads[:, [0, 2, 3]]])
-
-
-def smoothstep(x: np.ndarray | float) -> np.ndarray:
-    """0 below 0, 1 above 1, 3x² - 2x³ between: a C¹ activation."""
-    x = np.clip(x, 0.0, 1.0)
-    return x * x * (3 - 2 * x)
-
-
 def trunk_flexion(angles: dict[str, float]) -> float:
     """Radians the trunk folds onto the thighs: mean hip flexion plus spine flexion (≥ 0)."""
     return max(0.0, 0.5 * (angles["hip_l"] + angles["hip_r"]) + angles.get("spine_flex", 0.0))
-
-
-def ramp(x: np.ndarray | float) -> np.ndarray:
-    """0 below 0, 1 above 1, 1 - (1 - x)² between: the fields' activation (module doc)."""
-    x = np.clip(x, 0.0, 1.0)
-    return 1.0 - (1.0 - x) ** 2
 
 
 def _angle(angles: dict[str, float], key: str) -> float:
