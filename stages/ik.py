@@ -16,11 +16,13 @@ from scanfit.pipeline.ik import run
 @click.option("--subject", "subjects", multiple=True, help="Fit only this subject (repeatable).")
 @click.option("--min-markers", type=click.IntRange(4), default=ik.IkSettings.min_markers, show_default=True,
               help="Scans with fewer markers are skipped with a warning.")
+@click.option("--jobs", type=click.IntRange(1), default=1, show_default=True,
+              help="Subjects fitted at once, each in its own process.")
 def command(project: str, template_path: str, out: str, no_prior: bool, subjects: tuple[str, ...],
-            min_markers: int) -> None:
+            min_markers: int, jobs: int) -> None:
     """Fit bones per subject and a pose per scan to PROJECT's markers (paper §4.1.1)."""
     settings = ik.IkSettings(use_prior=not no_prior, min_markers=min_markers)
-    summary = run(project, template_path, out, settings, subjects)
+    summary = run(project, template_path, out, settings, subjects, jobs=jobs)
     click.echo(f"ik: {summary['n_subjects']} subjects, {summary['n_scans']} scans "
                f"({len(summary['skipped'])} skipped), marker RMS {summary['marker_rms_mm']:.1f} mm "
                f"-> {out} ({summary['seconds']:.0f} s)")

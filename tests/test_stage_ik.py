@@ -1,6 +1,7 @@
 """``scanfit ik``: the skeletons artifact, and a scan with too few markers skipped by name."""
 from __future__ import annotations
 
+import csv
 from pathlib import Path
 
 import numpy as np
@@ -62,3 +63,33 @@ def test_ik_refuses_unknown_subject(tmp_path: Path, template_artifact: Path):
                                        "--out", str(tmp_path / "x.h5"), "--subject", "nobody"])
     assert result.exit_code == 2 and "no subject nobody" in result.output
     assert not (tmp_path / "x.h5").exists()
+
+
+def test_ik_fits_subjects_side_by_side_to_the_same_skeletons(tmp_path: Path, template_artifact: Path):
+    project = make_project(tmp_path, template_artifact)
+    # A second subject: the first one's markers, shifted and scaled (another stature).
+    config = yaml.safe_load(project.read_text())
+    (tmp_path / "s01").mkdir()
+    second = []
+    for scan in config["subjects"][0]["scans"]:
+        scan_id = scan["id"].replace("s00", "s01")
+        write_scan(tmp_path / "s01" / f"{scan_id}.ply")
+        with open(tmp_path / scan["markers"], newline="") as fh:
+            rows = list(csv.reader(fh))[1:]
+        markers = {name: (1.05 * float(x) + 0.2, 1.05 * float(y), 1.05 * float(z)) for name, x, y, z in rows}
+        write_markers(tmp_path / "s01" / f"{scan_id}.markers.csv", markers)
+        second.append({"id": scan_id, "mesh": f"s01/{scan_id}.ply", "markers": f"s01/{scan_id}.markers.csv"})
+    config["subjects"].append({"id": "s01", "standard_scan": "s01_standing", "scans": second})
+    project.write_text(yaml.safe_dump(config))
+    arrays = {}
+    for jobs in (1, 2):
+        out = tmp_path / f"skeletons{jobs}.h5"
+        result = CliRunner().invoke(main, ["ik", str(project), "--template", str(template_artifact),
+                                           "--out", str(out), "--jobs", str(jobs)])
+        assert result.exit_code == 0, result.output
+        assert "ik: 2 subjects, 4 scans (2 skipped)" in result.output
+        art = read_artifact(out, "skeletons")
+        arrays[jobs] = {name: art[name] for name in ("subjects/bones", "scans/poses", "scans/marker_residuals")}
+    for name, value in arrays[1].items():
+        np.testing.assert_allclose(arrays[2][name], value, rtol=0, atol=1e-12, err_msg=name)
+    assert np.abs(arrays[1]["subjects/bones"][0] - arrays[1]["subjects/bones"][1]).max() > 0.01  # two people

@@ -2,12 +2,15 @@
 §4.1.1) for every subject of a project, into the ``skeletons`` artifact."""
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
+import multiprocessing
 import sys
 import time
+from collections.abc import Callable
+from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 
@@ -42,17 +45,17 @@ def subject_markers(project: Project, subject: Subject, names: tuple[str, ...], 
 
 
 def _fit_subjects(project: Project, chosen: list[Subject], bundle: TemplateBundle, settings: ik.IkSettings,
-                  progress: bool, warn: Callable[[str], None]
+                  progress: bool, warn: Callable[[str], None], jobs: int = 1
                   ) -> tuple[list[tuple[str, ik.SkeletonFit]], list[ScanRow], list[str]]:
-    """IK of each subject of ``chosen``: the (subject id, fit) pairs, the fitted scans in order
-    and the ids of the scans skipped."""
+    """IK of each subject of ``chosen`` (``jobs`` at once): the (subject id, fit) pairs, the
+    fitted scans in order and the ids of the scans skipped."""
     from tqdm import tqdm
 
     template = bundle.template
     names = template.markers.names
     rest = template.markers.positions(template.vertices)
-    fits, rows, skipped = [], [], []
-    for subject in tqdm(chosen, desc="ik", unit="subject", disable=not progress):
+    problems, rows, skipped = [], [], []
+    for subject in chosen:
         scans, measured = subject_markers(project, subject, names, settings, warn)
         skipped += [s.id for s in subject.scans if s not in scans]
         if not scans:
@@ -62,17 +65,30 @@ def _fit_subjects(project: Project, chosen: list[Subject], bundle: TemplateBundl
         standard = ids.index(subject.standard_scan) if subject.standard_scan in ids else None
         if standard is None and settings.use_prior:
             warn(f"subject {subject.id}: standard scan {subject.standard_scan} skipped, fitted without the prior")
-        fits.append((subject.id, ik.fit_skeleton(bundle.skeleton, bundle.markers, rest, measured, standard, settings)))
-        rows += [ScanRow(s.id, len(fits) - 1, i == standard, i) for i, s in enumerate(scans)]
-    return fits, rows, skipped
+        problems.append((subject.id, measured, standard))
+        rows += [ScanRow(s.id, len(problems) - 1, i == standard, i) for i, s in enumerate(scans)]
+    arguments = [(bundle.skeleton, bundle.markers, rest, measured, standard, settings)
+                 for _, measured, standard in problems]
+    # Each subject's IK depends on its own markers only, so the fits do not depend on ``jobs``.
+    with contextlib.ExitStack() as stack:
+        mapper = map if jobs <= 1 else stack.enter_context(
+            ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context("spawn"))).map
+        fitted = list(tqdm(mapper(_fit_skeleton, arguments), total=len(arguments), desc="ik", unit="subject",
+                           disable=not progress))
+    return [(subject_id, fit) for (subject_id, _, _), fit in zip(problems, fitted)], rows, skipped
+
+
+def _fit_skeleton(arguments: tuple) -> ik.SkeletonFit:
+    return ik.fit_skeleton(*arguments)
 
 
 def run(project_path: str | Path, template_path: str | Path, out: str | Path,
         settings: ik.IkSettings = ik.IkSettings(), subjects: tuple[str, ...] = (),
-        progress: bool = True, warn: Callable[[str], None] | None = None) -> dict:
-    """Fit every (or the named) subject and write ``skeletons.h5`` atomically; return a summary
-    (n_subjects, n_scans, skipped scan ids, seconds, marker_rms_mm). ``warn`` gets each scan or
-    subject left out (default: a warning on stderr)."""
+        progress: bool = True, warn: Callable[[str], None] | None = None, jobs: int = 1) -> dict:
+    """Fit every (or the named) subject, ``jobs`` at once in spawned processes, and write
+    ``skeletons.h5`` atomically; return a summary (n_subjects, n_scans, skipped scan ids,
+    seconds, marker_rms_mm). ``warn`` gets each scan or subject left out (default: a warning on
+    stderr)."""
     warn = warn or _stderr_warning
     project = read_project(project_path)
     bundle = load_template(template_path)
@@ -81,7 +97,7 @@ def run(project_path: str | Path, template_path: str | Path, out: str | Path,
     if unknown:
         raise ScanfitError(f"{project.path}: no subject {', '.join(unknown)}")
     start = time.perf_counter()
-    fits, rows, skipped = _fit_subjects(project, chosen, bundle, settings, progress, warn)
+    fits, rows, skipped = _fit_subjects(project, chosen, bundle, settings, progress, warn, jobs)
     if not fits:
         raise ScanfitError(f"{project.path}: no subject could be fitted")
     seconds = time.perf_counter() - start
