@@ -130,3 +130,35 @@ def test_fold_scores_vanish_on_the_truth_and_bound_the_baseline_by_its_correspon
         want_arm = 1e3 * np.sqrt(((closest - ssd_posed[h])[arm] ** 2).sum(axis=1).mean())
         assert row["surface_rms_mm_ssd_arm"] == pytest.approx(want_arm, rel=1e-6)
         assert row["surface_rms_mm_ssd"] <= row["rms_mm_ssd"] + 1e-9
+
+
+def test_region_summary_partitions_the_held_out_error_by_dominant_frame():
+    """The regions of the dominant skinning frames partition the vertices; pooled over the
+    scans, each region's RMS is recomputed from the surface distances and the shares of each
+    character's squared error add up to 100 %."""
+    from dataclasses import replace
+    from types import SimpleNamespace
+
+    import fit_synthetic as fs
+    from scanfit.learning import fit
+
+    syn = fs.make(fs.template_bundle(), n_scans=3, hole_fraction=0.0)
+    model, truth = syn.model, syn.truth
+    posed = fit.posed(model, truth)
+    faces = syn.bundle.template.faces
+    held = SimpleNamespace(data=fit.FitData(posed, np.ones(posed.shape[:2]), None), scan_ids=("a", "b", "c"))
+    ssd = replace(truth, offsets=np.zeros_like(truth.offsets))
+    regions = bench_fit.dominant_regions(model, truth.weights, syn.bundle.influence_names)
+    assert np.array_equal(sum(m.astype(int) for m in regions.values()), np.ones(len(posed[0]), int))
+    rows = bench_fit._fold_scores({"": (model, truth), "_ssd": (model, ssd)}, held, truth.poses, posed, faces,
+                                  bench_fit.arm_mask(syn.bundle), regions=regions)
+    summary = bench_fit.cv_summary(rows)["regions"]
+    assert set(summary) == set(regions)
+    ssd_posed = fit.posed(model, fit.solve_poses(model, held.data, ssd, fit.Variances(), 10, trust_standard=False))
+    distances = bench_fit.surface_distances_sq(ssd_posed, posed, faces)
+    for name, mask in regions.items():
+        want = 1e3 * np.sqrt(distances[:, mask].mean())
+        assert summary[name]["surface_rms_mm_ssd"] == pytest.approx(want, rel=1e-6)
+        assert summary[name]["surface_rms_mm"] < 1e-3
+    assert sum(r["share_pct_ssd"] for r in summary.values()) == pytest.approx(100.0)
+    assert max(r["share_pct_ssd"] for r in summary.values()) < 100.0

@@ -20,7 +20,8 @@
   :data:`CV_FOLDS` folds, and each fold fits a corrective character and an SSD-alone one by
   their own fits on the same training scans; ``surface_rms_mm`` / ``surface_rms_mm_ssd`` (and
   ``*_arm``) are the held-out scans' distances to their true posed surfaces, as
-  ``{"mean", "std", "n"}`` over the held-out scans;
+  ``{"mean", "std", "n"}`` over the held-out scans; ``regions``: where that error lies, per
+  dominant skinning frame of the initial weights (:func:`region_summary`);
 - ``standard_pose_corrective_rms_mm`` (``_max_mm``): how far the correctives move the
   character in its standard scan's fitted pose (posed with and without k, all vertices): the
   shape the offsets carry where the dress shape alone should be the person (§4.1.3-4.1.4);
@@ -256,12 +257,23 @@ def surface_distances_sq(posed: np.ndarray, bodies: np.ndarray, triangles: np.nd
     return np.stack([surfaces.distances_to_surface(x, b, triangles) ** 2 for b, x in zip(bodies, posed)])
 
 
+def dominant_regions(model: fit.Model, weights: np.ndarray, names: tuple[str, ...]) -> dict[str, np.ndarray]:
+    """Each skinning frame's region: name -> (V,) bool, the vertices whose largest weight of
+    ``weights`` (the model's non-zeros, e.g. the initial weights) is that frame's; frames no
+    vertex is dominated by are left out. The regions partition the vertices."""
+    dominant = np.asarray(fit.weight_matrix(model, weights).argmax(axis=1)).ravel()
+    return {names[j]: dominant == j for j in np.unique(dominant)}
+
+
 def _fold_scores(pairs: dict, held, start_poses: np.ndarray, bodies: np.ndarray, triangles: np.ndarray,
-                 arm: np.ndarray, iterations: int = 10) -> dict[str, dict[str, float]]:
+                 arm: np.ndarray, iterations: int = 10, regions: dict[str, np.ndarray] | None = None
+                 ) -> dict[str, dict]:
     """Per held-out scan of ``held`` (a fit job of the fold's scans), for each suffix of
     ``pairs`` (suffix -> (model, character)): only the poses fitted from ``start_poses`` (H, Q)
     to the matched scans, then the RMS (mm) to the true surface ``bodies`` (H, B, 3), all and
-    arm vertices, and against the matched scan over its observed vertices."""
+    arm vertices, and against the matched scan over its observed vertices; given ``regions``
+    (:func:`dominant_regions`), also ``region_sq_mm2<suffix>``, each region's sum of squared
+    surface distances (mm^2), and ``region_vertices``, its vertex count."""
     data = held.data
     seen = data.data_weights(False) > 0
     rows = {scan_id: {} for scan_id in held.scan_ids}
@@ -273,7 +285,26 @@ def _fold_scores(pairs: dict, held, start_poses: np.ndarray, bodies: np.ndarray,
             rows[scan_id] |= {f"surface_rms_mm{suffix}": 1e3 * float(np.sqrt(surface[h].mean())),
                               f"surface_rms_mm{suffix}_arm": 1e3 * float(np.sqrt(surface[h, arm].mean())),
                               f"rms_mm{suffix}": _rms_mm(diff[h], seen[h])}
+            if regions:
+                rows[scan_id] |= {f"region_sq_mm2{suffix}": {n: 1e6 * float(surface[h, m].sum()) for n, m in regions.items()},
+                                  "region_vertices": {n: int(m.sum()) for n, m in regions.items()}}
     return rows
+
+
+def region_summary(per_scan: dict[str, dict]) -> dict[str, dict[str, float]]:
+    """Where the held-out surface error lies: per region of the rows' ``region_sq_mm2`` (all
+    scans pooled), the RMS (mm) of the corrective and SSD-alone characters and the region's
+    share (%) of each one's squared error over all vertices and scans."""
+    rows = [r for r in per_scan.values() if "region_vertices" in r]
+    out = {}
+    for suffix in ("", "_ssd"):
+        sums = {n: sum(r[f"region_sq_mm2{suffix}"][n] for r in rows) for n in rows[0]["region_vertices"]}
+        total = sum(sums.values())
+        for name, value in sums.items():
+            count = sum(r["region_vertices"][name] for r in rows)
+            out.setdefault(name, {})[f"surface_rms_mm{suffix}"] = float(np.sqrt(value / count))
+            out[name][f"share_pct{suffix}"] = 100.0 * value / total if total > 0 else float("nan")
+    return out
 
 
 CV_FIGURES = ("surface_rms_mm", "surface_rms_mm_ssd", "surface_rms_mm_arm", "surface_rms_mm_ssd_arm",
@@ -283,10 +314,13 @@ CV_FIGURES = ("surface_rms_mm", "surface_rms_mm_ssd", "surface_rms_mm_arm", "sur
 def cv_summary(per_scan: dict[str, dict[str, float]]) -> dict:
     """The CV figures over the held-out scans: :func:`spread` of each of :data:`CV_FIGURES`,
     and ``arm_gain_pct``, the spread of each scan's ``100 (surface_rms_mm_arm /
-    surface_rms_mm_ssd_arm - 1)`` (paired: negative where the correctives help)."""
+    surface_rms_mm_ssd_arm - 1)`` (paired: negative where the correctives help); ``regions``
+    (:func:`region_summary`) when the rows hold the regions' errors."""
     rows = list(per_scan.values())
     out = {key: spread([r[key] for r in rows]) for key in CV_FIGURES}
     out["arm_gain_pct"] = spread([100.0 * (r["surface_rms_mm_arm"] / r["surface_rms_mm_ssd_arm"] - 1.0) for r in rows])
+    if any("region_vertices" in r for r in rows):
+        out["regions"] = region_summary(per_scan)
     return out
 
 
@@ -303,7 +337,8 @@ def _cv_fold(world, subject: str, k: int, fold: tuple[str, ...], needed: list[Pa
     poses = read_poses(needed[2], job.bundle)
     pairs = {suffix: (models[suffix], states[suffix].char) for suffix in ("", "_ssd")}
     rows = _fold_scores(pairs, held, np.stack([poses[i].q for i in held.scan_ids]), bodies, body_triangles(),
-                        arm_mask(job.bundle))
+                        arm_mask(job.bundle),
+                        regions=dominant_regions(job.model, job.start.weights, job.bundle.influence_names))
     rows = {i: r | {"subject": subject, "fold": k} for i, r in rows.items()}
     return rows, time.perf_counter() - start, time.process_time() - cpu
 
@@ -327,6 +362,9 @@ def heldout_cv(world, needed: list[Path], folder: Path, n_folds: int, iterations
     else:
         results = [_cv_fold(*t) for t in tasks]
     per_scan = {i: r for rows, _, _ in results for i, r in rows.items()}
-    return cv_summary(per_scan) | {"per_scan": per_scan, "folds": {s: [list(f) for f in fs] for s, fs in folds.items()},
+    summary = cv_summary(per_scan)
+    # The regions' per-scan sums are only the summary's inputs (a region table per scan would swamp the report).
+    per_scan = {i: {k: v for k, v in r.items() if not k.startswith("region_")} for i, r in per_scan.items()}
+    return summary | {"per_scan": per_scan, "folds": {s: [list(f) for f in fs] for s, fs in folds.items()},
                                    "n_folds": n_folds, "workers": workers, "seconds": time.perf_counter() - start,
                                    "cpu_seconds": sum(r[2] for r in results)}
