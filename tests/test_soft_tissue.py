@@ -161,24 +161,36 @@ def _self_intersecting_faces(vertices: np.ndarray) -> int:
     return mesh_set.current_mesh().selected_face_number()
 
 
-def test_new_fields_hardly_add_self_intersections(assets, monkeypatch):
-    # A heavy woman (the largest breast, elbow and shoulder-blade fields) in a bent-elbow and a
-    # raised-arm pose: the body posed with every field against the same without the three.
-    rng = np.random.default_rng(11)
+def self_intersections_with_and_without(assets, monkeypatch, seed: int, build: dict, names: tuple[str, ...],
+                                        poses) -> list[tuple[int, int]]:
+    """Self-intersecting faces of a drawn subject of macro values ``build`` posed in each pose of
+    ``poses(rig, rng)``, with every field and with the fields named (by prefix) in ``names`` off."""
+    rng = np.random.default_rng(seed)
     drawn = subject_body(assets, rng)
-    identity = replace(drawn.identity, weight=0.9, gender=0.0, cupsize=0.85, muscle=0.6)
+    identity = replace(drawn.identity, **build)
     rest = morph(assets, identity)
     rig = build_rig(assets, rest, drawn.rig.rig, drawn.joint_offsets)
     weights = weight_matrix(assets, rig)
-    new = ("breast_lift", "scapula_", "elbow_fold_")
-    for kind in ("bent-elbows", "raised-arms"):
-        pose = random_pose(rig, rng, kind, kind)
+    off = tuple(replace(f, magnitude=lambda t: 0.0) if f.name.startswith(names) else f for f in FIELDS)
+    out = []
+    for pose in poses(rig, rng):
         counts = []
-        for fields in (FIELDS, tuple(replace(f, magnitude=lambda t: 0.0) if f.name.startswith(new) else f
-                                     for f in FIELDS)):
+        for fields in (FIELDS, off):
             monkeypatch.setattr(soft_tissue_module, "FIELDS", fields)
             counts.append(_self_intersecting_faces(pose_body(assets, identity, rest, rig, weights, pose).vertices))
-        assert counts[0] <= 1.1 * counts[1] + 10, (kind, counts)
+        out.append((counts[0], counts[1]))
+    return out
+
+
+def test_new_fields_hardly_add_self_intersections(assets, monkeypatch):
+    # A heavy woman (the largest breast, elbow and shoulder-blade fields) in a bent-elbow and a
+    # raised-arm pose: the body posed with every field against the same without the three.
+    counts = self_intersections_with_and_without(
+        assets, monkeypatch, 11, {"weight": 0.9, "gender": 0.0, "cupsize": 0.85, "muscle": 0.6},
+        ("breast_lift", "scapula_", "elbow_fold_"),
+        lambda rig, rng: [random_pose(rig, rng, kind, kind) for kind in ("bent-elbows", "raised-arms")])
+    for with_all, without in counts:
+        assert with_all <= 1.1 * without + 10, counts
 
 
 def _write_truth(folder: Path, assets, identities, scans: dict[str, tuple[str, dict]]) -> list[np.ndarray]:

@@ -8,22 +8,19 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-import scanfit.world.soft_tissue as soft_tissue_module
 from scanfit.io.assets import default_assets
-from scanfit.io.population import morph, sample_identity
-from scanfit.world.build import subject_body
+from scanfit.io.population import sample_identity
 from scanfit.world.poses import anatomical_pose
-from scanfit.world.posing import joint_angles, pose_body, weight_matrix
+from scanfit.world.posing import joint_angles
 from scanfit.world.rig import build_rig
 from scanfit.world.soft_tissue import (
     BODY_VERTICES,
-    FIELDS,
     field_weights,
     soft_tissue,
     soft_tissue_offsets,
     tissue_fields,
 )
-from tests.test_soft_tissue import REST, _self_intersecting_faces
+from tests.test_soft_tissue import REST, self_intersections_with_and_without
 
 NEW = ("sternocleidomastoid_", "trapezius_", "oblique_", "pectoral_", "breast_press", "breast_fall")
 
@@ -173,17 +170,10 @@ def test_the_new_fields_mirror_left_and_right(assets):
 
 def test_the_new_fields_hardly_add_self_intersections(assets, monkeypatch):
     # A heavy, muscular woman turning her head and trunk with both arms forward and one raised.
-    rng = np.random.default_rng(12)
-    drawn = subject_body(assets, rng)
-    identity = replace(drawn.identity, weight=0.9, gender=0.0, cupsize=0.85, muscle=0.8)
-    rest = morph(assets, identity)
-    rig = build_rig(assets, rest, drawn.rig.rig, drawn.joint_offsets)
-    weights = weight_matrix(assets, rig)
-    pose = anatomical_pose(rig, "turned", {"neck_twist": 40.0, "spine_twist": 25.0, "shoulder_flex_l": 80.0,
-                                           "shoulder_flex_r": 60.0, "shoulder_raise_r": 60.0, "elbow_flex_l": 40.0})
-    counts = []
-    for fields in (FIELDS, tuple(replace(f, magnitude=lambda t: 0.0) if f.name.startswith(NEW) else f
-                                 for f in FIELDS)):
-        monkeypatch.setattr(soft_tissue_module, "FIELDS", fields)
-        counts.append(_self_intersecting_faces(pose_body(assets, identity, rest, rig, weights, pose).vertices))
-    assert counts[0] <= 1.1 * counts[1] + 10, counts
+    turned = {"neck_twist": 40.0, "spine_twist": 25.0, "shoulder_flex_l": 80.0, "shoulder_flex_r": 60.0,
+              "shoulder_raise_r": 60.0, "elbow_flex_l": 40.0}
+    counts = self_intersections_with_and_without(
+        assets, monkeypatch, 12, {"weight": 0.9, "gender": 0.0, "cupsize": 0.85, "muscle": 0.8}, NEW,
+        lambda rig, rng: [anatomical_pose(rig, "turned", turned)])
+    for with_all, without in counts:
+        assert with_all <= 1.1 * without + 10, counts
