@@ -35,6 +35,8 @@ every default) from an empty work folder (``<world>/work/bench/paper_run``) to `
 (``--config ppca_holdout_subjects=...``) so that it can be scored on new people:
 
 - ``run_minutes``: the run's wall minutes; ``cpu_minutes`` the sum of its jobs' CPU minutes;
+  ``run_cpu_minutes`` the whole run's process tree's (Snakemake itself, its shells and the
+  jobs) and ``overhead_cpu_minutes`` the difference, what scheduling the jobs cost;
   ``load_average`` the machine's 1, 5 and 15-minute load when it ended;
 - ``peak_rss_gb``: the largest peak resident memory of any one job (GiB, Snakemake's benchmark
   of the job's process tree, :func:`scanfit.pipeline.workflow.job_benchmarks`);
@@ -50,6 +52,7 @@ from __future__ import annotations
 
 import json
 import os
+import resource
 import shutil
 import subprocess
 import sys
@@ -173,6 +176,12 @@ def world_build_figures(summary: dict) -> dict:
     return {f"world_build_paper_{key}": value for key, value in figures.items()}
 
 
+def _children_cpu_seconds() -> float:
+    """User and system seconds of this process's finished (and waited-for) descendants."""
+    usage = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return usage.ru_utime + usage.ru_stime
+
+
 def paper_run_figures(world) -> dict:
     """The ``perf.paper`` figures (see the module): ``scanfit run`` on the world from an empty
     work folder; its Snakemake log goes to ``<world>/work/bench/paper_run.log``."""
@@ -183,16 +192,17 @@ def paper_run_figures(world) -> dict:
     command = [str(Path(sys.executable).with_name("scanfit")), "run", str(world.project), "--out", str(out),
                "--config", f"ppca_holdout_subjects={','.join(held)}"]
     log = world.bench / "paper_run.log"
-    start = time.perf_counter()
+    start, before = time.perf_counter(), _children_cpu_seconds()
     with log.open("w") as stream:
         status = subprocess.run(command, check=False, stdout=stream, stderr=subprocess.STDOUT).returncode
-    minutes = (time.perf_counter() - start) / 60.0
+    minutes, run_cpu = (time.perf_counter() - start) / 60.0, (_children_cpu_seconds() - before) / 60.0
     if status != 0:
         raise ScanfitError(f"{log}: scanfit run on the paper world stopped (exit {status})")
     jobs = job_benchmarks(out)
     rules = sorted({job.rule for job in jobs})
     per_rule = {rule: [job for job in jobs if job.rule == rule] for rule in rules}
-    return {"run_minutes": minutes, "cpu_minutes": sum(job.cpu_seconds for job in jobs) / 60.0,
+    cpu = sum(job.cpu_seconds for job in jobs) / 60.0
+    return {"run_minutes": minutes, "cpu_minutes": cpu, "run_cpu_minutes": run_cpu, "overhead_cpu_minutes": run_cpu - cpu,
             "load_average": list(os.getloadavg()), "peak_rss_gb": max(job.peak_rss_gb for job in jobs),
             "stage_minutes": {r: sum(job.seconds for job in js) / 60.0 for r, js in per_rule.items()},
             "stage_cpu_minutes": {r: sum(job.cpu_seconds for job in js) / 60.0 for r, js in per_rule.items()},
