@@ -175,7 +175,7 @@ def test_block_step_equals_the_dense_solve(skel, world, standard):
 
 def test_jacobian_matches_finite_differences(skel, world):
     problem, x, rng = noisy_problem(skel, world, 2, 0)
-    model, measured = world["model"], problem.measured
+    measured = problem.measured
     # The standard scan's forearms and elbows beyond their ranges, so that those rows count.
     low, high = ik_energy.joint_ranges(skel)
     names = skel.pose_dof_names

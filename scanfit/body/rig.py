@@ -99,7 +99,7 @@ def _unit(v: np.ndarray) -> np.ndarray:
 def _left_axes(c: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
     """Fixed rotation axes of the left limbs, from the rest geometry."""
     shoulder, elbow, wrist = c["joint-l-shoulder"], c["joint-l-elbow"], c["joint-l-hand"]
-    hip, knee, ankle = c["joint-l-upper-leg"], c["joint-l-knee"], c["joint-l-ankle"]
+    knee, ankle = c["joint-l-knee"], c["joint-l-ankle"]
     humerus = _unit(elbow - shoulder)
     forearm = _unit(wrist - elbow)
     shank = _unit(ankle - knee)
