@@ -6,6 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
+from scanfit.bench import perf
 from scanfit.bench.perf import in_child, perf_section, world_build_figures
 from scanfit.bench.pose import pose_section
 from scanfit.bench.processes import own_peak_rss_gb
@@ -29,10 +30,13 @@ def test_a_child_job_reports_its_own_peak_memory_with_one_blas_thread():
     assert small["peak_rss_gb"] < held.nbytes / 2 ** 30 and float(held[-1]) == 1.0
 
 
-def test_the_paper_worlds_build_figures_come_from_its_summary():
+def test_the_paper_worlds_build_figures_come_from_its_summary(monkeypatch):
     summary = {"preset": "paper", "n_scans": 237, "build_seconds": 480.0, "build_cpu_seconds": 900.0,
                "build_jobs": 2, "build_load_average": [2.0, 2.1, 1.9], "reused": False}
+    # perf.paper runs the whole workflow on the world: stood in for here.
+    monkeypatch.setattr(perf, "paper_run_figures", lambda world: {"run_minutes": 30.0, "world": str(world.folder)})
     figures = perf_section(World(Path("unused"), summary))
+    assert figures.pop("paper") == {"run_minutes": 30.0, "world": "unused"}
     assert figures == {"world_build_paper_minutes": 8.0, "world_build_paper_seconds_per_scan": 480.0 / 237,
                        "world_build_paper_reused": False, "world_build_paper_cpu_minutes": 15.0,
                        "world_build_paper_jobs": 2, "world_build_paper_load_average": [2.0, 2.1, 1.9]}
