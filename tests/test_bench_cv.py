@@ -97,24 +97,35 @@ def test_bench_settings_are_the_stages_defaults():
             == _click_default(ppca_stage.command, "iterations"))
 
 
-def test_fold_scores_vanish_on_the_truth_and_bound_the_baseline_by_its_correspondences():
-    """The true character on its own posed surface scores zero; the SSD-alone one (offsets
-    zeroed) scores more, and its distance to the surface is at most its distance to the true
-    correspondences (which lie on that surface), recomputed here with trimesh at its own poses."""
-    import trimesh
+def _held_out_synthetic():
+    """A synthetic character posed in three held-out scans (ids a, b, c): (bundle, model, true
+    character, posed vertices (S, V, 3), faces, the held-out scans, the true character with its
+    offsets zeroed: SSD alone)."""
     from dataclasses import replace
     from types import SimpleNamespace
 
     import fit_synthetic as fs
+
     from scanfit.learning import fit
 
     syn = fs.make(fs.template_bundle(), n_scans=3, hole_fraction=0.0)
     model, truth = syn.model, syn.truth
     posed = fit.posed(model, truth)
-    faces = syn.bundle.template.faces
     held = SimpleNamespace(data=fit.FitData(posed, np.ones(posed.shape[:2]), None), scan_ids=("a", "b", "c"))
     ssd = replace(truth, offsets=np.zeros_like(truth.offsets))
-    arm = bench_fit.arm_mask(syn.bundle)
+    return syn.bundle, model, truth, posed, syn.bundle.template.faces, held, ssd
+
+
+def test_fold_scores_vanish_on_the_truth_and_bound_the_baseline_by_its_correspondences():
+    """The true character on its own posed surface scores zero; the SSD-alone one (offsets
+    zeroed) scores more, and its distance to the surface is at most its distance to the true
+    correspondences (which lie on that surface), recomputed here with trimesh at its own poses."""
+    import trimesh
+
+    from scanfit.learning import fit
+
+    bundle, model, truth, posed, faces, held, ssd = _held_out_synthetic()
+    arm = bench_fit.arm_mask(bundle)
     rows = bench_fit._fold_scores({"": (model, truth), "_ssd": (model, ssd)}, held, truth.poses, posed, faces, arm)
     assert set(rows) == {"a", "b", "c"}
     ssd_solved = fit.solve_poses(model, held.data, ssd, fit.Variances(), 10, trust_standard=False)
@@ -136,22 +147,13 @@ def test_region_summary_partitions_the_held_out_error_by_dominant_frame():
     """The regions of the dominant skinning frames partition the vertices; pooled over the
     scans, each region's RMS is recomputed from the surface distances and the shares of each
     character's squared error add up to 100 %."""
-    from dataclasses import replace
-    from types import SimpleNamespace
-
-    import fit_synthetic as fs
     from scanfit.learning import fit
 
-    syn = fs.make(fs.template_bundle(), n_scans=3, hole_fraction=0.0)
-    model, truth = syn.model, syn.truth
-    posed = fit.posed(model, truth)
-    faces = syn.bundle.template.faces
-    held = SimpleNamespace(data=fit.FitData(posed, np.ones(posed.shape[:2]), None), scan_ids=("a", "b", "c"))
-    ssd = replace(truth, offsets=np.zeros_like(truth.offsets))
-    regions = bench_fit.dominant_regions(model, truth.weights, syn.bundle.influence_names)
+    bundle, model, truth, posed, faces, held, ssd = _held_out_synthetic()
+    regions = bench_fit.dominant_regions(model, truth.weights, bundle.influence_names)
     assert np.array_equal(sum(m.astype(int) for m in regions.values()), np.ones(len(posed[0]), int))
     rows = bench_fit._fold_scores({"": (model, truth), "_ssd": (model, ssd)}, held, truth.poses, posed, faces,
-                                  bench_fit.arm_mask(syn.bundle), regions=regions)
+                                  bench_fit.arm_mask(bundle), regions=regions)
     summary = bench_fit.cv_summary(rows)["regions"]
     assert set(summary) == set(regions)
     ssd_posed = fit.posed(model, fit.solve_poses(model, held.data, ssd, fit.Variances(), 10, trust_standard=False))
