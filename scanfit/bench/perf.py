@@ -202,8 +202,9 @@ def paper_run_figures(world) -> dict:
     rules = sorted({job.rule for job in jobs})
     per_rule = {rule: [job for job in jobs if job.rule == rule] for rule in rules}
     cpu = sum(job.cpu_seconds for job in jobs) / 60.0
-    return {"run_minutes": minutes, "cpu_minutes": cpu, "run_cpu_minutes": run_cpu, "overhead_cpu_minutes": run_cpu - cpu,
-            "load_average": list(os.getloadavg()), "peak_rss_gb": max(job.peak_rss_gb for job in jobs),
+    return {"run_minutes": minutes, "cpu_minutes": cpu, "run_cpu_minutes": run_cpu,
+            "overhead_cpu_minutes": run_cpu - cpu, "load_average": list(os.getloadavg()),
+            "peak_rss_gb": max(job.peak_rss_gb for job in jobs),
             "stage_minutes": {r: sum(job.seconds for job in js) / 60.0 for r, js in per_rule.items()},
             "stage_cpu_minutes": {r: sum(job.cpu_seconds for job in js) / 60.0 for r, js in per_rule.items()},
             "stage_peak_rss_gb": {r: max(job.peak_rss_gb for job in js) for r, js in per_rule.items()},

@@ -56,7 +56,8 @@ def job_benchmarks(out: Path) -> list[JobBenchmark]:
         if len(rows) < 2:
             raise ScanfitError(f"{path}: not a Snakemake benchmark record (no data row)")
         row = dict(zip(rows[0].split("\t"), rows[-1].split("\t")))
-        seconds, cpu, rss = (0.0 if row.get(key, "NA") == "NA" else float(row[key]) for key in ("s", "cpu_time", "max_rss"))
+        seconds, cpu, rss = (0.0 if row.get(key, "NA") == "NA" else float(row[key])
+                             for key in ("s", "cpu_time", "max_rss"))
         rule = path.parent.name if path.parent.name != "benchmarks" else path.stem
         records.append(JobBenchmark(rule, path.stem, seconds, cpu, rss / 1024.0))
     return records
