@@ -138,14 +138,18 @@ def test_local_workflow_killed_during_fit_resumes_to_the_same_character(tiny_wor
     assert not (out / "characters" / f"{subject}.h5").exists()
     with h5py.File(checkpoint, "r") as h5:
         assert h5.attrs["status"] == "checkpoint", "the fit was complete before the kill"
+    # The fit starts as soon as its subject's scans are matched (rule priorities): the other
+    # subject's matches may still be to do.
     matched = {p.name: p.stat().st_mtime_ns for p in (out / "matched").glob("*.h5")}
-    assert len(matched) == len(read_project(tiny_world / "project.yaml").scans)
+    n_scans = len(read_project(tiny_world / "project.yaml").scans)
+    assert matched
 
     again = run_workflow(tiny_world, out, "local")
     assert again.returncode == 0, again.stdout[-3000:] + again.stderr[-3000:]
     check_outputs(tiny_world, out)
-    assert {p.name: p.stat().st_mtime_ns for p in (out / "matched").glob("*.h5")} == matched
-    assert "rule match:" not in again.stdout + again.stderr
+    after = {p.name: p.stat().st_mtime_ns for p in (out / "matched").glob("*.h5")}
+    assert len(after) == n_scans and all(after[name] == stamp for name, stamp in matched.items())
+    assert (again.stdout + again.stderr).count("rule match:") == n_scans - len(matched)
     assert "resuming at stage" in (out / "characters" / f"{subject}.checkpoint.h5.log").read_text()
 
     # The same fit run by hand, uninterrupted, gives the same character.
