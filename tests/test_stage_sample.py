@@ -79,3 +79,29 @@ def test_bench_keeps_the_sections_done_before_one_crashes(tmp_path, monkeypatch)
     assert _run("bench", "--out", str(out)).exit_code == 0
     saved = json.loads(out.read_text())
     assert saved["world"] == {"n": 2} and saved["complete"] is True
+
+
+def test_bench_refuses_a_named_world_folder_holding_another_world(tmp_path):
+    import json
+
+    import h5py
+
+    from scanfit.world.build import TRUTH_FORMAT
+
+    world = tmp_path / "w"
+    (world / "truth").mkdir(parents=True)
+    (world / "project.yaml").write_text("scans: []\n")
+    with h5py.File(world / "truth" / "world.h5", "w") as h5:
+        h5.attrs["summary"] = json.dumps({"preset": "small", "seed": 0})
+        h5.attrs["schema_version"] = TRUTH_FORMAT - 1
+    kept = world / "work" / "bench" / "report.json"
+    kept.parent.mkdir(parents=True)
+    kept.write_text("{}")
+    for seed in ("0", "1"):     # an older truth format, then also another seed
+        result = _run("bench", "--preset", "small", "--seed", seed, "--world", str(world),
+                      "--out", str(tmp_path / "r.json"))
+        assert result.exit_code == 2
+        line = result.output.strip()
+        assert "\n" not in line and str(world) in line and "seed 0" in line and "--force" in line
+    assert kept.read_text() == "{}" and (world / "truth" / "world.h5").is_file()
+    assert not (tmp_path / "r.json").exists()

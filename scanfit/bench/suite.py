@@ -68,14 +68,24 @@ def default_world_folder(preset: str, seed: int) -> Path:
 def obtain_world(preset: str, seed: int, folder: Path | None = None, progress: bool = True) -> World:
     """Reuse the world in ``folder`` if it was built with this preset and seed, else build it.
 
-    A folder holding a different sample world is rebuilt; any other non-empty folder is refused.
+    The default folder (``folder`` None, under the user cache) is rebuilt when it holds an
+    outdated world. A folder the caller names is never replaced: one holding another world
+    (another preset, seed or truth format) is refused, because rebuilding it would delete the
+    bench outputs and anything else kept there; so is any other non-empty folder.
     """
     get_preset(preset)
-    folder = Path(folder) if folder is not None else default_world_folder(preset, seed)
+    given = folder is not None
+    folder = Path(folder) if given else default_world_folder(preset, seed)
     summary = read_world_summary(folder)
     if (summary is not None and summary["preset"] == preset and summary["seed"] == seed
             and summary["truth_format"] == TRUTH_FORMAT):
         return World(folder, summary | {"reused": True})
+    if given and summary is not None:
+        raise ScanfitError(
+            f"{folder}: holds the sample world {summary['preset']!r} seed {summary['seed']} in truth format "
+            f"{summary['truth_format']}, not {preset!r} seed {seed} in format {TRUTH_FORMAT}; name another "
+            f"--world folder, or rebuild this one with 'scanfit sample build {folder} --preset {preset} "
+            f"--seed {seed} --force'")
     summary = build_world(folder, preset, seed=seed, force=summary is not None, progress=progress)
     return World(folder, summary | {"reused": False})
 
