@@ -1,10 +1,9 @@
-"""Independent jobs in spawned worker processes, with progress ticks.
+"""Independent jobs of a world build in spawned worker processes, with progress ticks.
 
-Used where the work splits into jobs that depend on their own arguments and on a context every
-worker receives once (:func:`run_jobs`'s ``setup``): a world build's subjects (each draws from
-its own child of the seed) and the PPCA's per-subject latent fits. Which worker runs a job, and
-in which order, changes nothing it returns. A worker reports every finished unit of work (a
-scan) on a queue, so the parent's progress bar moves per unit rather than per job.
+Each job is a function of its own arguments only (a subject draws from its own child of the
+seed), so which worker runs it, and in which order, changes nothing it writes. A worker
+reports every finished unit of work (a scan) on a queue, so the parent's progress bar moves
+per scan rather than per job.
 """
 from __future__ import annotations
 
