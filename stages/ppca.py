@@ -31,15 +31,18 @@ from scanfit.stages._options import learning_inputs
 @click.option("--holdout-subject", multiple=True, help="Leave this subject out of training (repeatable).")
 @click.option("--checkpoint-every", type=float, default=60.0, show_default=True, help="Seconds between checkpoints.")
 @click.option("--restart", is_flag=True, help="Ignore an existing checkpoint and start over.")
+@click.option("--jobs", type=click.IntRange(1), default=1, show_default=True,
+              help="Subjects whose latents (x and poses) are fitted at once, in worker processes; "
+                   "the model does not depend on it.")
 def command(project, template_path, weights_path, skeletons_path, matched_dir, character, out, components,
-            offset_components, iterations, holdout_subject, checkpoint_every, restart) -> None:
+            offset_components, iterations, holdout_subject, checkpoint_every, restart, jobs) -> None:
     """Learn the multi-identity model c = W x + c̄ from every subject's matched scans (paper §4.2)."""
     if offset_components is not None and offset_components > components:
         raise click.BadParameter("cannot exceed --components", param_hint="--offset-components")
     # Without a character the variances start at the paper's guesses (1 mm sigma_v): eq. 12 then
     # re-estimates them once, at the start of sweep 1 (:class:`scanfit.learning.ppca.PPCA`).
     est = ppca.PPCA(n_components=components, offset_components=offset_components, iterations=iterations,
-                    variance_iteration=None if character else 1)
+                    variance_iteration=None if character else 1, jobs=jobs)
     job = load_ppca_job(project, template_path, weights_path, skeletons_path, matched_dir, est, character,
                         tuple(holdout_subject))
     raise SystemExit(run_job(job, out, checkpoint_every, restart, click.echo))

@@ -193,6 +193,22 @@ def test_em_lowers_the_energy_and_approaches_the_truth(pop):
     assert 1e3 * np.sqrt(np.concatenate(err).mean()) < rms0 / 2
 
 
+def test_latents_fitted_in_worker_processes_equal_the_serial_fit(pop):
+    # Each subject's x and poses depend on its own scans only: two workers, subjects dealt in
+    # order of their scan counts, give the one-process block back in the subjects' order (to
+    # rounding: the workers run one BLAS thread, this process may run several).
+    model, basis, x, weights, subjects, *_ = pop
+    start = ppca.PpcaState(0, ppca.STEPS.index("latents"), basis, x + 0.3,
+                           np.concatenate([s.poses for s in subjects]), weights, fit.Variances())
+    one, two = (ppca.PPCA(n_components=2, offset_components=1, iterations=1, variance_iteration=None,
+                          latent_iterations=1, jobs=jobs).step(model, subjects, start) for jobs in (1, 2))
+    state = start
+    assert not np.allclose(one.latents, state.latents)      # the block moved them
+    np.testing.assert_allclose(two.latents, one.latents, rtol=0, atol=1e-10)
+    np.testing.assert_allclose(two.poses, one.poses, rtol=0, atol=1e-10)
+    assert two.log[-1][2] == pytest.approx(one.log[-1][2], rel=1e-9)
+
+
 def test_initial_state_keeps_the_starting_offsets(pop):
     # The offsets wait for fitted latents and poses: the initial basis solves the dress alone.
     model, basis, x, weights, subjects, *_ = pop

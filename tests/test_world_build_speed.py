@@ -10,10 +10,10 @@ import numpy as np
 import pytest
 import scipy.sparse as sp
 
+from scanfit.workers import run_jobs, tick
 from scanfit.world.build import Preset, build_world
 from scanfit.world.posing import _dominant_bone
 from scanfit.world.scanner import ScannerConfig, _level_projection, _pixel_row, view_centres
-from scanfit.world.workers import run_jobs, tick
 
 # Two subjects (two and one two-pose), coarse scans: a few seconds a build.
 PAIR = Preset("pair", (2,), 1, replace(ScannerConfig(), edge_m=0.015, surface_samples_per_m2=100_000.0))

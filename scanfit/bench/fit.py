@@ -38,7 +38,6 @@ import h5py
 import numpy as np
 
 from scanfit.bench import surfaces
-from scanfit.bench.processes import single_thread_pool
 from scanfit.body import correctives as cv
 from scanfit.errors import ScanfitError
 from scanfit.io.artifacts import load_character
@@ -46,6 +45,7 @@ from scanfit.io.inputs import Subject, read_project
 from scanfit.io.skeletons import read_poses
 from scanfit.learning import fit
 from scanfit.pipeline.fit import load_job, run_job
+from scanfit.workers import single_thread_pool
 from scanfit.world.novel import body_triangles
 
 ARM_PREFIXES = ("shoulder", "elbow", "forearm", "wrist")

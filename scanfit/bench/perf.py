@@ -66,13 +66,14 @@ import numpy as np
 
 from scanfit.bench.match import TruthScans, match_inputs, method_figures
 from scanfit.bench.ppca import heldout_subjects, novel_subject_figures
-from scanfit.bench.processes import own_peak_rss_gb, single_thread_pool
+from scanfit.bench.processes import own_peak_rss_gb
 from scanfit.errors import ScanfitError
 from scanfit.io.artifacts import atomic_output, file_hash, load_template, load_weights
 from scanfit.io.inputs import ScanEntry, read_project
 from scanfit.io.skeletons import read_poses
 from scanfit.pipeline import match as match_stage
 from scanfit.pipeline.workflow import job_benchmarks
+from scanfit.workers import single_thread_pool
 from scanfit.world.build import _write_ply
 from scanfit.world.novel import body_triangles
 from scanfit.world.scanner import ScannerConfig, scan_surface, scanner_at_density

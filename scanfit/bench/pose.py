@@ -3,7 +3,7 @@
 The real-time path is :meth:`BodyModel.identity` (everything that depends only on x,
 precomputed once) then :meth:`Identity.pose`, in float32 (``dtype=np.float32``); its largest
 difference from the float64 path is ``float32_max_error_um``. The section runs in a spawned
-child process with one BLAS thread (:func:`scanfit.bench.processes.single_thread_pool`), and
+child process with one BLAS thread (:func:`scanfit.workers.single_thread_pool`), and
 times are that process's CPU seconds (``time.process_time``), so that other jobs on a shared
 machine do not count (a second BLAS thread waiting for a busy core would count its spinning);
 the ``*_wall`` figures are wall-clock, and ``load_average`` says how busy the machine was.
@@ -35,13 +35,14 @@ from pathlib import Path
 
 import numpy as np
 
-from scanfit.bench.processes import own_peak_rss_gb, single_thread_pool
+from scanfit.bench.processes import own_peak_rss_gb
 from scanfit.body.model import BodyModel
 from scanfit.body.skeleton import forward_kinematics, local_rotations
 from scanfit.body.skinning import rigid_inverse
 from scanfit.io.artifacts import load_character, load_model, load_template, load_weights
 from scanfit.io.skeletons import read_poses
 from scanfit.learning import fit
+from scanfit.workers import single_thread_pool
 
 BATCH = 1000
 BATCH_REPEATS = 3

@@ -61,6 +61,7 @@ rows, K latent dims, Ko = offset components. Metres and radians.
 """
 from __future__ import annotations
 
+import signal
 from dataclasses import replace
 from typing import Callable
 
@@ -88,6 +89,7 @@ from scanfit.learning.ppca_energy import (
 )
 from scanfit.learning.ppca_steps import solve_basis, solve_bones, solve_weights, weight_objective
 from scanfit.learning.variances import estimate
+from scanfit.workers import run_jobs
 
 __all__ = ["MAX_OFFSET_COMPONENTS", "PPCA", "STEPS", "TAU", "TAU_MEAN_OFFSETS", "Basis", "OffsetSystem",
            "PpcaState", "Subject", "bone_latents", "fit_latent", "fit_subjects", "offset_components_for",
@@ -147,14 +149,16 @@ class PPCA:
     offset_iterations, offset_tolerance: conjugate-gradient iterations at most and relative
     residual of the offset rows' solve per basis block (:func:`solve_offset_rows`; 30 iterations
     come within 0.003 mm train RMS of 100's, docs/benchmarks.md);
-    seed: for the components beyond the bones' rank.
+    seed: for the components beyond the bones' rank;
+    jobs: subjects whose latents block is fitted at once, in spawned processes (each subject's
+    x and poses depend on its own scans only, so the result does not depend on it).
     Fitted attributes: ``basis_``, ``latents_`` (S, K), ``poses_`` (T, Q), ``variances_``, ``log_``.
     """
 
     def __init__(self, n_components: int = 9, offset_components: int | None = None, iterations: int = 3,
                  variance_iteration: int | None = None, latent_iterations: int = 4, bone_iterations: int = 2,
                  weight_iterations: int = 10, offset_iterations: int = 30, offset_tolerance: float = 1e-4,
-                 seed: int = 0):
+                 seed: int = 0, jobs: int = 1):
         if offset_components is not None and not 0 <= offset_components <= n_components:
             raise ValueError("PPCA: offset_components must be within 0..n_components")
         self.n_components, self.offset_components = n_components, offset_components
@@ -162,7 +166,7 @@ class PPCA:
         self.latent_iterations, self.bone_iterations = latent_iterations, bone_iterations
         self.weight_iterations = weight_iterations
         self.offset_iterations, self.offset_tolerance = offset_iterations, offset_tolerance
-        self.seed = seed
+        self.seed, self.jobs = seed, jobs
 
     def offset_components_of(self, subjects: list[Subject]) -> int:
         """The number of components carrying offsets when learning from ``subjects``."""
@@ -210,17 +214,33 @@ class PPCA:
             if self.weight_iterations:
                 state.weights = solve_weights(model, subjects, state, self.weight_iterations)
         else:
-            latents, poses = state.latents.copy(), state.poses.copy()
-            for k, (s, seg) in enumerate(zip(subjects, segments(subjects))):
-                latents[k], poses[seg] = fit_latent(model, state.basis, s, latents[k], poses[seg], state.weights,
-                                                    var, self.latent_iterations)
-            state.latents, state.poses = latents, poses
+            state.latents, state.poses = self._fit_latents(model, subjects, state, var)
         energy, rms = total_energy(model, subjects, state)
         state.log.append((state.iteration, state.step, energy, rms))
         state.step += 1
         if state.step == len(STEPS):
             state.iteration, state.step = state.iteration + 1, 0
         return state
+
+    def _fit_latents(self, model: Model, subjects: list[Subject], state: PpcaState, var: Variances
+                     ) -> tuple[np.ndarray, np.ndarray]:
+        """The latents block: every subject's x (S, K) and poses (T, Q) by :func:`fit_latent`,
+        :attr:`jobs` subjects at once, the subjects with the most scans first."""
+        segs = segments(subjects)
+        starts = [(k, state.latents[k], state.poses[seg]) for k, seg in enumerate(segs)]
+        context = (model, subjects, state.basis, state.weights, var, self.latent_iterations)
+        if self.jobs > 1 and len(subjects) > 1:
+            order = sorted(range(len(subjects)), key=lambda k: -len(subjects[k].poses))
+            by_subject = dict(zip(order, run_jobs(_latent_job, [starts[k] for k in order],
+                                                  min(self.jobs, len(subjects)), _start_latent_worker, context,
+                                                  on_tick=lambda: None)))
+            fitted = [by_subject[k] for k in range(len(subjects))]
+        else:
+            fitted = [_fit_latent_of(context, *start) for start in starts]
+        latents, poses = state.latents.copy(), state.poses.copy()
+        for k, (seg, (x, q)) in enumerate(zip(segs, fitted)):
+            latents[k], poses[seg] = x, q
+        return latents, poses
 
     @property
     def variance_sweep(self) -> int | None:
@@ -251,6 +271,33 @@ class PPCA:
         """x (S', K) and poses (T', Q) of new subjects with the learned model fixed
         (:func:`fit_subjects`)."""
         return fit_subjects(model, self.basis_, subjects, self.state_.weights, self.variances_, iterations)
+
+
+# What every subject's latent fit shares, in a worker process (:func:`_start_latent_worker`).
+_LATENT_CONTEXT: tuple | None = None
+
+
+def _start_latent_worker(model: Model, subjects: list[Subject], basis: Basis, weights: np.ndarray,
+                         var: Variances, iterations: int) -> None:
+    """A latents worker's setup: the shared context kept, and SIGTERM and SIGINT left to the
+    parent (a batch scheduler's SIGTERM and a Ctrl-C reach the whole process group), which
+    lets the block finish, checkpoints and exits (:mod:`scanfit.pipeline.long_run`)."""
+    global _LATENT_CONTEXT
+    _LATENT_CONTEXT = (model, subjects, basis, weights, var, iterations)
+    for number in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(number, signal.SIG_IGN)
+
+
+def _fit_latent_of(context: tuple, k: int, x: np.ndarray, poses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Subject k's x (K,) and poses (n_k, Q) from the given start; ``context`` the arguments
+    of :func:`_start_latent_worker`."""
+    model, subjects, basis, weights, var, iterations = context
+    return fit_latent(model, basis, subjects[k], x, poses, weights, var, iterations)
+
+
+def _latent_job(k: int, x: np.ndarray, poses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """In a worker: :func:`_fit_latent_of` in the context its pool set up."""
+    return _fit_latent_of(_LATENT_CONTEXT, k, x, poses)
 
 
 def fit_subjects(model: Model, basis: Basis, subjects: list[Subject], weights: np.ndarray,

@@ -5,11 +5,9 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import json
-import multiprocessing
 import sys
 import time
 from collections.abc import Callable
-from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -19,6 +17,7 @@ from scanfit.io.artifacts import TemplateBundle, file_hash, load_template
 from scanfit.io.inputs import Project, Subject, read_project
 from scanfit.io.skeletons import ScanRow, scan_markers, write_skeletons
 from scanfit.learning import ik
+from scanfit.workers import single_thread_pool
 
 
 def _stderr_warning(message: str) -> None:
@@ -71,8 +70,7 @@ def _fit_subjects(project: Project, chosen: list[Subject], bundle: TemplateBundl
                  for _, measured, standard in problems]
     # Each subject's IK depends on its own markers only, so the fits do not depend on ``jobs``.
     with contextlib.ExitStack() as stack:
-        mapper = map if jobs <= 1 else stack.enter_context(
-            ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context("spawn"))).map
+        mapper = map if jobs <= 1 else stack.enter_context(single_thread_pool(jobs)).map
         fitted = list(tqdm(mapper(_fit_skeleton, arguments), total=len(arguments), desc="ik", unit="subject",
                            disable=not progress))
     return [(subject_id, fit) for (subject_id, _, _), fit in zip(problems, fitted)], rows, skipped

@@ -41,11 +41,11 @@ from scanfit.errors import ScanfitError
 from scanfit.io import population
 from scanfit.io.artifacts import atomic_output
 from scanfit.io.assets import MakeHumanAssets, default_assets
+from scanfit.workers import available_cores, cpu_seconds, run_jobs, tick
 from scanfit.world.poses import pose_series
 from scanfit.world.posing import Pose, PosedBody, pose_body, weight_matrix
 from scanfit.world.rig import TRUTH_RIG, Rig, body_bones, build_rig, draw_joint_offsets, forward_kinematics
 from scanfit.world.scanner import ScannerConfig, noisy_markers, random_placement, scan_surface, stand_on_floor
-from scanfit.world.workers import available_cores, cpu_seconds, run_jobs, tick
 
 BODY_VERTICES = 13380  # HM08 `body` group: vertices 0..13379
 DENSITY_KG_M3 = 1010.0
