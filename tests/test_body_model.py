@@ -11,6 +11,7 @@ import pytest
 from scanfit.body import model as body_model
 from scanfit.bench.pose import Baseline
 from scanfit.body.model import BodyModel
+from scanfit.body.skeleton import forward_kinematics, local_rotations
 from scanfit.errors import ScanfitError
 from scanfit.io.artifacts import load_model, model_datasets, write_artifact
 from scanfit.learning import fit
@@ -85,8 +86,7 @@ def test_float32_path_is_within_a_micrometre(syn):
 def test_plain_numpy_baseline_poses_as_the_model(syn):
     """The bench's plain-numpy eq. 1 + correctives (dense blend and weights) and the real-time
     path give the same meshes, for a latent identity with offsets and carrying angles, one pose
-    and a batch crossing the blocks; the slot-by-slot local rotations keep them bit-exact to
-    the plain per-joint product of every factor."""
+    and a batch crossing the pose blocks; the compiled kinematics give the skeleton's frames."""
     base = _model(syn)
     rng = np.random.default_rng(4)
     w = rng.normal(size=(len(base.mean), 2)) * 2e-3
@@ -99,17 +99,9 @@ def test_plain_numpy_baseline_poses_as_the_model(syn):
     assert np.abs(ident.pose(q) - reference).max() < 1e-12 * extent
     assert np.abs(ident.pose(q[3]) - reference[3]).max() < 1e-12 * extent
     assert np.abs(ident.offsets).max() > 1e-4                  # the correctives do move the mesh
-    rot, _ = ident.local_rotations(q)
-    kin = model._kinematic_layout
-    plain = np.tile(np.eye(3), rot.shape[:2] + (1, 1))
-    factors = np.tile(np.eye(3), (len(q), kin.slots, model.skeleton.n_joints, 1, 1))
-    factors[:, kin.quat_slot, kin.quat_joint] = body_model.quaternion_rotations(q[:, kin.quat_dofs])
-    factors[:, kin.axis_slot, kin.axis_joint] = body_model.rodrigues(kin.axis_skew, kin.axis_skew2,
-                                                                     kin.axis_scale * q[:, kin.axis_dof])
-    for slot in range(kin.slots):
-        plain = plain @ factors[:, slot]
-    plain[:, kin.bone_joint] = plain[:, kin.bone_joint] @ ident.carrying
-    np.testing.assert_array_equal(rot, plain)
+    frames, rotations = ident.frames(q)
+    np.testing.assert_allclose(frames, forward_kinematics(model.skeleton, q, ident.bones), rtol=0, atol=1e-14)
+    np.testing.assert_allclose(rotations, local_rotations(model.skeleton, q), rtol=0, atol=1e-14)
 
 
 def test_batches_larger_than_a_block_match_single_poses(syn):
@@ -122,21 +114,21 @@ def test_batches_larger_than_a_block_match_single_poses(syn):
 
 
 def test_every_block_and_vertex_run_boundary(syn, monkeypatch):
-    """Small kinematics blocks, pose blocks and vertex runs, none dividing its total: every
-    pose of the batch is still the fit's posing, in float64 and float32."""
-    monkeypatch.setattr(body_model, "KINEMATICS_BLOCK", 7)
-    monkeypatch.setattr(body_model, "POSE_BLOCK", 3)
-    monkeypatch.setattr(body_model, "VERTEX_CHUNK", 37)
-    monkeypatch.setattr(body_model, "SINGLE_POSE_RUN", 41)
+    """Small pose blocks and vertex runs, none dividing its total: every pose of the batch is
+    still the fit's posing, in float64 and float32, and the runs cover every vertex once."""
+    monkeypatch.setattr(body_model, "POSE_BLOCK", 7)
+    monkeypatch.setattr(body_model, "RUN_LENGTH", 37)
     model = _model(syn)
-    assert model.n_vertices % 37 and model.n_vertices % 41 and len(syn.truth.poses) == 5
+    assert model.n_vertices % 37 and len(syn.truth.poses) == 5
+    runs = model._skin_runs
+    assert runs.length.max() == 37 and runs.length.min() < 37
+    np.testing.assert_array_equal(np.sort(runs.vertex), np.arange(model.n_vertices))
+    assert runs.length.sum() == model.n_vertices
     q = np.concatenate([syn.truth.poses] * 3)                               # 15 poses: blocks 7, 7, 1
     reference = np.concatenate([fit.posed(syn.model, syn.truth)] * 3)
     exact = model.identity(model.subject("s00"))
-    assert len(exact.skin_chunks) == -(-model.n_vertices // 37)
-    assert len(exact.skin_runs) == -(-model.n_vertices // 41)
     np.testing.assert_allclose(exact.pose(q), reference, rtol=0, atol=1e-12)
-    for one, expected in zip(q[:5], reference):                             # the one-pose path's runs
+    for one, expected in zip(q[:5], reference):
         np.testing.assert_allclose(exact.pose(one), expected, rtol=0, atol=1e-12)
     fast = model.identity(model.subject("s00"), dtype=np.float32)
     assert np.abs(fast.pose(q) - reference).max() < 1e-5

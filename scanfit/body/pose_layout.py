@@ -3,7 +3,8 @@
 The key blend of eq. 2 as dense products over groups of vertices (:class:`BlendLayout`), the
 keys' rotations for the RBF values as one product (:class:`RbfKeys`), and the skeleton's
 rotation factors split into pose and bone factors for batched local rotations
-(:class:`KinematicLayout`, :func:`rodrigues`, :func:`quaternion_rotations`).
+(:class:`KinematicLayout`, :func:`rodrigues`), and the skinning weights in runs of vertices
+(:class:`SkinRuns`).
 
 Shapes: V vertices, J joints, D corrective joints, C keys, N offset rows. Radians.
 """
@@ -12,9 +13,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+import scipy.sparse as sp
 
 from scanfit.body import correctives as cv
-from scanfit.body.rotations import quaternion_offset
 from scanfit.body.skeleton import Skeleton, fk_layout
 
 
@@ -122,30 +123,32 @@ class RbfKeys:
 
 @dataclass(frozen=True)
 class KinematicLayout:
-    """The skeleton's rotation factors (:class:`scanfit.body.rotations.RotationTable`) split for the
-    real-time path: the pose factors, gathered per (slot, joint) so that a batch of local
-    rotations is a product over ``slots``, and the bone factors (carrying angles), which
-    depend on the identity only and which the RBFs ignore. levels: (joints, their parents) by
-    tree depth, as the skeleton's FK walks them.
+    """The skeleton's rotation factors (:class:`scanfit.body.rotations.RotationTable`) as the
+    compiled kinematics (:func:`scanfit.body.pose_kernels.world_frames`) reads them: the pose
+    factors in slot order, entry_joint, entry_kind (0 a quaternion, 1 an axis) and entry_index
+    (S,) (a joint's local rotation is the product of its entries in this order), then the
+    bone factors (carrying angles, applied last), which depend on the identity only and which
+    the RBFs ignore: bone_of_joint (J,) each joint's bone factor or -1. walk_joint and
+    walk_parent (J,): the joints with parents first, and their parents (-1 for the root).
     """
 
-    slots: int
-    quat_joint: np.ndarray
-    quat_slot: np.ndarray
+    entry_joint: np.ndarray
+    entry_kind: np.ndarray
+    entry_index: np.ndarray
     quat_dofs: np.ndarray          # (nq, 4) pose DOFs
-    axis_joint: np.ndarray
-    axis_slot: np.ndarray
     axis_dof: np.ndarray
     axis_scale: np.ndarray
     axis_skew: np.ndarray          # (na, 3, 3) K of each axis, and K^2 below
     axis_skew2: np.ndarray
+    bone_of_joint: np.ndarray
     bone_joint: np.ndarray
     bone_dof: np.ndarray
     bone_scale: np.ndarray
     bone_skew: np.ndarray
     bone_skew2: np.ndarray
     root: int
-    levels: tuple[tuple[np.ndarray, np.ndarray], ...]
+    walk_joint: np.ndarray
+    walk_parent: np.ndarray
 
     @classmethod
     def of(cls, skeleton: Skeleton) -> "KinematicLayout":
@@ -162,13 +165,76 @@ class KinematicLayout:
         if np.any(bone & (slot != last)):
             j = joint[bone & (slot != last)][0]
             raise ValueError(f"skeleton joint {skeleton.joint_names[j]}: a bone rotation factor must come last")
+        pose = ~bone
+        kind = np.where(quat, 0, 1)[pose]
+        index = np.where(quat, np.cumsum(quat) - 1, np.cumsum(pose_axis) - 1)[pose]
+        order = np.lexsort((joint[pose], slot[pose]))
         a, b = axis[pose_axis], axis[bone]
-        return cls(int(np.bincount(joint[~bone], minlength=skeleton.n_joints).max()),
-                   joint[quat], slot[quat], rot.quat_dofs[source[quat] - 1],
-                   joint[pose_axis], slot[pose_axis], rot.axis_column[a], rot.axis_scale[a],
-                   rot.axis_skew[a], rot.axis_skew2[a],
+        bone_of_joint = np.full(skeleton.n_joints, -1, dtype=np.int64)
+        bone_of_joint[joint[bone]] = np.arange(np.count_nonzero(bone))
+        walk = [layout.root] + [int(j) for joints, _ in layout.levels for j in joints]
+        return cls(joint[pose][order], kind[order], index[order], rot.quat_dofs[source[quat] - 1],
+                   rot.axis_column[a], rot.axis_scale[a], rot.axis_skew[a], rot.axis_skew2[a], bone_of_joint,
                    joint[bone], rot.axis_column[b] - n_q, rot.axis_scale[b], rot.axis_skew[b], rot.axis_skew2[b],
-                   layout.root, layout.levels)
+                   layout.root, np.array(walk, dtype=np.int64), layout.parents[walk].astype(np.int64))
+
+
+@dataclass(frozen=True)
+class SkinRuns:
+    """Runs of vertices for the compiled key blend and skinning
+    (:func:`scanfit.body.pose_kernels.blend_and_skin`), in the key blend's grouped vertex order
+    (:class:`BlendLayout`), none crossing a group: run r is positions start[r] :
+    start[r] + length[r] of group group[r], its joints cols[col_start[r]:col_start[r + 1]]
+    with their weights (k, n) dense at weights[weight_start[r]:] (k is a few of the
+    template's joints, so dense costs little more than sparse and runs vectorised); vertex
+    (V,) the mesh vertex at each grouped position; group_keys (G, max C_g + 1) each group's
+    key columns (:attr:`BlendLayout.key_concat`) padded with -1, group_length (G,) its
+    vertices and block_start (G,) where its key-major block (C_g + 1, 3, V_g) starts in an
+    identity's flat blocks; longest the longest run.
+    """
+
+    group: np.ndarray
+    start: np.ndarray
+    length: np.ndarray
+    col_start: np.ndarray
+    cols: np.ndarray
+    weight_start: np.ndarray
+    weights: np.ndarray
+    vertex: np.ndarray
+    group_keys: np.ndarray
+    group_length: np.ndarray
+    block_start: np.ndarray
+    longest: int
+
+    @classmethod
+    def of(cls, weights: sp.csr_matrix, layout: BlendLayout, length: int) -> "SkinRuns":
+        """(V, J) CSR weights in runs of at most ``length`` vertices."""
+        grouped = weights.tocsr()[layout.order]
+        group, start, n, cols, dense = [], [], [], [], []
+        for g in range(len(layout.starts) - 1):
+            for lo in range(layout.starts[g], layout.starts[g + 1], length):
+                rows = grouped[lo:min(lo + length, layout.starts[g + 1])]
+                used = np.unique(rows.indices)
+                group.append(g)
+                start.append(lo - layout.starts[g])
+                n.append(rows.shape[0])
+                cols.append(used)
+                dense.append(rows[:, used].toarray().T.ravel())
+        group_length = np.diff(layout.starts)
+        keys = np.diff(layout.key_starts)
+        group_keys = np.full((len(keys), keys.max()), -1, dtype=np.int64)
+        for g, (lo, hi) in enumerate(zip(layout.key_starts[:-1], layout.key_starts[1:])):
+            group_keys[g, :hi - lo] = layout.key_concat[lo:hi]
+        return cls(np.array(group, dtype=np.int64), np.array(start, dtype=np.int64), np.array(n, dtype=np.int64),
+                   _starts([len(c) for c in cols]), np.concatenate(cols).astype(np.int64),
+                   _starts([len(d) for d in dense]), np.concatenate(dense), layout.order.astype(np.int64),
+                   group_keys, group_length.astype(np.int64),
+                   _starts(3 * keys * group_length)[:-1], int(max(n)))
+
+
+def _starts(sizes: list[int] | np.ndarray) -> np.ndarray:
+    """(len + 1,) int64 offsets of consecutive pieces of the given sizes."""
+    return np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
 
 
 def rodrigues(skew: np.ndarray, skew2: np.ndarray, angle: np.ndarray) -> np.ndarray:
@@ -176,26 +242,3 @@ def rodrigues(skew: np.ndarray, skew2: np.ndarray, angle: np.ndarray) -> np.ndar
     I + sin K + (1 - cos) K^2, the formula of the skeleton's axis rotations."""
     s, c = np.sin(angle)[..., None, None], np.cos(angle)[..., None, None]
     return np.eye(3) + s * skew + (1.0 - c) * skew2
-
-
-def quaternion_map() -> np.ndarray:
-    """(16, 9) M with R(u) = (u u^T).ravel() @ M for unit quaternions u: the skeleton's own
-    rotation of a quaternion is a quadratic form in u, recovered here by polarisation (its
-    entries are 0 and +-1), so that a batch of rotations is one matrix product."""
-    d = np.eye(4) - np.array([1.0, 0.0, 0.0, 0.0])
-    pairs = [(k, l) for k in range(4) for l in range(4)]
-    mixed = np.stack([(np.eye(4)[k] + np.eye(4)[l]) / np.sqrt(2.0) - [1.0, 0, 0, 0] for k, l in pairs])
-    single = quaternion_offset(d)[0]
-    polar = quaternion_offset(mixed)[0].reshape(4, 4, 3, 3) - 0.5 * (single[:, None] + single[None, :])
-    m = np.where(np.eye(4, dtype=bool)[:, :, None, None], single[:, None], polar)
-    return np.rint(m).reshape(16, 9)
-
-
-QUATERNION_MAP = quaternion_map()
-
-
-def quaternion_rotations(d: np.ndarray) -> np.ndarray:
-    """Rotations (..., 3, 3) of the normalised quaternions (1 + d0, d1, d2, d3), d (..., 4)."""
-    u = d + np.array([1.0, 0.0, 0.0, 0.0])
-    u /= np.sqrt((u * u).sum(axis=-1, keepdims=True))
-    return ((u[..., :, None] * u[..., None, :]).reshape(u.shape[:-1] + (16,)) @ QUATERNION_MAP).reshape(u.shape[:-1] + (3, 3))
