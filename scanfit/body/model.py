@@ -34,11 +34,11 @@ from scanfit.body.skeleton import Skeleton, forward_kinematics
 from scanfit.body.skinning import rigid_inverse
 from scanfit.errors import ScanfitError
 
-# Poses posed together by the compiled blend and skinning, each run of vertices posing them all
-# while its offsets and weights are in cache (measured on the bench's 7000-vertex template:
-# 8 to 32 poses per block within noise of each other, 4 slower).
-POSE_BLOCK = 32
-# Vertices per run of the blend and skinning, inside one vertex group of the key blend: long
+# Poses posed together in a batch: the key blend's BLAS products and the skinning's inner loops
+# run over this many poses (on the bench's 7000-vertex template 64 gave 12 000 meshes/s, 32
+# 8 400, 128 13 000 within noise of 64 with twice the buffers).
+POSE_BLOCK = 64
+# Vertices per run of the one-pose blend and skinning, inside one vertex group of the key blend: long
 # enough that the inner loops' start-up cost is small (128 was 25 % slower), short enough that
 # the run's joints stay few (the dense weights narrow) and its work arrays in the L1 cache.
 RUN_LENGTH = 512
@@ -199,7 +199,7 @@ class Identity:
     :attr:`SkinRuns.block_start`); translations (J, 3) each joint's offset from its parent
     (bone-dependent, the root's position included); carrying (nb, 3, 3) the bone rotation
     factors; inverse_dress (J, 4, 4) M_{q̄,b}^-1; run_weights the model's skinning runs'
-    weights in ``dtype``; key_rotations (C, 9), key_squares (C,), linear (9D, C) ((0, C)
+    weights in ``dtype`` and grouped_weights its grouped CSR weights' values; key_rotations (C, 9), key_squares (C,), linear (9D, C) ((0, C)
     without a linear part) and constant (C,): the model's keys seen through the identity's
     recentring (:func:`_recentred_keys`, so the RBFs cost the same for every identity);
     dtype of the key blend and skinning arithmetic (float32 roughly halves time and memory;
@@ -216,6 +216,7 @@ class Identity:
     carrying: np.ndarray
     inverse_dress: np.ndarray
     run_weights: np.ndarray
+    grouped_weights: np.ndarray
     key_rotations: np.ndarray
     key_squares: np.ndarray
     linear: np.ndarray
@@ -247,9 +248,17 @@ class Identity:
         no_linear = keys.linear is None
         return cls(model, dress, bones, offsets, np.concatenate(blocks), translations, carrying,
                    rigid_inverse(dress_frames), model._skin_runs.weights.astype(dtype),
+                   model._skin_runs.grouped_weights.astype(dtype),
                    np.ascontiguousarray(key_rotations), keys.squares,
                    np.zeros((0, corr.n_keys)) if no_linear else np.ascontiguousarray(keys.linear),
                    np.zeros(corr.n_keys) if no_linear else keys.constant, dtype)
+
+    @functools.cached_property
+    def group_blocks(self) -> tuple[np.ndarray, ...]:
+        """Each vertex group's block as a (C_g + 1, 3 V_g) view of :attr:`blocks`."""
+        layout, runs = self.model._blend_layout, self.model._skin_runs
+        keys, sizes = np.diff(layout.key_starts), np.diff(layout.starts)
+        return tuple(self.blocks[b:b + 3 * k * n].reshape(k, 3 * n) for b, k, n in zip(runs.block_start, keys, sizes))
 
     def frames(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """World frames M_{q,b} (P, J, 4, 4) of poses q (P, Q) and the RBF rotations (P, J, 3, 3)
@@ -280,24 +289,51 @@ class Identity:
         n_q = self.model.skeleton.n_pose_dofs
         if q.shape[-1:] != (n_q,) or q.ndim not in (1, 2):
             raise ScanfitError(f"pose: q must have {n_q} values per pose, got shape {q.shape}")
-        poses = q.reshape(-1, n_q)
-        out = np.empty((len(poses), self.model.n_vertices, 3), dtype=self.dtype)
-        for start in range(0, len(poses), POSE_BLOCK):
-            self._pose_block(poses[start:start + POSE_BLOCK], out[start:start + POSE_BLOCK])
-        return out[0] if q.ndim == 1 else out
+        if q.ndim == 1:
+            return self._pose_one(q[None])
+        out = np.empty((len(q), self.model.n_vertices, 3), dtype=self.dtype)
+        for start in range(0, len(q), POSE_BLOCK):
+            self._pose_block(q[start:start + POSE_BLOCK], out[start:start + POSE_BLOCK])
+        return out
+
+    def _terms(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """For poses q (P, Q): the RBF values (P, C + 1) with a last 1 for v̄, and the skinning
+        transforms' top 3 x 4 rows M_{q,b} M_{q̄,b}^-1 (P, J, 12), both float64."""
+        frames, rotations = self.frames(q)
+        omega = np.ones((len(q), self.model.correctives.n_keys + 1))
+        omega[:, :-1] = self.rbf_weights(rotations)
+        return omega, (frames @ self.inverse_dress)[:, :, :3, :].reshape(len(q), -1, 12)
+
+    def _pose_one(self, q: np.ndarray) -> np.ndarray:
+        """One pose q (1, Q): (V, 3), the blend and skinning fused over runs of vertices
+        (:func:`scanfit.body.pose_kernels.blend_and_skin`)."""
+        runs, buf = self.model._skin_runs, self._scratch
+        if "blended" not in buf:
+            buf.update(blended=np.empty((3, runs.longest), self.dtype),
+                       blended_transform=np.empty((12, runs.longest), self.dtype))
+        omega, transforms = self._terms(q)
+        out = np.empty((self.model.n_vertices, 3), dtype=self.dtype)
+        pose_kernels.blend_and_skin(omega[0].astype(self.dtype), transforms[0].astype(self.dtype), runs.group,
+                                    runs.start, runs.length, runs.group_keys, runs.group_length, runs.block_start,
+                                    self.blocks, runs.col_start, runs.cols, runs.weight_start, self.run_weights,
+                                    runs.vertex, out, buf["blended"], buf["blended_transform"])
+        return out
 
     def _pose_block(self, q: np.ndarray, out: np.ndarray) -> None:
-        """Poses q (P, Q) into out (P, V, 3): kinematics and RBF values, then the compiled
-        key blend and skinning (:func:`scanfit.body.pose_kernels.blend_and_skin`)."""
-        runs = self.model._skin_runs
-        if not self._scratch:
-            self._scratch.update(blended=np.empty((3, runs.longest), self.dtype),
-                                 blended_transform=np.empty((12, runs.longest), self.dtype))
-        frames, rotations = self.frames(q)
-        omega = np.ones((len(q), self.model.correctives.n_keys + 1), dtype=self.dtype)
-        omega[:, :-1] = self.rbf_weights(rotations)
-        transforms = np.ascontiguousarray((frames @ self.inverse_dress)[:, :, :3, :], dtype=self.dtype)
-        pose_kernels.blend_and_skin(omega, transforms.reshape(len(q), -1, 12), runs.group, runs.start, runs.length,
-                                    runs.group_keys, runs.group_length, runs.block_start, self.blocks, runs.col_start,
-                                    runs.cols, runs.weight_start, self.run_weights, runs.vertex, out,
-                                    self._scratch["blended"], self._scratch["blended_transform"])
+        """Poses q (P, Q) into out (P, V, 3): the key blend as one BLAS product per vertex group
+        (v̄ included), then the skinning vectorised over the poses
+        (:func:`scanfit.body.pose_kernels.skin_poses`). The blended dress buffer is kept by
+        pose count."""
+        runs, layout, n_p = self.model._skin_runs, self.model._blend_layout, len(q)
+        if n_p not in self._scratch:
+            self._scratch[n_p] = np.empty(3 * self.model.n_vertices * n_p, self.dtype)
+        blended = self._scratch[n_p]
+        omega, transforms = self._terms(q)
+        omega_g = np.ascontiguousarray(omega.T[layout.key_concat], dtype=self.dtype)     # every group's keys
+        for g, block in enumerate(self.group_blocks):
+            lo, hi = layout.starts[g], layout.starts[g + 1]
+            np.matmul(block.T, omega_g[layout.key_starts[g]:layout.key_starts[g + 1]],
+                      out=blended[3 * lo * n_p:3 * hi * n_p].reshape(3 * (hi - lo), n_p))
+        pose_kernels.skin_poses(blended, layout.starts, runs.weight_rows, runs.weight_cols, self.grouped_weights,
+                                np.ascontiguousarray(transforms.transpose(1, 2, 0), dtype=self.dtype), runs.vertex,
+                                out, np.empty((13, n_p), self.dtype))

@@ -1,11 +1,14 @@
 """Compiled loops of the real-time posing path (§6): forward kinematics, the RBF values of
-eq. 2, and the key blend with the skinning of eq. 1, fused.
+eq. 2, the key blend with the skinning of eq. 1 fused for one pose, and the skinning of many
+poses at once.
 
 numpy's cost for one 7000-vertex pose is mostly per-call overhead on tiny arrays (27 joints'
 frames, a dozen vertex groups) and passes over memory that does not stay in a core's cache;
 these loops (numba, compiled once per dtype and cached on disk) do the kinematics in a few
-microseconds and each vertex run's blend and skinning while its data is in the L1 cache.
-Inner loops run over contiguous 1-D slices, which LLVM vectorises.
+microseconds and, for one pose, each vertex run's blend and skinning while its data is in the
+L1 cache (vectorised over the run's vertices); for many poses the key blend is one BLAS
+product per vertex group and the skinning runs vectorised over the poses. Inner loops run over
+contiguous 1-D slices, which LLVM vectorises.
 
 The layouts they read are built by :mod:`scanfit.body.pose_layout` and
 :class:`scanfit.body.model.Identity`. Shapes: P poses, Q pose DOFs, J joints, D corrective
@@ -141,14 +144,13 @@ def rbf_values(pose_rotations, joint_index, key_joint, key_rotations, squares, s
 @njit(**_FAST)
 def blend_and_skin(omega, transforms, run_group, run_start, run_length, group_keys, group_length, block_start,
                    blocks, col_start, cols, weight_start, weights, vertex, out, blended, blended_transform) -> None:
-    """Eq. 2 then eq. 1 for poses with RBF values omega (P, C + 1) (the last 1, the dress's)
-    and skinning transforms (P, J, 12) (the top 3 x 4 of M_{q,b} M_{q̄,b}^-1, row-major),
-    into out (P, V, 3), run of vertices by run of vertices, every pose of a run while the
-    run's offsets and weights are in cache.
+    """Eq. 2 then eq. 1 for one pose with RBF values omega (C + 1,) (the last 1, the dress's)
+    and skinning transforms (J, 12) (the top 3 x 4 of M_{q,b} M_{q̄,b}^-1, row-major), into
+    out (V, 3), run of vertices by run of vertices, vectorised over each run's vertices.
 
     Run r covers vertices run_start[r] : run_start[r] + run_length[r] of its group
-    g = run_group[r] (positions inside the group); the group's keys are
-    group_keys[g] (C_g + 1,) padded with -1, its offsets and dress the key-major block
+    g = run_group[r] (positions inside the group); the group's keys are group_keys[g]
+    (C_g + 1,) padded with -1, its offsets and dress the key-major block
     blocks[block_start[g]:] (C_g + 1, 3, group_length[g]); the run's joints are
     cols[col_start[r]:col_start[r + 1]] with weights[weight_start[r]:] (k, n) dense; vertex
     (V,) the mesh vertex of each position, runs in order. blended (3, n) and
@@ -159,36 +161,66 @@ def blend_and_skin(omega, transforms, run_group, run_start, run_length, group_ke
         size, base = group_length[g], block_start[g]
         k0, n_k = col_start[r], col_start[r + 1] - col_start[r]
         w0 = weight_start[r]
-        for p in range(omega.shape[0]):
-            om, tr = omega[p], transforms[p]
-            for a in range(3):
-                acc = blended[a, :n]
-                acc[:] = 0.0
-                c = 0
-                while c < group_keys.shape[1] and group_keys[g, c] >= 0:
-                    o = om[group_keys[g, c]]
-                    column = blocks[base + (3 * c + a) * size + lo: base + (3 * c + a) * size + lo + n]
-                    for i in range(n):
-                        acc[i] += o * column[i]
-                    c += 1
-            for m in range(12):
-                acc = blended_transform[m, :n]
-                acc[:] = 0.0
-                for jj in range(n_k):
-                    s = tr[cols[k0 + jj], m]
-                    column = weights[w0 + jj * n: w0 + (jj + 1) * n]
-                    for i in range(n):
-                        acc[i] += s * column[i]
-            x, y, z = blended[0, :n], blended[1, :n], blended[2, :n]
-            t = blended_transform
-            # Posed coordinates over contiguous rows (vectorised), into the transform rows 0, 4
-            # and 8 no longer needed, then scattered to the mesh's vertex order.
-            for a in range(3):
-                t_a0, t_a1, t_a2, t_a3 = t[4 * a, :n], t[4 * a + 1, :n], t[4 * a + 2, :n], t[4 * a + 3, :n]
+        for a in range(3):
+            acc = blended[a, :n]
+            acc[:] = 0.0
+            c = 0
+            while c < group_keys.shape[1] and group_keys[g, c] >= 0:
+                o = omega[group_keys[g, c]]
+                column = blocks[base + (3 * c + a) * size + lo: base + (3 * c + a) * size + lo + n]
                 for i in range(n):
-                    t_a0[i] = t_a0[i] * x[i] + t_a1[i] * y[i] + t_a2[i] * z[i] + t_a3[i]
-            mesh = out[p]
+                    acc[i] += o * column[i]
+                c += 1
+        for m in range(12):
+            acc = blended_transform[m, :n]
+            acc[:] = 0.0
+            for jj in range(n_k):
+                s = transforms[cols[k0 + jj], m]
+                column = weights[w0 + jj * n: w0 + (jj + 1) * n]
+                for i in range(n):
+                    acc[i] += s * column[i]
+        x, y, z = blended[0, :n], blended[1, :n], blended[2, :n]
+        t = blended_transform
+        # Posed coordinates over contiguous rows (vectorised), into the transform rows 0, 4
+        # and 8 no longer needed, then scattered to the mesh's vertex order.
+        for a in range(3):
+            t_a0, t_a1, t_a2, t_a3 = t[4 * a, :n], t[4 * a + 1, :n], t[4 * a + 2, :n], t[4 * a + 3, :n]
             for i in range(n):
-                v = vertex[position + i]
-                mesh[v, 0], mesh[v, 1], mesh[v, 2] = t[0, i], t[4, i], t[8, i]
+                t_a0[i] = t_a0[i] * x[i] + t_a1[i] * y[i] + t_a2[i] * z[i] + t_a3[i]
+        for i in range(n):
+            v = vertex[position + i]
+            out[v, 0], out[v, 1], out[v, 2] = t[0, i], t[4, i], t[8, i]
         position += n
+
+
+@njit(**_FAST)
+def skin_poses(blended, group_start, weight_rows, weight_cols, weights, transforms, vertex, out, work) -> None:
+    """Eq. 1 for P poses at once, vectorised over the poses: the blended dress (eq. 2's output,
+    v̄ included) blended, flat, group g's (3, V_g, P) at 3 P group_start[g]; weights in the
+    grouped vertex order as CSR (weight_rows (V + 1,), weight_cols, weights); transforms
+    (J, 12, P) the skinning transforms' top 3 x 4 rows, pose last; vertex (V,) the mesh vertex
+    of each grouped position; into out (P, V, 3). work (13, P)."""
+    n_p = transforms.shape[2]
+    for g in range(group_start.shape[0] - 1):
+        g0, n_g = group_start[g], group_start[g + 1] - group_start[g]
+        base = 3 * g0 * n_p
+        for i in range(n_g):
+            position = g0 + i
+            for m in range(12):
+                work[m, :] = 0.0
+            for e in range(weight_rows[position], weight_rows[position + 1]):
+                j, w = weight_cols[e], weights[e]
+                for m in range(12):
+                    t, source = work[m], transforms[j, m]
+                    for p in range(n_p):
+                        t[p] += w * source[p]
+            x = blended[base + i * n_p: base + (i + 1) * n_p]
+            y = blended[base + (n_g + i) * n_p: base + (n_g + i + 1) * n_p]
+            z = blended[base + (2 * n_g + i) * n_p: base + (2 * n_g + i + 1) * n_p]
+            v, posed = vertex[position], work[12]
+            for a in range(3):
+                t0, t1, t2, t3 = work[4 * a], work[4 * a + 1], work[4 * a + 2], work[4 * a + 3]
+                for p in range(n_p):
+                    posed[p] = t0[p] * x[p] + t1[p] * y[p] + t2[p] * z[p] + t3[p]
+                for p in range(n_p):
+                    out[p, v, a] = posed[p]

@@ -190,7 +190,8 @@ class SkinRuns:
     (V,) the mesh vertex at each grouped position; group_keys (G, max C_g + 1) each group's
     key columns (:attr:`BlendLayout.key_concat`) padded with -1, group_length (G,) its
     vertices and block_start (G,) where its key-major block (C_g + 1, 3, V_g) starts in an
-    identity's flat blocks; longest the longest run.
+    identity's flat blocks; longest the longest run. weight_rows (V + 1,), weight_cols and
+    grouped_weights: the same weights as CSR rows in the grouped order (for many poses at once).
     """
 
     group: np.ndarray
@@ -205,6 +206,9 @@ class SkinRuns:
     group_length: np.ndarray
     block_start: np.ndarray
     longest: int
+    weight_rows: np.ndarray
+    weight_cols: np.ndarray
+    grouped_weights: np.ndarray
 
     @classmethod
     def of(cls, weights: sp.csr_matrix, layout: BlendLayout, length: int) -> "SkinRuns":
@@ -229,7 +233,8 @@ class SkinRuns:
                    _starts([len(c) for c in cols]), np.concatenate(cols).astype(np.int64),
                    _starts([len(d) for d in dense]), np.concatenate(dense), layout.order.astype(np.int64),
                    group_keys, group_length.astype(np.int64),
-                   _starts(3 * keys * group_length)[:-1], int(max(n)))
+                   _starts(3 * keys * group_length)[:-1], int(max(n)),
+                   grouped.indptr.astype(np.int64), grouped.indices.astype(np.int64), grouped.data)
 
 
 def _starts(sizes: list[int] | np.ndarray) -> np.ndarray:
