@@ -15,6 +15,7 @@ from scipy.spatial.transform import Rotation
 
 from scanfit.bench import match as bench_match
 from scanfit.bench.heldout import HELDOUT_LANDMARKS, heldout_project
+from scanfit.bench.match import landmark_key
 from scanfit.body.landmarks import Markers
 from scanfit.io.inputs import read_markers, read_project
 
@@ -91,6 +92,11 @@ def test_a_grown_turned_sphere_splits_into_its_normal_offset_and_its_slide(tmp_p
     assert held == [0, 1]
     expected = _rms_mm(np.linalg.norm(placed[held] - true_markers[held], axis=1))
     assert figures["heldout_landmark_rms_mm"] == pytest.approx(expected, rel=1e-9)
+    by_name = figures["heldout_landmark_rms_mm_by_name"]
+    assert set(by_name) == {landmark_key(NAMES[k]) for k in held}
+    for k in held:
+        assert by_name[landmark_key(NAMES[k])] == pytest.approx(
+            1000 * np.linalg.norm(placed[k] - true_markers[k]), rel=1e-9)
 
 
 def test_a_flattened_cap_counts_in_coverage_as_the_missing_part_of_the_sphere(tmp_path, sphere):
@@ -131,3 +137,9 @@ def test_heldout_project_drops_only_the_withheld_rows(tmp_path):
     stamp = entry.markers.stat().st_mtime_ns
     heldout_project(world / "project.yaml", tmp_path / "held", withheld=("Sellion", "Rt. Axilla, Post."))
     assert entry.markers.stat().st_mtime_ns == stamp
+
+
+def test_landmark_keys_have_no_dots_or_spaces():
+    assert landmark_key("Lt. 10th Rib") == "lt_10th_rib"
+    assert landmark_key("Rt. Axilla, Post.") == "rt_axilla_post"
+    assert len({landmark_key(n) for n in HELDOUT_LANDMARKS}) == len(HELDOUT_LANDMARKS)

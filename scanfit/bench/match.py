@@ -23,6 +23,8 @@ with the same markers):
                        (``template.markers``, barycentric on the template) and the true marker
                        positions for the landmarks withheld from IK and matching
                        (``match.heldout_landmarks``, :data:`scanfit.bench.heldout.HELDOUT_LANDMARKS`);
+                       ``heldout_landmark_rms_mm_by_name.<landmark>`` the same per landmark over
+                       the scans (:func:`landmark_key`: 'Lt. 10th Rib' is ``lt_10th_rib``);
 ``seconds_per_scan``   mean matching time per scan on one core (processor time, single-threaded
                        numerical libraries), and ``wall_seconds_per_scan`` its wall-clock time.
 
@@ -168,12 +170,18 @@ COMPARED = ("surface_rms_mm", "corr_rms_mm", "corr_rms_mm_posed", "normal_rms_mm
             "n_scans")
 
 
+def landmark_key(name: str) -> str:
+    """A landmark's name as a JSON key without dots or spaces: 'Lt. 10th Rib' -> 'lt_10th_rib'."""
+    return "_".join("".join(c if c.isalnum() else " " for c in name.lower()).split())
+
+
 def method_figures(results: dict[str, tuple[np.ndarray, np.ndarray, float, float]], truths: TruthScans,
              template, heldout: tuple[str, ...] = HELDOUT_LANDMARKS) -> dict[str, float]:
     """Figures of one method from scan id -> (vertices (V, 3), confidence (V,), wall seconds,
     processor seconds) of ``template`` (its faces and markers), the landmarks ``heldout`` scored."""
     sq: dict[str, list[np.ndarray]] = {k: [] for k in ("surface", "corr", "posed", "normal", "tangential", "truth",
                                                         "coverage", "landmark")}
+    by_name: dict[str, list[np.ndarray]] = {name: [] for name in heldout}
     seconds, cpu = [], []
     for scan_id, (vertices, confidence, secs, cpu_secs) in results.items():
         truth = truths.of(scan_id)
@@ -188,15 +196,19 @@ def method_figures(results: dict[str, tuple[np.ndarray, np.ndarray, float, float
         sq["tangential"].append(tangential)
         sq["truth"].append(surfaces.distances_to_surface(vertices, truth["body"], truths.triangles))
         sq["coverage"].append(surfaces.coverage_distances(truth["samples"], vertices, template.faces))
-        sq["landmark"].append(surfaces.landmark_errors(template.markers, vertices, truth["marker_names"],
-                                                       truth["markers"], heldout))
+        for name in heldout:
+            by_name[name].append(surfaces.landmark_errors(template.markers, vertices, truth["marker_names"],
+                                                          truth["markers"], (name,)))
         seconds.append(secs)
         cpu.append(cpu_secs)
+    sq["landmark"] = [e for errors in by_name.values() for e in errors]
     rms = {k: _rms_mm(v) for k, v in sq.items()}
     return {"surface_rms_mm": rms["surface"], "corr_rms_mm": rms["corr"], "corr_rms_mm_posed": rms["posed"],
             "normal_rms_mm": rms["normal"], "corr_rms_mm_normal": rms["normal"],
             "corr_rms_mm_tangential": rms["tangential"], "surface_rms_mm_truth": rms["truth"],
             "coverage_rms_mm_truth": rms["coverage"], "heldout_landmark_rms_mm": rms["landmark"],
+            "heldout_landmark_rms_mm_by_name": {landmark_key(n): _rms_mm(v) for n, v in by_name.items()
+                                                if sum(map(len, v))},
             "seconds_per_scan": float(np.mean(cpu)) if cpu else float("nan"),
             "wall_seconds_per_scan": float(np.mean(seconds)) if seconds else float("nan"),
             "n_scans": len(results), "n_posed": len(sq["posed"])}
