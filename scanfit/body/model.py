@@ -199,11 +199,12 @@ class Identity:
     :attr:`SkinRuns.block_start`); translations (J, 3) each joint's offset from its parent
     (bone-dependent, the root's position included); carrying (nb, 3, 3) the bone rotation
     factors; inverse_dress (J, 4, 4) M_{q̄,b}^-1; run_weights the model's skinning runs'
-    weights in ``dtype`` and grouped_weights its grouped CSR weights' values; key_rotations (C, 9), key_squares (C,), linear (9D, C) ((0, C)
-    without a linear part) and constant (C,): the model's keys seen through the identity's
-    recentring (:func:`_recentred_keys`, so the RBFs cost the same for every identity);
-    dtype of the key blend and skinning arithmetic (float32 roughly halves time and memory;
-    the pose benchmark reports its error). Posing works in buffers kept here, so an Identity
+    weights in ``dtype`` and grouped_weights its grouped CSR weights' values; key_rotations
+    (C, 9), key_squares (C,), linear (9D, C) ((0, C) without a linear part) and constant
+    (C,): the model's keys seen through the identity's recentring (:func:`_recentred_keys`,
+    so the RBFs cost the same for every identity); dtype of the key blend and skinning
+    arithmetic (float32 is about 1.5 times faster and half the memory; the pose benchmark
+    reports its error). Posing works in buffers kept here, so an Identity
     must not pose from two threads at once.
     """
 
@@ -258,7 +259,8 @@ class Identity:
         """Each vertex group's block as a (C_g + 1, 3 V_g) view of :attr:`blocks`."""
         layout, runs = self.model._blend_layout, self.model._skin_runs
         keys, sizes = np.diff(layout.key_starts), np.diff(layout.starts)
-        return tuple(self.blocks[b:b + 3 * k * n].reshape(k, 3 * n) for b, k, n in zip(runs.block_start, keys, sizes))
+        return tuple(self.blocks[b:b + 3 * k * n].reshape(k, 3 * n)
+                     for b, k, n in zip(runs.block_start, keys, sizes))
 
     def frames(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """World frames M_{q,b} (P, J, 4, 4) of poses q (P, Q) and the RBF rotations (P, J, 3, 3)

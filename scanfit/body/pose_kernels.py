@@ -142,8 +142,9 @@ def rbf_values(pose_rotations, joint_index, key_joint, key_rotations, squares, s
 
 
 @njit(**_FAST)
-def blend_and_skin(omega, transforms, run_group, run_start, run_length, group_keys, group_length, block_start,
-                   blocks, col_start, cols, weight_start, weights, vertex, out, blended, blended_transform) -> None:
+def blend_and_skin(omega, transforms, run_group, run_start, run_length, group_keys, group_length,
+                   block_start, blocks, col_start, cols, weight_start, weights, vertex, out, blended,
+                   blended_transform) -> None:
     """Eq. 2 then eq. 1 for one pose with RBF values omega (C + 1,) (the last 1, the dress's)
     and skinning transforms (J, 12) (the top 3 x 4 of M_{q,b} M_{q̄,b}^-1, row-major), into
     out (V, 3), run of vertices by run of vertices, vectorised over each run's vertices.
