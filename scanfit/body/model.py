@@ -257,10 +257,10 @@ class Identity:
     @functools.cached_property
     def group_blocks(self) -> tuple[np.ndarray, ...]:
         """Each vertex group's block as a (C_g + 1, 3 V_g) view of :attr:`blocks`."""
-        layout, runs = self.model._blend_layout, self.model._skin_runs
-        keys, sizes = np.diff(layout.key_starts), np.diff(layout.starts)
+        runs = self.model._skin_runs
+        keys = np.diff(self.model._blend_layout.key_starts)
         return tuple(self.blocks[b:b + 3 * k * n].reshape(k, 3 * n)
-                     for b, k, n in zip(runs.block_start, keys, sizes))
+                     for b, k, n in zip(runs.block_start, keys, runs.group_length))
 
     def frames(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """World frames M_{q,b} (P, J, 4, 4) of poses q (P, Q) and the RBF rotations (P, J, 3, 3)

@@ -30,7 +30,7 @@ class BlendLayout:
     much as that many multiply-adds), which also makes the single-pose path cheaper. Each block
     has one more column, the group's dress v̄ against a constant RBF value of 1 (key index C),
     so the products give v̄ + sum_c omega_c k_c without a pass over (3V, P) to add v̄.
-    order (V,): vertices sorted by group; inverse (V,) its inverse permutation; starts (G + 1,)
+    order (V,): vertices sorted by group; starts (G + 1,)
     group boundaries in ``order``; key_concat: every group's key columns then C, one group after
     the other, group g's at key_starts[g]:key_starts[g + 1]; gathers: (G,) indices into the
     raveled (N, 3) offsets followed by one zero, giving each group's offset columns in
@@ -38,7 +38,6 @@ class BlendLayout:
     """
 
     order: np.ndarray
-    inverse: np.ndarray
     starts: np.ndarray
     key_concat: np.ndarray
     key_starts: np.ndarray
@@ -65,7 +64,7 @@ class BlendLayout:
             keys.append(np.append(cols, corr.n_keys))
             gathers.append(np.where(rows[:, None, :] >= 0, index, 3 * corr.n_offsets).reshape(-1, len(cols)))
         key_starts = np.concatenate([[0], np.cumsum([len(k) for k in keys])])
-        return cls(order, np.argsort(order), starts, np.concatenate(keys), key_starts, tuple(gathers))
+        return cls(order, starts, np.concatenate(keys), key_starts, tuple(gathers))
 
 
 MERGE_ENTRIES = 12_000
@@ -141,7 +140,6 @@ class KinematicLayout:
     axis_skew: np.ndarray          # (na, 3, 3) K of each axis, and K^2 below
     axis_skew2: np.ndarray
     bone_of_joint: np.ndarray
-    bone_joint: np.ndarray
     bone_dof: np.ndarray
     bone_scale: np.ndarray
     bone_skew: np.ndarray
@@ -175,7 +173,7 @@ class KinematicLayout:
         walk = [layout.root] + [int(j) for joints, _ in layout.levels for j in joints]
         return cls(joint[pose][order], kind[order], index[order], rot.quat_dofs[source[quat] - 1],
                    rot.axis_column[a], rot.axis_scale[a], rot.axis_skew[a], rot.axis_skew2[a], bone_of_joint,
-                   joint[bone], rot.axis_column[b] - n_q, rot.axis_scale[b], rot.axis_skew[b], rot.axis_skew2[b],
+                   rot.axis_column[b] - n_q, rot.axis_scale[b], rot.axis_skew[b], rot.axis_skew2[b],
                    layout.root, np.array(walk, dtype=np.int64), layout.parents[walk].astype(np.int64))
 
 
