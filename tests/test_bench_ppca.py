@@ -42,6 +42,21 @@ def test_linear_parts_carry_a_dress_displacement_into_each_pose():
     assert np.abs(moved).max() > 1e-2
 
 
+def test_best_offsets_recover_the_true_offsets_of_noise_free_poses():
+    s = make(template_bundle(), n_scans=4, pose_scale=0.5, noise_m=0.0, hole_fraction=0.0, pose_error=0.0)
+    truth = fit.posed(s.model, s.truth)
+    data = fit.FitData(truth, np.ones(truth.shape[:2]), None)
+    # The truth's dress, bones, weights and poses with no correctives: what enveloping alone gives.
+    start = replace(s.truth, offsets=np.zeros_like(s.truth.offsets))
+    best = bp._best_offsets(s.model, data, start, iterations=2)
+    rms = lambda char: float(np.sqrt(((fit.posed(s.model, char) - truth) ** 2).sum(axis=-1).mean()))
+    assert rms(start) > 1e-3
+    # The truth's own offsets fit exactly; the solved ones all but that (eq. 11 pulls on them,
+    # and keys far from these poses stay undetermined), without the poses drifting.
+    assert rms(best) < 0.05 * rms(start)
+    assert np.abs(best.poses - s.truth.poses).max() < 1e-2
+
+
 @pytest.fixture(scope="module")
 def world(tmp_path_factory) -> Path:
     folder = tmp_path_factory.mktemp("world") / "tiny"

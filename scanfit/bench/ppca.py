@@ -20,7 +20,13 @@ variables") when one is there: the workflow's ``characters/<id>.h5``, else the f
   subject's k transferred as it is (the subject's own v̄ and b); single_character = the same
   with the k of the many-pose subject's own character fit (§4.1, the ``character`` the model
   started from) instead of the model's k(x) for it (left out, with the reason in
-  ``single_character_skipped``, when that character's key layout is not the model's).
+  ``single_character_skipped``, when that character's key layout is not the model's);
+  best_offsets = the offsets solved against the very truth scored, the subject's dress,
+  bones and weights kept (:func:`_best_offsets`): in-sample, what no correctives of this model
+  can beat in these poses; ``novel_pose_best_offsets_ratio`` (best_offsets / mean_k of the
+  surface figure) is thus a floor under ours / mean_k, far below it when the offsets can
+  express the truth and only predicting them for a new subject and pose is what fails (they
+  also absorb the dress shape's error there, so it is a loose floor).
   ``*_arm``: the arm regions.
   The poses are those the many-pose subject was scanned in (:func:`novel_pose_scans`: the
   truth's per-bone rotations, :func:`scanfit.world.novel.transferred_poses`) but its standard
@@ -64,6 +70,7 @@ from scanfit.io.artifacts import load_character, load_model, load_template
 from scanfit.io.inputs import read_project
 from scanfit.io.skeletons import scan_markers
 from scanfit.learning import fit, ik
+from scanfit.learning.offsets import solve_offsets
 from scanfit.learning.ppca import PPCA
 from scanfit.learning.subject_fit import fit_structure, pattern_weights
 from scanfit.pipeline.fit_subject import run as fit_new_subject
@@ -139,7 +146,7 @@ def offset_variants(body, subject_id: str, many_id: str, character_offsets: np.n
 
 def novel_pose_figures(body, structure, bundle, subjects: list[PosedSubject], many_id: str,
                        iterations: int = 10, character_offsets: np.ndarray | None = None,
-                       many_novel: list | None = None) -> dict:
+                       many_novel: list | None = None, best_offsets: bool = False) -> dict:
     """RMS (mm) of ours / ssd / mean_k / single_person (and single_character, given the many-pose
     character's offsets (N, 3)) in the novel poses (module docstring), all
     vertices and arms: against the true correspondences (``novel_pose_rms_mm``), their
@@ -150,11 +157,13 @@ def novel_pose_figures(body, structure, bundle, subjects: list[PosedSubject], ma
     many-pose subject in the same poses (NovelPose list), also
     ``truth_pose_dependent_rms_mm.identity``: how far each subject's true pose-dependent
     deformation is from the many-pose subject's in the same pose, the most that learning its
-    identity dependence can gain over transferring one person's exactly."""
+    identity dependence can gain over transferring one person's exactly. With ``best_offsets``,
+    also the variant of that name (:func:`_best_offsets`)."""
     arm = arm_mask(bundle)
     weights = pattern_weights(structure, body.weights)
     rest = bundle.template.markers.positions(bundle.template.vertices)
     names = tuple(offset_variants(body, body.subject_ids[0], many_id, character_offsets))
+    names += ("best_offsets",) if best_offsets else ()
     figures = {key: {name: [] for name in names} for key in (
         "novel_pose_rms_mm", "novel_pose_change_rms_mm", "novel_pose_surface_rms_mm", "standing_rms_mm",
         "standing_surface_rms_mm")}
@@ -172,9 +181,12 @@ def novel_pose_figures(body, structure, bundle, subjects: list[PosedSubject], ma
         if many_novel is not None:
             identity_change += pose_dependent_difference(subj.novel, many_novel)
         data = fit.FitData(truth, np.ones(truth.shape[:2]), None)
-        for name, offsets in offset_variants(body, subj.id, many_id, character_offsets).items():
-            char = fit.Character(dress, bones, q0, weights, offsets, recentring)
-            char = fit.solve_poses(structure, data, char, fit.Variances(), iterations, trust_standard=False)
+        fitted = {name: fit.solve_poses(structure, data, fit.Character(dress, bones, q0, weights, offsets, recentring),
+                                        fit.Variances(), iterations, trust_standard=False)
+                  for name, offsets in offset_variants(body, subj.id, many_id, character_offsets).items()}
+        if best_offsets:
+            fitted["best_offsets"] = _best_offsets(structure, data, fitted["mean_k"], iterations)
+        for name, char in fitted.items():
             model = fit.posed(structure, char)                                   # (1 + P, V, 3)
             residual = model - truth
             # The standing residual (identity and matching error) carried into each novel pose
@@ -189,6 +201,15 @@ def novel_pose_figures(body, structure, bundle, subjects: list[PosedSubject], ma
             figures["novel_pose_surface_rms_mm"][name].append(surface[1:])
     pose_dependent = {"all": truth_change} | ({"identity": identity_change} if many_novel is not None else {})
     return _summarised(figures, pose_dependent, arm)
+
+
+def _best_offsets(structure, data, char, iterations: int):
+    """The character (a fitted :class:`scanfit.learning.fit.Character`) with the offsets that
+    fit ``data`` (the true correspondences of the poses scored) best, eq. 8 with its dress,
+    bones, weights and recentring kept (:func:`scanfit.learning.offsets.solve_offsets`), then
+    its poses re-fitted: in-sample, so no correctives of this model in these poses do better."""
+    char = solve_offsets(structure, data, char, fit.Variances(), trust_standard=False)
+    return fit.solve_poses(structure, data, char, fit.Variances(), iterations, trust_standard=False)
 
 
 def _surface_sq(points: np.ndarray, surfaces: list[np.ndarray], triangles: np.ndarray) -> np.ndarray:
@@ -311,9 +332,10 @@ def model_figures(world, model_path, character_path=None, folder: Path | None = 
             character_offsets = None
     many_novel = transferred_poses(world.folder, index[many.id], bundle.template, pose_scans)
     figures |= novel_pose_figures(body, structure, bundle, posed, many.id, character_offsets=character_offsets,
-                                  many_novel=many_novel)
-    pose = figures["novel_pose_rms_mm"]
+                                  many_novel=many_novel, best_offsets=True)
+    pose, surface = figures["novel_pose_rms_mm"], figures["novel_pose_surface_rms_mm"]
     return figures | {"novel_pose_ours_below_ssd_pct": 100.0 * (1.0 - pose["ours"] / pose["ssd"]),
+                      "novel_pose_best_offsets_ratio": surface["best_offsets"] / surface["mean_k"],
                       "model_status": status, "evaluation_seconds": time.perf_counter() - start,
                       "train_subjects": list(body.subject_ids), "heldout_subjects": [s.id for s in held],
                       "novel_pose_subjects": [s.id for s in trained], "novel_pose_scans": list(pose_scans),
