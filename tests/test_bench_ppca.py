@@ -93,6 +93,29 @@ def test_transferred_poses_reproduce_the_worlds_own_scans(world):
     assert all(d.max() > 1e-6 for d in bp.pose_dependent_difference(other, own))
 
 
+def test_identity_free_truth_carries_the_mean_deformation_of_the_others(world):
+    template = build_template(default_assets())
+    scans = ("s00_pose02-bent-elbows", "s00_seated")
+    own, other = transferred_poses(world, 0, template, scans), transferred_poses(world, 1, template, scans)
+    for p0, p1 in zip(own, other):
+        # The whole body posed without its targets is the enveloped correspondences' body.
+        np.testing.assert_array_equal(p1.enveloped_body[template.source_vertex], p1.enveloped)
+        free = bp.identity_free(p1, [p0])
+        # Subject 1's enveloping with subject 0's pose-dependent deformation, vertex by vertex.
+        for v in (0, 1234, len(template.vertices) - 1):
+            want = p1.enveloped[v] + (p0.correspondence[v] - p0.enveloped[v])
+            np.testing.assert_allclose(free.correspondence[v], want, atol=1e-12)
+        np.testing.assert_allclose(free.body - p1.enveloped_body, p0.body - p0.enveloped_body, atol=1e-12)
+        np.testing.assert_array_equal(free.markers, p1.markers)
+        # Over both subjects the deformation is their average; over itself nothing changes.
+        both = bp.identity_free(p1, [p0, p1])
+        np.testing.assert_allclose(2.0 * (both.correspondence - p1.enveloped),
+                                   (p0.correspondence - p0.enveloped) + (p1.correspondence - p1.enveloped),
+                                   atol=1e-12)
+        np.testing.assert_allclose(bp.identity_free(p1, [p1]).body, p1.body, atol=1e-12)
+        assert np.abs(free.correspondence - p1.correspondence).max() > 1e-4
+
+
 def test_scanned_pose_of_a_missing_scan_is_a_clear_error(world):
     with pytest.raises(ScanfitError, match="no truth for scan 's00_nowhere'"):
         scanned_pose(world, "s00_nowhere")

@@ -55,7 +55,7 @@ Reads ``truth/`` — for benchmarking only.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import h5py
@@ -144,9 +144,20 @@ def offset_variants(body, subject_id: str, many_id: str, character_offsets: np.n
     return variants | ({} if character_offsets is None else {"single_character": character_offsets})
 
 
+def identity_free(pose, others: list):
+    """The truth of one subject's novel pose (a :class:`scanfit.world.novel.NovelPose`) with
+    its pose-dependent deformation (``correspondence - enveloped``, ``body - enveloped_body``)
+    replaced by the mean of ``others``' in the same pose (NovelPose list, e.g. the pose-dense
+    subjects'): its identity-dependent part taken away, its enveloping and markers kept."""
+    at_template = np.mean([o.correspondence - o.enveloped for o in others], axis=0)
+    on_body = np.mean([o.body - o.enveloped_body for o in others], axis=0)
+    return replace(pose, correspondence=pose.enveloped + at_template, body=pose.enveloped_body + on_body)
+
+
 def novel_pose_figures(body, structure, bundle, subjects: list[PosedSubject], many_id: str,
                        iterations: int = 10, character_offsets: np.ndarray | None = None,
-                       many_novel: list | None = None, best_offsets: bool = False) -> dict:
+                       many_novel: list | None = None, best_offsets: bool = False,
+                       dense_novel: list[list] | None = None) -> dict:
     """RMS (mm) of ours / ssd / mean_k / single_person (and single_character, given the many-pose
     character's offsets (N, 3)) in the novel poses (module docstring), all
     vertices and arms: against the true correspondences (``novel_pose_rms_mm``), their
@@ -158,17 +169,23 @@ def novel_pose_figures(body, structure, bundle, subjects: list[PosedSubject], ma
     ``truth_pose_dependent_rms_mm.identity``: how far each subject's true pose-dependent
     deformation is from the many-pose subject's in the same pose, the most that learning its
     identity dependence can gain over transferring one person's exactly. With ``best_offsets``,
-    also the variant of that name (:func:`_best_offsets`)."""
+    also the variant of that name (:func:`_best_offsets`). Given ``dense_novel`` (every
+    pose-dense training subject's NovelPose list in the same poses), also the variant
+    ``identity_oracle`` (mean_k against the truth without its identity-dependent part,
+    :func:`identity_free`) and ``truth_pose_dependent_rms_mm.identity_mean`` (that part's
+    size) and ``identity_mean_surface`` (its template vertices' distance from the true surface:
+    the part of it a surface figure sees)."""
     arm = arm_mask(bundle)
     weights = pattern_weights(structure, body.weights)
     rest = bundle.template.markers.positions(bundle.template.vertices)
     names = tuple(offset_variants(body, body.subject_ids[0], many_id, character_offsets))
     names += ("best_offsets",) if best_offsets else ()
+    names += ("identity_oracle",) if dense_novel is not None else ()
     figures = {key: {name: [] for name in names} for key in (
         "novel_pose_rms_mm", "novel_pose_change_rms_mm", "novel_pose_surface_rms_mm", "standing_rms_mm",
         "standing_surface_rms_mm")}
     triangles = body_triangles()
-    truth_change, identity_change = [], []
+    truth_change, identity_change, identity_mean, identity_surface = [], [], [], []
     for subj in subjects:
         dress, bones, _ = body.character(body.subject(subj.id))
         recentring = cv.recentring(body.correctives, body.skeleton, body.dress_pose(subj.id))
@@ -186,9 +203,21 @@ def novel_pose_figures(body, structure, bundle, subjects: list[PosedSubject], ma
                   for name, offsets in offset_variants(body, subj.id, many_id, character_offsets).items()}
         if best_offsets:
             fitted["best_offsets"] = _best_offsets(structure, data, fitted["mean_k"], iterations)
+        targets = {name: (truth, surfaces) for name in fitted}
+        if dense_novel is not None:
+            free = [identity_free(p, list(others)) for p, others in zip(subj.novel, zip(*dense_novel), strict=True)]
+            identity_mean += [((p.correspondence - f.correspondence) ** 2).sum(axis=-1) for p, f in zip(subj.novel, free)]
+            identity_surface.append(_surface_sq(np.stack([f.correspondence for f in free]),
+                                                [p.body for p in subj.novel], triangles))
+            free_truth = np.stack([subj.standard_truth] + [f.correspondence for f in free])
+            targets["identity_oracle"] = (free_truth, [subj.standard_body] + [f.body for f in free])
+            fitted["identity_oracle"] = fit.solve_poses(
+                structure, fit.FitData(free_truth, np.ones(truth.shape[:2]), None),
+                replace(fitted["mean_k"], poses=q0), fit.Variances(), iterations, trust_standard=False)
         for name, char in fitted.items():
+            target, target_surfaces = targets[name]
             model = fit.posed(structure, char)                                   # (1 + P, V, 3)
-            residual = model - truth
+            residual = model - target
             # The standing residual (identity and matching error) carried into each novel pose
             # by the model's own skinning: what remains is the error of the pose-dependent change.
             linear = _linear_parts(structure, bones, weights, char.poses)
@@ -196,10 +225,12 @@ def novel_pose_figures(body, structure, bundle, subjects: list[PosedSubject], ma
             figures["standing_rms_mm"][name].append((residual[0] ** 2).sum(axis=-1)[None])
             figures["novel_pose_rms_mm"][name].append((residual[1:] ** 2).sum(axis=-1))
             figures["novel_pose_change_rms_mm"][name].append(((residual[1:] - carried) ** 2).sum(axis=-1))
-            surface = _surface_sq(model, surfaces, triangles)
+            surface = _surface_sq(model, target_surfaces, triangles)
             figures["standing_surface_rms_mm"][name].append(surface[:1])
             figures["novel_pose_surface_rms_mm"][name].append(surface[1:])
-    pose_dependent = {"all": truth_change} | ({"identity": identity_change} if many_novel is not None else {})
+    pose_dependent = ({"all": truth_change} | ({"identity": identity_change} if many_novel is not None else {})
+                      | ({"identity_mean": identity_mean, "identity_mean_surface": identity_surface}
+                         if dense_novel is not None else {}))
     return _summarised(figures, pose_dependent, arm)
 
 
@@ -221,14 +252,14 @@ def _surface_sq(points: np.ndarray, surfaces: list[np.ndarray], triangles: np.nd
 
 def _summarised(figures: dict, truth: dict, arm: np.ndarray) -> dict:
     """RMS (mm) of every figure's squared distances per variant, all vertices and ``arm`` (V,)
-    ones; ``truth``: the truth's pose-dependent squared sizes, ``all`` and (optionally)
-    ``identity``."""
+    ones; ``truth``: the truth's pose-dependent squared sizes, ``all`` and any of ``identity``,
+    ``identity_mean``, ``identity_mean_surface``."""
     out = {key: {name: _rms_mm(sq) for name, sq in per.items()}
            | {f"{name}_arm": _rms_mm([s[:, arm] for s in sq]) for name, sq in per.items()}
            for key, per in figures.items()}
     rows = {"all": _rms_mm(truth["all"]), "arm": _rms_mm([s[arm] for s in truth["all"]])}
-    if "identity" in truth:
-        rows |= {"identity": _rms_mm(truth["identity"]), "identity_arm": _rms_mm([s[arm] for s in truth["identity"]])}
+    for part in (p for p in truth if p != "all"):
+        rows |= {part: _rms_mm(truth[part]), f"{part}_arm": _rms_mm([s[..., arm] for s in truth[part]])}
     return out | {"truth_pose_dependent_rms_mm": rows}
 
 
@@ -331,11 +362,15 @@ def model_figures(world, model_path, character_path=None, folder: Path | None = 
                 f"{body.correctives.n_offsets} (another key layout)")
             character_offsets = None
     many_novel = transferred_poses(world.folder, index[many.id], bundle.template, pose_scans)
+    dense_novel = [many_novel if s.id == many.id else transferred_poses(world.folder, index[s.id], bundle.template,
+                                                                        pose_scans)
+                   for s in proj.subjects if len(s.scans) > 2 and s.id in body.subject_ids]
     figures |= novel_pose_figures(body, structure, bundle, posed, many.id, character_offsets=character_offsets,
-                                  many_novel=many_novel, best_offsets=True)
+                                  many_novel=many_novel, best_offsets=True, dense_novel=dense_novel)
     pose, surface = figures["novel_pose_rms_mm"], figures["novel_pose_surface_rms_mm"]
     return figures | {"novel_pose_ours_below_ssd_pct": 100.0 * (1.0 - pose["ours"] / pose["ssd"]),
                       "novel_pose_best_offsets_ratio": surface["best_offsets"] / surface["mean_k"],
+                      "novel_pose_identity_oracle_ratio": surface["identity_oracle"] / surface["mean_k"],
                       "model_status": status, "evaluation_seconds": time.perf_counter() - start,
                       "train_subjects": list(body.subject_ids), "heldout_subjects": [s.id for s in held],
                       "novel_pose_subjects": [s.id for s in trained], "novel_pose_scans": list(pose_scans),

@@ -33,14 +33,16 @@ class NovelPose:
     positions (M, 3) in the template's marker order, ``enveloped`` (V, 3) metres: the same
     correspondences of the body posed without its pose-dependent targets (dual-quaternion
     skinning of the rest shape alone), so ``correspondence - enveloped`` is the truth's
-    pose-dependent deformation in this pose; and ``body`` (13380, 3) metres the whole posed
-    HM08 body (its surface: :func:`body_triangles`)."""
+    pose-dependent deformation in this pose; ``body`` (13380, 3) metres the whole posed
+    HM08 body (its surface: :func:`body_triangles`) and ``enveloped_body`` (13380, 3) the same
+    without the pose-dependent targets."""
 
     name: str
     correspondence: np.ndarray
     markers: np.ndarray
     enveloped: np.ndarray
     body: np.ndarray
+    enveloped_body: np.ndarray
 
 
 def body_triangles() -> np.ndarray:
@@ -77,7 +79,7 @@ class _Subject:
         m = template.markers
         corners = template.source_vertex[template.faces[m.face]]
         return NovelPose(pose.name, full[template.source_vertex], np.einsum("mk,mkd->md", m.bary, full[corners]),
-                         plain[template.source_vertex], full)
+                         plain[template.source_vertex], full, plain)
 
 
 def novel_poses(world_folder: str | Path, subject_index: int, template, kinds: tuple[str, ...] =
