@@ -57,6 +57,32 @@ def test_best_offsets_recover_the_true_offsets_of_noise_free_poses():
     assert np.abs(best.poses - s.truth.poses).max() < 1e-2
 
 
+def test_offset_variant_models_keep_the_shape_and_drop_the_offsets():
+    s = make(template_bundle(), n_scans=3, pose_scale=0.5)
+    model, t = s.model, s.bundle.template
+    n_b, n_k = model.skeleton.n_bone_dofs, model.correctives.n_offsets
+    rng = np.random.default_rng(5)
+    k_bar = rng.normal(0.0, 1e-3, (n_k, 3))
+    mean = np.concatenate([t.vertices.ravel(), model.skeleton.rest_bones(), k_bar.ravel()])
+    components = rng.normal(0.0, 1e-3, (len(mean), 2))
+    body = BodyModel(model.skeleton, t.faces, fit.weight_matrix(model, s.truth.weights), model.skeleton.joint_names,
+                     model.correctives, mean, components, 2, fit.Variances().as_array(), ("a",), np.zeros((1, 2)),
+                     np.full(1, np.nan), np.full(1, np.nan), s.bundle.hash)
+    x = np.array([0.7, -1.3])
+    # c = W x + c̄ by hand, split [v̄ | b | k].
+    c = mean + components @ x
+    dress, bones, offsets = c[:3 * len(t.vertices)], c[3 * len(t.vertices):-3 * n_k], c[-3 * n_k:]
+    assert bp.offset_variant_model(body, "ours") is body
+    for name, want in (("mean_k", k_bar.ravel()), ("ssd", np.zeros(3 * n_k))):
+        d, b, k = bp.offset_variant_model(body, name).character(x)
+        np.testing.assert_allclose(d.ravel(), dress, rtol=0, atol=1e-15)
+        np.testing.assert_allclose(b, bones, rtol=0, atol=1e-15)
+        np.testing.assert_array_equal(k.ravel(), want)
+    assert np.abs(offsets - k_bar.ravel()).max() > 1e-5
+    with pytest.raises(ValueError, match="unknown variant 'nope'"):
+        bp.offset_variant_model(body, "nope")
+
+
 @pytest.fixture(scope="module")
 def world(tmp_path_factory) -> Path:
     folder = tmp_path_factory.mktemp("world") / "tiny"

@@ -10,7 +10,11 @@ variables") when one is there: the workflow's ``characters/<id>.h5``, else the f
 - ``novel_subject_rms_mm``: the held-out subjects' scans fitted through the new-subject path
   (``scanfit fit-subject``: IK, skinned matching with the model's weights, x and q), RMS over
   their matched scans' observed vertices (paper 8.1 mm); ``novel_subject_truth_rms_mm`` the same
-  fit against the true correspondences, all vertices;
+  fit against the true correspondences, all vertices; ``novel_subject_variants_rms_mm`` and
+  ``novel_subject_surface_rms_mm`` (``.ours``, ``.mean_k``, ``.ssd``) the same subjects fitted
+  on the same matches by the model, by the model with every subject's offsets k̄ and by the
+  model without offsets, each with its own x and q (:func:`offset_variant_model`), against
+  the matched scans and the true posed surface;
 - ``novel_pose_rms_mm.{ours,ssd,mean_k,single_person}`` (Fig. 5): :data:`NOVEL_SUBJECTS` two-pose
   training subjects put in poses none of their scans has, against the truth, after fitting
   only the pose of each variant (IK start, then Levenberg-Marquardt to the true
@@ -72,8 +76,8 @@ from scanfit.io.skeletons import scan_markers
 from scanfit.learning import fit, ik
 from scanfit.learning.offsets import solve_offsets
 from scanfit.learning.ppca import PPCA
-from scanfit.learning.subject_fit import fit_structure, pattern_weights
-from scanfit.pipeline.fit_subject import run as fit_new_subject
+from scanfit.learning.subject_fit import fit_identity, fit_structure, pattern_weights
+from scanfit.pipeline.fit_subject import matched_subject
 from scanfit.pipeline.ppca import load_ppca_job, run_job
 from scanfit.world.novel import body_triangles, transferred_poses
 
@@ -301,26 +305,60 @@ def _truth_of(world, scan_id: str, *names: str) -> list[np.ndarray]:
         return [h5[n][()].astype(np.float64) for n in names]
 
 
+# The novel subjects fitted with the model as learned, with every subject's offsets k̄, and
+# with none: the ordering ours < mean_k < ssd that issue 19 asks to keep.
+NOVEL_SUBJECT_VARIANTS = ("ours", "mean_k", "ssd")
+
+
+def offset_variant_model(body, variant: str):
+    """The model ``body`` (a :class:`scanfit.body.model.BodyModel`) as fitted in one of
+    :data:`NOVEL_SUBJECT_VARIANTS`: ``ours`` itself, ``mean_k`` with its components' offset
+    rows zeroed (identity-independent correctives k̄ for everyone; x then moves only the dress
+    and bones), ``ssd`` with k̄ zeroed too (no correctives)."""
+    if variant not in NOVEL_SUBJECT_VARIANTS:
+        raise ValueError(f"offset_variant_model: unknown variant {variant!r}")
+    if variant == "ours":
+        return body
+    start = 3 * body.n_vertices + body.skeleton.n_bone_dofs
+    mean, components = body.mean.copy(), body.components.copy()
+    components[start:] = 0.0
+    if variant == "ssd":
+        mean[start:] = 0.0
+    return replace(body, mean=mean, components=components)
+
+
 def novel_subject_figures(world, model_path: Path, folder: Path) -> dict:
     """``train_rms_mm`` (the model's own figure), ``novel_subject_rms_mm`` and
     ``novel_subject_truth_rms_mm`` (module docstring) of the model in ``model_path``: every
-    world subject it was not trained on fitted through ``scanfit fit-subject`` (the template
-    in ``folder``)."""
-    body = load_model(model_path, load_template(folder / "template.h5").hash)
+    world subject it was not trained on fitted through ``scanfit fit-subject``'s path (IK,
+    matching with the model's weights, x and q; the template in ``folder``); and for each of
+    :data:`NOVEL_SUBJECT_VARIANTS` (:func:`offset_variant_model`, x and q fitted by the
+    variant's own fit on the same matches) ``novel_subject_variants_rms_mm`` (against the
+    matched scans' observed vertices) and ``novel_subject_surface_rms_mm`` (every vertex's
+    distance to the true posed surface)."""
+    bundle = load_template(folder / "template.h5")
+    body = load_model(model_path, bundle.hash)
+    structure = fit_structure(body, bundle)
+    models = {name: offset_variant_model(body, name) for name in NOVEL_SUBJECT_VARIANTS}
     with h5py.File(model_path, "r") as h5:
         train_rms = float(h5.attrs["rms_mm"])
-    sq_match, sq_truth = [], []
+    sq = {key: {name: [] for name in models} for key in ("match", "truth", "surface")}
+    triangles = body_triangles()
     for s in [s for s in read_project(world.project).subjects if s.id not in body.subject_ids]:
         entries = list(s.scans)
         standard = [e.id for e in entries].index(s.standard_scan)
-        result, _, matched = fit_new_subject(model_path, tuple(e.mesh for e in entries), folder / "template.h5",
-                                             standard, progress=False)
-        seen = matched["confidence"] > 0
-        sq_match.append(((result.posed - matched["targets"]) ** 2).sum(axis=-1)[seen])
-        truth = np.stack([_truth_of(world, e.id, "correspondence")[0] for e in entries])
-        sq_truth.append(((result.posed - truth) ** 2).sum(axis=-1))
-    return {"train_rms_mm": train_rms, "novel_subject_rms_mm": _rms_mm(sq_match),
-            "novel_subject_truth_rms_mm": _rms_mm(sq_truth)}
+        data, poses, _ = matched_subject(body, bundle, tuple(e.mesh for e in entries), standard, progress=False)
+        seen = data.confidence > 0
+        truth, surfaces = zip(*[_truth_of(world, e.id, "correspondence", "hm08_body") for e in entries])
+        for name, model in models.items():
+            posed = fit_identity(model, structure, data, poses).posed
+            sq["match"][name].append(((posed - data.targets) ** 2).sum(axis=-1)[seen])
+            sq["truth"][name].append(((posed - np.stack(truth)) ** 2).sum(axis=-1))
+            sq["surface"][name].append(_surface_sq(posed, list(surfaces), triangles))
+    return {"train_rms_mm": train_rms, "novel_subject_rms_mm": _rms_mm(sq["match"]["ours"]),
+            "novel_subject_truth_rms_mm": _rms_mm(sq["truth"]["ours"]),
+            "novel_subject_variants_rms_mm": {name: _rms_mm(v) for name, v in sq["match"].items()},
+            "novel_subject_surface_rms_mm": {name: _rms_mm(v) for name, v in sq["surface"].items()}}
 
 
 def model_figures(world, model_path, character_path=None, folder: Path | None = None) -> dict:

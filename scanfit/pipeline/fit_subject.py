@@ -23,15 +23,14 @@ from scanfit.learning.subject_fit import IdentityFit, fit_identity, fit_structur
 from scanfit.pipeline.match import match_scan, scan_entries
 
 
-def run(model_path: str | Path, scans: tuple[str | Path, ...], template_path: str | Path,
-        standard: int = 0, iterations: int = 10, progress: bool = True) -> tuple[IdentityFit, list[str], dict]:
-    """IK, matching and the x, q fit of one new subject's scan files (markers beside each as
-    ``<stem>.markers.csv``). Returns the fit, the scan ids and the matched scans' confidence
-    and vertices (for the caller's reports)."""
+def matched_subject(body, bundle, scans: tuple[str | Path, ...], standard: int = 0, progress: bool = True
+                    ) -> tuple[fit.FitData, np.ndarray, list[str]]:
+    """IK and matching of one new subject's scan files (markers beside each as
+    ``<stem>.markers.csv``) for the model ``body`` on its template ``bundle``: the matched
+    scans with the eq. 9 prior on the standard one (:class:`scanfit.learning.fit.FitData`),
+    the IK poses (S, Q) radians and the scan ids."""
     from tqdm import tqdm
 
-    bundle = load_template(template_path)
-    body = load_model(model_path, bundle.hash)
     entries = [scan_entries(s, None)[0][0] for s in scans]
     if not 0 <= standard < len(entries):
         raise ScanfitError(f"--standard {standard}: want a scan index in 0..{len(entries) - 1}")
@@ -53,8 +52,19 @@ def run(model_path: str | Path, scans: tuple[str | Path, ...], template_path: st
         confidence.append(result.confidence)
     prior = joint_centre_prior(bundle.markers.regressor, bundle.skeleton.cube_names, measured[standard])
     data = fit.FitData(np.stack(targets), np.stack(confidence), standard, *prior)
-    result = fit_identity(body, fit_structure(body, bundle), data, skeleton_fit.poses, iterations)
-    return result, [e.id for e in entries], {"targets": data.targets, "confidence": data.confidence}
+    return data, skeleton_fit.poses, [e.id for e in entries]
+
+
+def run(model_path: str | Path, scans: tuple[str | Path, ...], template_path: str | Path,
+        standard: int = 0, iterations: int = 10, progress: bool = True) -> tuple[IdentityFit, list[str], dict]:
+    """IK, matching (:func:`matched_subject`) and the x, q fit of one new subject's scan files.
+    Returns the fit, the scan ids and the matched scans' confidence and vertices (for the
+    caller's reports)."""
+    bundle = load_template(template_path)
+    body = load_model(model_path, bundle.hash)
+    data, poses, ids = matched_subject(body, bundle, scans, standard, progress)
+    result = fit_identity(body, fit_structure(body, bundle), data, poses, iterations)
+    return result, ids, {"targets": data.targets, "confidence": data.confidence}
 
 
 def write_outputs(out_dir: str | Path, result: IdentityFit, scan_ids: list[str], standard: int,
