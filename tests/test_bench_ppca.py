@@ -57,21 +57,30 @@ def test_best_offsets_recover_the_true_offsets_of_noise_free_poses():
     assert np.abs(best.poses - s.truth.poses).max() < 1e-2
 
 
-def test_offset_variant_models_keep_the_shape_and_drop_the_offsets():
+def _hand_built_model(seed: int, latents: np.ndarray):
+    """A two-component model laid out by hand on a synthetic template: c̄ = [v̄ | b | k̄] and two
+    components that move every part, subjects "a", "b", ... at ``latents`` (S, 2). Returns the
+    model, c̄, W, k̄ (N, 3) and the number of template vertices."""
     s = make(template_bundle(), n_scans=3, pose_scale=0.5)
     model, t = s.model, s.bundle.template
-    n_b, n_k = model.skeleton.n_bone_dofs, model.correctives.n_offsets
-    rng = np.random.default_rng(5)
-    k_bar = rng.normal(0.0, 1e-3, (n_k, 3))
+    rng = np.random.default_rng(seed)
+    k_bar = rng.normal(0.0, 1e-3, (model.correctives.n_offsets, 3))
     mean = np.concatenate([t.vertices.ravel(), model.skeleton.rest_bones(), k_bar.ravel()])
     components = rng.normal(0.0, 1e-3, (len(mean), 2))
+    n_s = len(latents)
     body = BodyModel(model.skeleton, t.faces, fit.weight_matrix(model, s.truth.weights), model.skeleton.joint_names,
-                     model.correctives, mean, components, 2, fit.Variances().as_array(), ("a",), np.zeros((1, 2)),
-                     np.full(1, np.nan), np.full(1, np.nan), s.bundle.hash)
+                     model.correctives, mean, components, 2, fit.Variances().as_array(), tuple("ab"[:n_s]), latents,
+                     np.full(n_s, np.nan), np.full(n_s, np.nan), s.bundle.hash)
+    return body, mean, components, k_bar, len(t.vertices)
+
+
+def test_offset_variant_models_keep_the_shape_and_drop_the_offsets():
+    body, mean, components, k_bar, n_v = _hand_built_model(5, np.zeros((1, 2)))
+    n_k = len(k_bar)
     x = np.array([0.7, -1.3])
     # c = W x + c̄ by hand, split [v̄ | b | k].
     c = mean + components @ x
-    dress, bones, offsets = c[:3 * len(t.vertices)], c[3 * len(t.vertices):-3 * n_k], c[-3 * n_k:]
+    dress, bones, offsets = c[:3 * n_v], c[3 * n_v:-3 * n_k], c[-3 * n_k:]
     assert bp.offset_variant_model(body, "ours") is body
     for name, want in (("mean_k", k_bar.ravel()), ("ssd", np.zeros(3 * n_k))):
         d, b, k = bp.offset_variant_model(body, name).character(x)
@@ -148,19 +157,10 @@ def test_scanned_pose_of_a_missing_scan_is_a_clear_error(world):
 
 
 def test_offset_variants_give_mean_k_the_models_mean_offsets_for_everyone():
-    s = make(template_bundle(), n_scans=3, pose_scale=0.5)
-    model, t = s.model, s.bundle.template
-    n_b, n_k = model.skeleton.n_bone_dofs, model.correctives.n_offsets
-    rng = np.random.default_rng(4)
-    k_bar = rng.normal(0.0, 1e-3, (n_k, 3))
-    # c̄ laid out by hand: [v̄ | b | k̄], and two components that move every part.
-    mean = np.concatenate([t.vertices.ravel(), model.skeleton.rest_bones(), k_bar.ravel()])
-    components = rng.normal(0.0, 1e-3, (len(mean), 2))
     latents = np.array([[1.0, -0.5], [0.3, 2.0]])
-    body = BodyModel(model.skeleton, t.faces, fit.weight_matrix(model, s.truth.weights), model.skeleton.joint_names,
-                     model.correctives, mean, components, 2, fit.Variances().as_array(), ("a", "b"), latents,
-                     np.full(2, np.nan), np.full(2, np.nan), s.bundle.hash)
-    own = {sid: (mean + components @ x)[3 * len(t.vertices) + n_b:].reshape(n_k, 3) for sid, x in zip("ab", latents)}
+    body, mean, components, k_bar, _ = _hand_built_model(4, latents)
+    n_k = len(k_bar)
+    own = {sid: (mean + components @ x)[-3 * n_k:].reshape(n_k, 3) for sid, x in zip("ab", latents)}
     for sid in "ab":
         variants = bp.offset_variants(body, sid, "b", character_offsets=k_bar * 2)
         assert list(variants) == ["ours", "ssd", "mean_k", "single_person", "single_character"]
