@@ -306,7 +306,7 @@ def _truth_of(world, scan_id: str, *names: str) -> list[np.ndarray]:
 
 
 # The novel subjects fitted with the model as learned, with every subject's offsets k̄, and
-# with none: the ordering ours < mean_k < ssd that issue 19 asks to keep.
+# with none: a correlated model should keep the ordering ours < mean_k < ssd.
 NOVEL_SUBJECT_VARIANTS = ("ours", "mean_k", "ssd")
 
 
