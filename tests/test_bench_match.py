@@ -173,6 +173,35 @@ def test_marker_floor_is_the_true_markers_warp_projected_onto_the_true_surface(b
     assert 0 < floor["corr_rms_mm_rest"] < floor["corr_rms_mm"] + 20
 
 
+def test_marker_floor_places_the_heldout_landmarks_from_the_other_markers(bench):
+    floor, paths, world = bench["figures"]["marker_floor"], bench["paths"], bench["world"]
+    bundle = load_template(paths["template"])
+    t = bundle.template
+    weights, poses = load_weights(paths["weights"], bundle), read_poses(paths["skeletons"], bundle)
+    triangles = hm08_triangles(default_assets())
+    errors, by_name = [], {}
+    for scan_id in sorted(p.stem for p in (bench["work"] / "matched").glob("*.h5")):
+        body, _ = _body(world, scan_id)
+        with h5py.File(world / "truth" / "scans" / f"{scan_id}.h5", "r") as h5:
+            true_markers = dict(zip((n.decode() for n in h5["markers/names"][()]), h5["markers/true"][()]))
+        start = match_init.skinned_initialisation(t.vertices, weights, bundle.skeleton, poses[scan_id].q,
+                                                  poses[scan_id].b)
+        targets = np.array([[np.nan] * 3 if n in HELDOUT_LANDMARKS else true_markers[n] for n in t.markers.names])
+        warped = matching.marker_warp(start, t.faces, t.markers.face, t.markers.bary, targets)
+        on_body, _, _ = trimesh.proximity.closest_point(trimesh.Trimesh(body, triangles, process=False), warped)
+        placed = dict(zip(t.markers.names, t.markers.positions(on_body)))
+        for name in HELDOUT_LANDMARKS:
+            error = np.linalg.norm(placed[name] - true_markers[name])
+            errors.append(error)
+            by_name.setdefault(name, []).append(error)
+    rms = lambda v: 1000 * np.sqrt(np.mean(np.square(v)))  # noqa: E731
+    assert floor["heldout_landmark_rms_mm"] == pytest.approx(rms(errors), rel=1e-3)
+    assert floor["heldout_landmark_rms_mm_by_name"]["rt_axilla_post"] == pytest.approx(
+        rms(by_name["Rt. Axilla, Post."]), rel=1e-3)
+    # Withheld from the warp, the landmarks are off by more than the markers it meets.
+    assert floor["heldout_landmark_rms_mm"] > 1.0
+
+
 def test_oracle_matches_hold_the_true_correspondences_with_the_real_holes(bench, tmp_path):
     work, world = bench["work"], bench["world"]
     ids = bench_oracle.write_oracle_matches(work, tmp_path / "oracle", world / "truth")

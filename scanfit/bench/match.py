@@ -42,6 +42,11 @@ every marker and then projected onto the true body surface. It meets every marke
 surface exactly, so what is left of its ``corr_rms_mm`` is the tangential placement between
 markers that no marker-and-smoothness matching can see; ``corr_rms_mm_rest`` is the same on the
 subjects' true rest bodies from the rigidly aligned template (identity alone, no pose).
+``heldout_landmark_rms_mm`` (``_by_name.<landmark>`` per landmark) is the held-out landmarks' error of the same warp onto the true
+markers but the held-out ones, projected onto the true surface: where the markers' smooth
+interpolant puts the landmarks the stages never saw. It is one interpolant, not a bound (the
+matching's surface term can move the surface between markers), but the matching starts from
+the same warp, so it shows how much of ``heldout_landmark_rms_mm`` the markers already set.
 
 Every method's per-scan results are cached under the work folder (``matched/``,
 ``matched-standard/``: the stage's own artifacts, skipped when up to date; ``matched-nricp/``),
@@ -214,32 +219,46 @@ def method_figures(results: dict[str, tuple[np.ndarray, np.ndarray, float, float
             "n_scans": len(results), "n_posed": len(sq["posed"])}
 
 
-def marker_floor(bundle, weights, poses: dict, truths: TruthScans, ids: tuple[str, ...]) -> dict[str, float]:
+def marker_floor(bundle, weights, poses: dict, truths: TruthScans, ids: tuple[str, ...],
+                 heldout: tuple[str, ...] = HELDOUT_LANDMARKS) -> dict[str, float]:
     """The ``marker_floor`` figures (see the module) over the scans ``ids``, from the template
-    ``bundle``, its initial ``weights`` (V, J) and the IK ``poses`` (scan id -> Pose)."""
+    ``bundle``, its initial ``weights`` (V, J) and the IK ``poses`` (scan id -> Pose); the
+    landmarks ``heldout`` are the ones withheld from the stages."""
     template = bundle.template
 
-    def warped_onto_truth(start: np.ndarray, surface: matching.ScanSurface, truth: np.ndarray) -> np.ndarray:
-        warped = matching.marker_warp(start, template.faces, template.markers.face, template.markers.bary,
-                                      template.markers.positions(truth))
+    def warped_onto(start: np.ndarray, surface: matching.ScanSurface, targets: np.ndarray) -> np.ndarray:
+        warped = matching.marker_warp(start, template.faces, template.markers.face, template.markers.bary, targets)
         return surface.closest(warped).points
 
     posed, rest = [], []
+    by_name: dict[str, list[np.ndarray]] = {name: [] for name in heldout}
     for scan_id in ids:
         truth = truths.of(scan_id)
         start = match_init.skinned_initialisation(template.vertices, weights, bundle.skeleton,
                                                   poses[scan_id].q, poses[scan_id].b)
-        floor = warped_onto_truth(start, truth["surface"], truth["correspondence"])
+        floor = warped_onto(start, truth["surface"], template.markers.positions(truth["correspondence"]))
         posed.append(np.linalg.norm(floor - truth["correspondence"], axis=1))
+        # The world's true markers (those the stages saw, without their noise), the held-out ones left out.
+        true = dict(zip(truth["marker_names"], truth["markers"]))
+        others = np.array([true[n] if n in true and n not in heldout else np.full(3, np.nan)
+                           for n in template.markers.names])
+        between = warped_onto(start, truth["surface"], others)
+        for name in heldout:
+            by_name[name].append(surfaces.landmark_errors(template.markers, between, truth["marker_names"],
+                                                          truth["markers"], (name,)))
     for subject in read_project(truths.world_dir / "project.yaml").subjects:
         with h5py.File(truths.world_dir / "truth" / "subjects" / f"{subject.id}.h5", "r") as h5:
             body = h5["rest_hm08_body"][()].astype(np.float64)
         truth = body[template.source_vertex]
         scale, rotation, shift = fit_similarity(template.vertices, truth, False)
-        floor = warped_onto_truth(scale * template.vertices @ rotation.T + shift, truths.surface(body), truth)
+        floor = warped_onto(scale * template.vertices @ rotation.T + shift, truths.surface(body),
+                            template.markers.positions(truth))
         rest.append(np.linalg.norm(floor - truth, axis=1))
-    return {"corr_rms_mm": _rms_mm(posed), "corr_rms_mm_rest": _rms_mm(rest), "n_scans": len(posed),
-            "n_subjects": len(rest)}
+    return {"corr_rms_mm": _rms_mm(posed), "corr_rms_mm_rest": _rms_mm(rest),
+            "heldout_landmark_rms_mm": _rms_mm([e for errors in by_name.values() for e in errors]),
+            "heldout_landmark_rms_mm_by_name": {landmark_key(n): _rms_mm(v) for n, v in by_name.items()
+                                                if sum(map(len, v))},
+            "n_scans": len(posed), "n_subjects": len(rest)}
 
 
 def _compatible_confidence(vertices: np.ndarray, faces: np.ndarray, entry, settings: matching.MatchSettings
@@ -304,7 +323,7 @@ def bench_figures(template_path: str | Path, weights_path: str | Path, skeletons
     ours, failed = matched("skinned", work / "matched", ids)
     out: dict = figures(ours) | {"n_failed": failed, "heldout_landmarks": list(heldout)}
     out["marker_floor"] = marker_floor(bundle, load_weights(weights_path, bundle),
-                                       read_poses(skeletons_path, bundle), truths, tuple(ours))
+                                       read_poses(skeletons_path, bundle), truths, tuple(ours), heldout)
     if character_path is not None:
         results, failed = matched("skinned", work / "matched-second", ids, character_path)
         out["second_pass"] = figures(results) | {"n_failed": failed, "character": Path(character_path).name}
