@@ -164,3 +164,34 @@ def test_region_summary_partitions_the_held_out_error_by_dominant_frame():
         assert summary[name]["surface_rms_mm"] < 1e-3
     assert sum(r["share_pct_ssd"] for r in summary.values()) == pytest.approx(100.0)
     assert max(r["share_pct_ssd"] for r in summary.values()) < 100.0
+
+
+def test_train_scores_are_the_fitted_poses_distances_to_the_true_surfaces():
+    """On its training scans a character is scored in its own poses (no pose fit): the true
+    character on its own surfaces scores zero, the SSD-alone one its trimesh distance; the
+    summary pools them, per region too."""
+    import trimesh
+
+    from scanfit.learning import fit
+
+    bundle, model, truth, posed, faces, held, ssd = _held_out_synthetic()
+    regions = bench_fit.dominant_regions(model, truth.weights, bundle.influence_names)
+    pairs = {"": (model, truth), "_ssd": (model, ssd)}
+    train = bench_fit.train_scores(pairs, posed, faces, held.scan_ids, regions)
+    ssd_posed = fit.posed(model, ssd)  # the SSD-alone character at the true poses, unfitted
+    distances = []
+    for h, scan_id in enumerate(held.scan_ids):
+        closest = trimesh.proximity.closest_point(trimesh.Trimesh(posed[h], faces, process=False), ssd_posed[h])[0]
+        distances.append(((closest - ssd_posed[h]) ** 2).sum(axis=1))
+        assert train[scan_id]["train_surface_rms_mm"] < 1e-3
+        assert train[scan_id]["train_surface_rms_mm_ssd"] == pytest.approx(1e3 * np.sqrt(distances[-1].mean()), rel=1e-6)
+    rows = bench_fit._fold_scores(pairs, held, truth.poses, posed, faces, bench_fit.arm_mask(bundle), regions=regions)
+    summary = bench_fit.cv_summary(rows, {f"s:0:{i}": r for i, r in train.items()})
+    assert summary["train_surface_rms_mm_ssd"]["n"] == 3
+    assert summary["train_surface_rms_mm_ssd"]["mean"] == pytest.approx(
+        np.mean([1e3 * np.sqrt(d.mean()) for d in distances]), rel=1e-6)
+    distances = np.stack(distances)
+    for name, mask in regions.items():
+        assert summary["regions"][name]["train_surface_rms_mm_ssd"] == pytest.approx(
+            1e3 * np.sqrt(distances[:, mask].mean()), rel=1e-6)
+        assert summary["regions"][name]["train_surface_rms_mm"] < 1e-3

@@ -20,7 +20,9 @@
   :data:`CV_FOLDS` folds, and each fold fits a corrective character and an SSD-alone one by
   their own fits on the same training scans; ``surface_rms_mm`` / ``surface_rms_mm_ssd`` (and
   ``*_arm``) are the held-out scans' distances to their true posed surfaces, as
-  ``{"mean", "std", "n"}`` over the held-out scans; ``regions``: where that error lies, per
+  ``{"mean", "std", "n"}`` over the held-out scans; ``train_surface_rms_mm`` (``_ssd``) the
+  same of each fold's characters on their own training scans, so the gap between the two is
+  what the fit does not carry over to new poses; ``regions``: where both errors lie, per
   dominant skinning frame of the initial weights (:func:`region_summary`);
 - ``standard_pose_corrective_rms_mm`` (``_max_mm``): how far the correctives move the
   character in its standard scan's fitted pose (posed with and without k, all vertices): the
@@ -291,19 +293,48 @@ def _fold_scores(pairs: dict, held, start_poses: np.ndarray, bodies: np.ndarray,
     return rows
 
 
-def region_summary(per_scan: dict[str, dict]) -> dict[str, dict[str, float]]:
+def train_scores(pairs: dict, bodies: np.ndarray, triangles: np.ndarray, scan_ids: tuple[str, ...],
+                 regions: dict[str, np.ndarray] | None = None) -> dict[str, dict]:
+    """Per training scan of ``scan_ids`` (S,), for each suffix of ``pairs`` (suffix -> (model,
+    character fitted to those scans)): the RMS distance (mm) of the character in its own fitted
+    pose to the scan's true posed surface ``bodies`` (S, B, 3), every vertex
+    (``train_surface_rms_mm<suffix>``), and with ``regions`` each region's sum of squared
+    distances (``train_region_sq_mm2<suffix>``, mm^2) and vertex count (``region_vertices``):
+    how well the fit follows the poses it saw, beside how well it predicts the held-out ones."""
+    rows = {scan_id: {} for scan_id in scan_ids}
+    for suffix, (model, char) in pairs.items():
+        surface = surface_distances_sq(fit.posed(model, char), bodies, triangles)
+        for s, scan_id in enumerate(scan_ids):
+            rows[scan_id][f"train_surface_rms_mm{suffix}"] = 1e3 * float(np.sqrt(surface[s].mean()))
+            if regions:
+                rows[scan_id] |= {f"train_region_sq_mm2{suffix}": {n: 1e6 * float(surface[s, m].sum())
+                                                                   for n, m in regions.items()},
+                                  "region_vertices": {n: int(m.sum()) for n, m in regions.items()}}
+    return rows
+
+
+def _pooled_rms(rows: list[dict], key: str, name: str) -> float:
+    """RMS (mm) of region ``name`` over ``rows`` from their ``key`` sums and vertex counts."""
+    return float(np.sqrt(sum(r[key][name] for r in rows) / sum(r["region_vertices"][name] for r in rows)))
+
+
+def region_summary(per_scan: dict[str, dict], train: dict[str, dict] | None = None) -> dict[str, dict[str, float]]:
     """Where the held-out surface error lies: per region of the rows' ``region_sq_mm2`` (all
     scans pooled), the RMS (mm) of the corrective and SSD-alone characters and the region's
-    share (%) of each one's squared error over all vertices and scans."""
+    share (%) of each one's squared error over all vertices and scans; given ``train``
+    (:func:`train_scores` rows with regions), also each region's ``train_surface_rms_mm``
+    (``_ssd``) over the training scans."""
     rows = [r for r in per_scan.values() if "region_vertices" in r]
+    trained = [r for r in (train or {}).values() if "region_vertices" in r]
     out = {}
     for suffix in ("", "_ssd"):
         sums = {n: sum(r[f"region_sq_mm2{suffix}"][n] for r in rows) for n in rows[0]["region_vertices"]}
         total = sum(sums.values())
         for name, value in sums.items():
-            count = sum(r["region_vertices"][name] for r in rows)
-            out.setdefault(name, {})[f"surface_rms_mm{suffix}"] = float(np.sqrt(value / count))
+            out.setdefault(name, {})[f"surface_rms_mm{suffix}"] = _pooled_rms(rows, f"region_sq_mm2{suffix}", name)
             out[name][f"share_pct{suffix}"] = 100.0 * value / total if total > 0 else float("nan")
+            if trained:
+                out[name][f"train_surface_rms_mm{suffix}"] = _pooled_rms(trained, f"train_region_sq_mm2{suffix}", name)
     return out
 
 
@@ -311,24 +342,30 @@ CV_FIGURES = ("surface_rms_mm", "surface_rms_mm_ssd", "surface_rms_mm_arm", "sur
               "rms_mm", "rms_mm_ssd")
 
 
-def cv_summary(per_scan: dict[str, dict[str, float]]) -> dict:
+def cv_summary(per_scan: dict[str, dict[str, float]], train: dict[str, dict] | None = None) -> dict:
     """The CV figures over the held-out scans: :func:`spread` of each of :data:`CV_FIGURES`,
     and ``arm_gain_pct``, the spread of each scan's ``100 (surface_rms_mm_arm /
     surface_rms_mm_ssd_arm - 1)`` (paired: negative where the correctives help); ``regions``
-    (:func:`region_summary`) when the rows hold the regions' errors."""
+    (:func:`region_summary`) when the rows hold the regions' errors. Given ``train`` (each
+    fold's :func:`train_scores` rows, keyed by fold and scan), also ``train_surface_rms_mm``
+    (``_ssd``): their spread over every fold's training scans."""
     rows = list(per_scan.values())
     out = {key: spread([r[key] for r in rows]) for key in CV_FIGURES}
     out["arm_gain_pct"] = spread([100.0 * (r["surface_rms_mm_arm"] / r["surface_rms_mm_ssd_arm"] - 1.0) for r in rows])
+    for suffix in ("", "_ssd") if train else ():
+        out[f"train_surface_rms_mm{suffix}"] = spread([r[f"train_surface_rms_mm{suffix}"] for r in train.values()])
     if any("region_vertices" in r for r in rows):
-        out["regions"] = region_summary(per_scan)
+        out["regions"] = region_summary(per_scan, train)
     return out
 
 
 def _cv_fold(world, subject: str, k: int, fold: tuple[str, ...], needed: list[Path], folder: Path,
-             iterations: tuple[int, ...]) -> tuple[dict, float, float]:
+             iterations: tuple[int, ...]) -> tuple[dict, dict, float, float]:
     """One fold of :func:`heldout_cv`: the corrective and the SSD-alone characters of ``subject``
     fitted without the scans of ``fold`` (:func:`_fit_pair`), scored on them (:func:`_fold_scores`)
-    against their true posed bodies. Returns (scan id -> figures, wall seconds, CPU seconds)."""
+    and on their own training scans (:func:`train_scores`) against the true posed bodies.
+    Returns (held-out scan id -> figures, '<subject>:<fold>:<training scan id>' -> figures,
+    wall seconds, CPU seconds)."""
     start, cpu = time.perf_counter(), time.process_time()
     states, models, _, job = _fit_pair(world, subject, needed, folder, fold, f"cv/character_{subject}_fold{k}",
                                        iterations)
@@ -336,11 +373,14 @@ def _cv_fold(world, subject: str, k: int, fold: tuple[str, ...], needed: list[Pa
     bodies = np.stack([_truth_array(world, i, "hm08_body") for i in held.scan_ids])
     poses = read_poses(needed[2], job.bundle)
     pairs = {suffix: (models[suffix], states[suffix].char) for suffix in ("", "_ssd")}
+    regions = dominant_regions(job.model, job.start.weights, job.bundle.influence_names)
     rows = _fold_scores(pairs, held, np.stack([poses[i].q for i in held.scan_ids]), bodies, body_triangles(),
-                        arm_mask(job.bundle),
-                        regions=dominant_regions(job.model, job.start.weights, job.bundle.influence_names))
+                        arm_mask(job.bundle), regions=regions)
     rows = {i: r | {"subject": subject, "fold": k} for i, r in rows.items()}
-    return rows, time.perf_counter() - start, time.process_time() - cpu
+    trained = train_scores(pairs, np.stack([_truth_array(world, i, "hm08_body") for i in job.scan_ids]),
+                           body_triangles(), job.scan_ids, regions)
+    trained = {f"{subject}:{k}:{i}": r for i, r in trained.items()}
+    return rows, trained, time.perf_counter() - start, time.process_time() - cpu
 
 
 def heldout_cv(world, needed: list[Path], folder: Path, n_folds: int, iterations: tuple[int, ...],
@@ -361,10 +401,10 @@ def heldout_cv(world, needed: list[Path], folder: Path, n_folds: int, iterations
             results = list(pool.map(_cv_fold, *zip(*tasks)))
     else:
         results = [_cv_fold(*t) for t in tasks]
-    per_scan = {i: r for rows, _, _ in results for i, r in rows.items()}
-    summary = cv_summary(per_scan)
+    per_scan = {i: r for rows, _, _, _ in results for i, r in rows.items()}
+    summary = cv_summary(per_scan, {i: r for _, trained, _, _ in results for i, r in trained.items()})
     # The regions' per-scan sums are only the summary's inputs (a region table per scan would swamp the report).
     per_scan = {i: {k: v for k, v in r.items() if not k.startswith("region_")} for i, r in per_scan.items()}
     return summary | {"per_scan": per_scan, "folds": {s: [list(f) for f in fs] for s, fs in folds.items()},
                                    "n_folds": n_folds, "workers": workers, "seconds": time.perf_counter() - start,
-                                   "cpu_seconds": sum(r[2] for r in results)}
+                                   "cpu_seconds": sum(r[3] for r in results)}
