@@ -23,8 +23,10 @@ def test_folds_cover_every_varied_pose_exactly_once():
         assert len(folds) == min(n_folds, 9)
         assert max(map(len, folds)) - min(map(len, folds)) <= 1
     assert bench_fit.pose_folds(ids, "s01-pose00", 3)[0] == ("s01-pose01", "s01-pose04", "s01-pose07")
-    # Leave-one-pose-out: one scan a fold.
+    # Leave-one-pose-out (the bench's default, None): one scan a fold, in scan order.
     assert all(len(f) == 1 for f in bench_fit.pose_folds(ids, "s01-pose00", 9))
+    assert bench_fit.pose_folds(ids, "s01-pose00", None) == [(i,) for i in ids[1:]]
+    assert bench_fit.CV_FOLDS is None
     with pytest.raises(ScanfitError):
         bench_fit.pose_folds(("only",), "only", 3)
     with pytest.raises(ScanfitError):

@@ -16,8 +16,8 @@
 - ``truth_rms_mm``: the model's posed vertices against the true correspondences of the
   training scans (all vertices, holes included) — reads ``truth/``, for benchmarking only;
 - ``heldout_cv``: cross-validation over the held-out poses of every many-pose subject
-  (:func:`heldout_cv`): each of its scans but the standard one is held out in exactly one of
-  :data:`CV_FOLDS` folds, and each fold fits a corrective character and an SSD-alone one by
+  (:func:`heldout_cv`): each of its scans but the standard one is held out in exactly one fold
+  (:data:`CV_FOLDS`: leave-one-pose-out), and each fold fits a corrective character and an SSD-alone one by
   their own fits on the same training scans; ``surface_rms_mm`` / ``surface_rms_mm_ssd`` (and
   ``*_arm``) are the held-out scans' distances to their true posed surfaces, as
   ``{"mean", "std", "n"}`` over the held-out scans; ``train_surface_rms_mm`` (``_ssd``) the
@@ -162,11 +162,10 @@ def _truth_correspondences(world, scan_ids: tuple[str, ...]) -> np.ndarray:
 # The bench fits with the stage's schedule (``scanfit fit --iterations``' default, the same as
 # FitSettings'), so its figures are those of a user's `scanfit run`.
 FIT_ITERATIONS = fit.FitSettings().iterations
-# Folds of held-out poses per many-pose subject. Leave-one-pose-out (9 folds a subject on the
-# small world, two fits each) would take well over the CV's 10-minute budget on 2 cores; 3 folds
-# of 3 poses, two folds at a time, keep within it (docs/benchmarks.md) and still hold every
-# varied pose out once.
-CV_FOLDS = 3
+# Folds of held-out poses per many-pose subject; None: leave-one-pose-out, each fold training on
+# every scan but one, as many poses as a user's fit of that subject would see but one (3 folds of
+# 3 poses trained on two fewer and scored how the fit fares with 7 poses, not with 9).
+CV_FOLDS: int | None = None
 CV_WORKERS = 2
 SSD_BASELINE = ("own fit without correctives (FitSettings.correctives False, k = 0 throughout) on the same "
                 "training scans, IK poses and schedule; scored on the same held-out scans and vertices, "
@@ -193,11 +192,12 @@ def _fit_pair(world, subject: str, needed: list[Path], folder: Path, holdout: tu
 
 
 def fit_section(world, iterations: tuple[int, ...] = FIT_ITERATIONS, subject: str | None = None,
-                folder: Path | None = None, cv_folds: int = CV_FOLDS) -> dict:
+                folder: Path | None = None, cv_folds: int | None = CV_FOLDS) -> dict:
     """Bench section: fit the world's first many-pose subject (or ``subject``) from the
     artifacts the earlier sections left under ``world.folder/work/bench`` (or ``folder``: template,
     weights, skeletons, matched/), holding out the scans named in :data:`HELDOUT`, then
-    ``cv_folds`` folds of held-out poses of every many-pose subject (:func:`heldout_cv`; 0: none);
+    ``cv_folds`` folds of held-out poses of every many-pose subject (:func:`heldout_cv`; None:
+    leave-one-pose-out, 0: no CV);
     skipped when an input is missing."""
     folder = world.bench if folder is None else Path(folder)
     subject, heldout, needed, missing = _section_inputs(world, subject, folder)
@@ -228,20 +228,20 @@ def fit_section(world, iterations: tuple[int, ...] = FIT_ITERATIONS, subject: st
                 "settings": {"iterations": list(iterations), "keys_from_fitted_poses": job.settings.keys_from_fitted_poses,
                              "settings_equal_run": tuple(iterations) == FIT_ITERATIONS},
                 "ssd_baseline": SSD_BASELINE}
-    if cv_folds > 0:
+    if cv_folds is None or cv_folds > 0:
         figures["heldout_cv"] = heldout_cv(world, needed, folder, cv_folds, iterations)
     figures["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     return figures
 
 
-def pose_folds(scan_ids: tuple[str, ...], standard: str, n_folds: int) -> list[tuple[str, ...]]:
+def pose_folds(scan_ids: tuple[str, ...], standard: str, n_folds: int | None) -> list[tuple[str, ...]]:
     """Every scan of ``scan_ids`` but ``standard`` dealt in turn (scan order) into ``n_folds``
-    folds (fewer when there are fewer varied scans: one scan a fold, leave-one-pose-out), so
+    folds (None, or more folds than varied scans: one scan a fold, leave-one-pose-out), so
     each varied pose is held out exactly once and the standard scan never (the fit needs it)."""
     varied = [s for s in scan_ids if s != standard]
-    if n_folds < 1 or not varied:
+    if (n_folds is not None and n_folds < 1) or not varied:
         raise ScanfitError(f"pose folds: want n_folds >= 1 and a varied scan, got {n_folds} folds of {len(varied)} scans")
-    k = min(n_folds, len(varied))
+    k = len(varied) if n_folds is None else min(n_folds, len(varied))
     return [tuple(varied[f::k]) for f in range(k)]
 
 
@@ -383,7 +383,7 @@ def _cv_fold(world, subject: str, k: int, fold: tuple[str, ...], needed: list[Pa
     return rows, trained, time.perf_counter() - start, time.process_time() - cpu
 
 
-def heldout_cv(world, needed: list[Path], folder: Path, n_folds: int, iterations: tuple[int, ...],
+def heldout_cv(world, needed: list[Path], folder: Path, n_folds: int | None, iterations: tuple[int, ...],
                workers: int = CV_WORKERS) -> dict:
     """Cross-validated held-out poses of every many-pose subject (more than two scans): each fold
     of :func:`pose_folds` fitted and scored by :func:`_cv_fold` (``workers`` folds at a time, each
@@ -406,5 +406,5 @@ def heldout_cv(world, needed: list[Path], folder: Path, n_folds: int, iterations
     # The regions' per-scan sums are only the summary's inputs (a region table per scan would swamp the report).
     per_scan = {i: {k: v for k, v in r.items() if not k.startswith("region_")} for i, r in per_scan.items()}
     return summary | {"per_scan": per_scan, "folds": {s: [list(f) for f in fs] for s, fs in folds.items()},
-                                   "n_folds": n_folds, "workers": workers, "seconds": time.perf_counter() - start,
+                                   "n_folds": {s: len(fs) for s, fs in folds.items()}, "workers": workers, "seconds": time.perf_counter() - start,
                                    "cpu_seconds": sum(r[3] for r in results)}
