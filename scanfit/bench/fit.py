@@ -162,9 +162,10 @@ def _truth_correspondences(world, scan_ids: tuple[str, ...]) -> np.ndarray:
 # The bench fits with the stage's schedule (``scanfit fit --iterations``' default, the same as
 # FitSettings'), so its figures are those of a user's `scanfit run`.
 FIT_ITERATIONS = fit.FitSettings().iterations
-# Folds of held-out poses per many-pose subject; None: leave-one-pose-out, each fold training on
-# every scan but one, as many poses as a user's fit of that subject would see but one (3 folds of
-# 3 poses trained on two fewer and scored how the fit fares with 7 poses, not with 9).
+# Folds of held-out poses per many-pose subject; None: leave-one-pose-out. Each fold then trains
+# on all of the subject's scans but one, so the CV scores the fit with the poses a user's fit
+# would have (3 folds of 3 scored it with two poses fewer, and the fewer the poses, the farther a
+# held-out pose lies from the keys).
 CV_FOLDS: int | None = None
 CV_WORKERS = 2
 SSD_BASELINE = ("own fit without correctives (FitSettings.correctives False, k = 0 throughout) on the same "
@@ -406,5 +407,6 @@ def heldout_cv(world, needed: list[Path], folder: Path, n_folds: int | None, ite
     # The regions' per-scan sums are only the summary's inputs (a region table per scan would swamp the report).
     per_scan = {i: {k: v for k, v in r.items() if not k.startswith("region_")} for i, r in per_scan.items()}
     return summary | {"per_scan": per_scan, "folds": {s: [list(f) for f in fs] for s, fs in folds.items()},
-                                   "n_folds": {s: len(fs) for s, fs in folds.items()}, "workers": workers, "seconds": time.perf_counter() - start,
+                                   "n_folds": {s: len(fs) for s, fs in folds.items()}, "workers": workers,
+                                   "seconds": time.perf_counter() - start,
                                    "cpu_seconds": sum(r[3] for r in results)}
